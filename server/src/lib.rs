@@ -1,0 +1,10 @@
+//! FibVLA-serve: a history-aware vision-language-action policy server.
+//!
+//! Rooms, with dependencies pointing one way (see docs/ARCHITECTURE.md):
+//! `temporal` (pure history math) and `imaging` → `model` (candle) →
+//! `engine` (sessions, caches, scheduling, batching) → `transport` and
+//! `http` (thin adapters) → the `fibvla` binary.
+
+pub mod imaging;
+pub mod model;
+pub mod temporal;

@@ -1,0 +1,568 @@
+//! Checkpoint configuration: LeRobot's `config.json` (PI0Config), the
+//! optional `dims.json` for non-standard sizes, and `fibvla.json` for the
+//! history extensions (absent in a plain pi0 checkpoint).
+
+use crate::temporal::{CteConfig, SamplingScheme, SamplingSet};
+use serde::de::{MapAccess, Visitor};
+use serde::ser::SerializeMap;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use std::fmt;
+use std::path::Path;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("cannot parse {path}: {source}")]
+    Parse {
+        path: String,
+        source: serde_json::Error,
+    },
+    #[error("{file}: {message}")]
+    Invalid { file: &'static str, message: String },
+}
+
+fn invalid(file: &'static str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        file,
+        message: message.into(),
+    }
+}
+
+/// One Gemma stack's geometry (the VLM or the action expert).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GemmaDims {
+    pub width: usize,
+    pub depth: usize,
+    pub mlp_dim: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+}
+
+impl GemmaDims {
+    /// LeRobot's `get_gemma_config` variants.
+    pub fn variant(name: &str) -> Option<Self> {
+        match name {
+            "gemma_2b" => Some(Self {
+                width: 2048,
+                depth: 18,
+                mlp_dim: 16384,
+                num_heads: 8,
+                num_kv_heads: 1,
+                head_dim: 256,
+            }),
+            "gemma_300m" => Some(Self {
+                width: 1024,
+                depth: 18,
+                mlp_dim: 4096,
+                num_heads: 8,
+                num_kv_heads: 1,
+                head_dim: 256,
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// The SigLIP tower's geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionDims {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub patch_size: usize,
+}
+
+impl VisionDims {
+    /// SigLIP So400m/14 as PaliGemma-3B-224 uses it.
+    pub fn so400m() -> Self {
+        Self {
+            hidden_size: 1152,
+            intermediate_size: 4304,
+            num_hidden_layers: 27,
+            num_attention_heads: 16,
+            patch_size: 14,
+        }
+    }
+}
+
+/// `dims.json`: every size of the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelDims {
+    pub vlm: GemmaDims,
+    pub expert: GemmaDims,
+    pub vision: VisionDims,
+    pub vocab_size: usize,
+    pub image_size: usize,
+}
+
+impl ModelDims {
+    /// The real pi0 sizes.
+    pub fn pi0() -> Self {
+        Self {
+            vlm: GemmaDims::variant("gemma_2b").expect("known variant"),
+            expert: GemmaDims::variant("gemma_300m").expect("known variant"),
+            vision: VisionDims::so400m(),
+            vocab_size: 257152,
+            image_size: 224,
+        }
+    }
+
+    pub fn patches_per_image(&self) -> usize {
+        let side = self.image_size / self.vision.patch_size;
+        side * side
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let (v, e) = (&self.vlm, &self.expert);
+        let check = |ok: bool, msg: String| if ok { Ok(()) } else { Err(invalid("dims.json", msg)) };
+        check(
+            v.depth == e.depth && v.num_heads == e.num_heads && v.num_kv_heads == e.num_kv_heads && v.head_dim == e.head_dim,
+            format!("vlm and expert must share depth, heads, kv heads and head_dim to attend jointly (vlm {v:?}, expert {e:?})"),
+        )?;
+        for (name, g) in [("vlm", v), ("expert", e)] {
+            check(
+                g.width > 0 && g.depth > 0 && g.mlp_dim > 0 && g.head_dim > 0 && g.head_dim % 2 == 0,
+                format!("{name}: sizes must be positive and head_dim even, got {g:?}"),
+            )?;
+            check(
+                g.num_kv_heads > 0 && g.num_heads % g.num_kv_heads == 0,
+                format!("{name}: num_heads {} must be a multiple of num_kv_heads {}", g.num_heads, g.num_kv_heads),
+            )?;
+        }
+        let vis = &self.vision;
+        check(
+            vis.hidden_size > 0 && vis.num_attention_heads > 0 && vis.hidden_size % vis.num_attention_heads == 0,
+            format!("vision.hidden_size {} must be a positive multiple of num_attention_heads {}", vis.hidden_size, vis.num_attention_heads),
+        )?;
+        check(
+            vis.patch_size > 0 && self.image_size % vis.patch_size == 0,
+            format!("image_size {} must be a multiple of patch_size {}", self.image_size, vis.patch_size),
+        )?;
+        check(self.vocab_size > 0, "vocab_size must be positive".into())
+    }
+}
+
+/// The kind of an input or output feature (LeRobot `FeatureType`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "UPPERCASE")]
+pub enum FeatureType {
+    Visual,
+    State,
+    Action,
+    Env,
+    Language,
+    #[serde(other)]
+    Other,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Feature {
+    #[serde(rename = "type")]
+    pub kind: FeatureType,
+    pub shape: Vec<usize>,
+}
+
+/// A JSON object kept in document order (camera slot order is the order of
+/// `input_features` in config.json).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct OrderedFeatures(pub Vec<(String, Feature)>);
+
+impl<'de> Deserialize<'de> for OrderedFeatures {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = OrderedFeatures;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a map of feature name to {type, shape}")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+                let mut out = Vec::new();
+                while let Some((k, v)) = map.next_entry::<String, Feature>()? {
+                    out.push((k, v));
+                }
+                Ok(OrderedFeatures(out))
+            }
+        }
+        d.deserialize_map(V)
+    }
+}
+
+impl Serialize for OrderedFeatures {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut map = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            map.serialize_entry(k, v)?;
+        }
+        map.end()
+    }
+}
+
+/// The fields of LeRobot's PI0Config that inference depends on. Unknown
+/// fields are kept so a checkpoint written back stays LeRobot-loadable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Pi0Config {
+    #[serde(rename = "type", default = "default_type")]
+    pub kind: String,
+    #[serde(default)]
+    pub input_features: OrderedFeatures,
+    #[serde(default)]
+    pub output_features: OrderedFeatures,
+    #[serde(default = "default_variant_vlm")]
+    pub paligemma_variant: String,
+    #[serde(default = "default_variant_expert")]
+    pub action_expert_variant: String,
+    #[serde(default = "default_chunk")]
+    pub chunk_size: usize,
+    #[serde(default = "default_chunk")]
+    pub n_action_steps: usize,
+    #[serde(default = "default_pad_dim")]
+    pub max_state_dim: usize,
+    #[serde(default = "default_pad_dim")]
+    pub max_action_dim: usize,
+    #[serde(default = "default_steps")]
+    pub num_inference_steps: usize,
+    #[serde(default = "default_min_period")]
+    pub min_period: f64,
+    #[serde(default = "default_max_period")]
+    pub max_period: f64,
+    #[serde(default = "default_resolution")]
+    pub image_resolution: Vec<usize>,
+    #[serde(default)]
+    pub empty_cameras: usize,
+    #[serde(default = "default_tokens")]
+    pub tokenizer_max_length: usize,
+    #[serde(flatten)]
+    pub rest: serde_json::Map<String, serde_json::Value>,
+}
+
+fn default_type() -> String {
+    "pi0".into()
+}
+fn default_variant_vlm() -> String {
+    "gemma_2b".into()
+}
+fn default_variant_expert() -> String {
+    "gemma_300m".into()
+}
+fn default_chunk() -> usize {
+    50
+}
+fn default_pad_dim() -> usize {
+    32
+}
+fn default_steps() -> usize {
+    10
+}
+fn default_min_period() -> f64 {
+    4e-3
+}
+fn default_max_period() -> f64 {
+    4.0
+}
+fn default_resolution() -> Vec<usize> {
+    vec![224, 224]
+}
+fn default_tokens() -> usize {
+    48
+}
+
+pub const IMAGE_FEATURE_PREFIX: &str = "observation.images.";
+pub const STATE_FEATURE: &str = "observation.state";
+pub const ACTION_FEATURE: &str = "action";
+
+impl Pi0Config {
+    /// Camera names (without `observation.images.`) in slot order, plus the
+    /// `empty_camera_{i}` slots LeRobot adds.
+    pub fn cameras(&self) -> Vec<String> {
+        let mut cams: Vec<String> = self
+            .input_features
+            .0
+            .iter()
+            .filter(|(_, f)| f.kind == FeatureType::Visual)
+            .map(|(k, _)| k.strip_prefix(IMAGE_FEATURE_PREFIX).unwrap_or(k).to_string())
+            .collect();
+        cams.extend((0..self.empty_cameras).map(|i| format!("empty_camera_{i}")));
+        cams
+    }
+
+    pub fn state_dim(&self) -> usize {
+        self.feature_dim(&self.input_features, FeatureType::State)
+            .unwrap_or(self.max_state_dim)
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.feature_dim(&self.output_features, FeatureType::Action)
+            .unwrap_or(self.max_action_dim)
+    }
+
+    fn feature_dim(&self, features: &OrderedFeatures, kind: FeatureType) -> Option<usize> {
+        features
+            .0
+            .iter()
+            .find(|(_, f)| f.kind == kind)
+            .and_then(|(_, f)| f.shape.first().copied())
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let f = "config.json";
+        if self.kind != "pi0" {
+            return Err(invalid(f, format!("type is {:?}; only \"pi0\" checkpoints are supported", self.kind)));
+        }
+        if self.image_resolution.len() != 2 || self.image_resolution[0] != self.image_resolution[1] {
+            return Err(invalid(f, format!("image_resolution must be square, got {:?}", self.image_resolution)));
+        }
+        if self.chunk_size == 0 || self.num_inference_steps == 0 || self.tokenizer_max_length == 0 {
+            return Err(invalid(f, "chunk_size, num_inference_steps and tokenizer_max_length must be positive"));
+        }
+        if self.state_dim() > self.max_state_dim || self.action_dim() > self.max_action_dim {
+            return Err(invalid(
+                f,
+                format!(
+                    "state dim {} / action dim {} exceed max_state_dim {} / max_action_dim {}",
+                    self.state_dim(),
+                    self.action_dim(),
+                    self.max_state_dim,
+                    self.max_action_dim
+                ),
+            ));
+        }
+        if self.cameras().is_empty() {
+            return Err(invalid(f, "input_features has no VISUAL camera"));
+        }
+        Ok(())
+    }
+}
+
+/// How the hindsight image reaches the vision encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Fusion {
+    /// No hindsight image (plain pi0).
+    #[default]
+    None,
+    /// A 6-channel patch embedding: RGB + hindsight RGB.
+    Channels,
+    /// The hindsight image as an extra image slot per camera.
+    Slot,
+    /// No CTE: every sampled frame is its own image slot (frame stacking,
+    /// the TraceVLA / HiF-VLA baseline).
+    Stack,
+}
+
+impl Fusion {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Channels => "channels",
+            Self::Slot => "slot",
+            Self::Stack => "stack",
+        }
+    }
+
+    pub fn uses_cte(self) -> bool {
+        matches!(self, Self::Channels | Self::Slot)
+    }
+}
+
+/// `fibvla.json`: the temporal extensions a checkpoint was trained with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistoryConfig {
+    pub sampling: SamplingScheme,
+    #[serde(default)]
+    pub fusion: Fusion,
+    /// One state token per offset of K' (else pi0's single state token).
+    #[serde(default)]
+    pub state_history: bool,
+    #[serde(default)]
+    pub cte: CteConfig,
+    /// The execute horizon L the checkpoint was trained for (a Fibonacci
+    /// number of K for exact reuse).
+    #[serde(default = "default_execute")]
+    pub execute_steps: u32,
+}
+
+fn default_execute() -> u32 {
+    3
+}
+
+impl Default for HistoryConfig {
+    /// Plain pi0.
+    fn default() -> Self {
+        Self {
+            sampling: SamplingScheme::None,
+            fusion: Fusion::None,
+            state_history: false,
+            cte: CteConfig::default(),
+            execute_steps: 5,
+        }
+    }
+}
+
+impl HistoryConfig {
+    pub fn sampling_set(&self) -> Result<SamplingSet, ConfigError> {
+        self.sampling
+            .build()
+            .map_err(|e| invalid("fibvla.json", e.to_string()))
+    }
+
+    /// Whether any history is used at all (else the model is exactly pi0).
+    pub fn is_plain_pi0(&self) -> bool {
+        self.fusion == Fusion::None && !self.state_history
+    }
+
+    /// State tokens per request.
+    pub fn state_tokens(&self, set: &SamplingSet) -> usize {
+        if self.state_history {
+            set.with_zero().len()
+        } else {
+            1
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.sampling_set()?;
+        self.cte
+            .validate()
+            .map_err(|e| invalid("fibvla.json", e.to_string()))?;
+        if self.execute_steps == 0 {
+            return Err(invalid("fibvla.json", "execute_steps must be >= 1"));
+        }
+        Ok(())
+    }
+}
+
+/// Everything a checkpoint directory says about the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointConfig {
+    pub pi0: Pi0Config,
+    pub dims: ModelDims,
+    pub history: HistoryConfig,
+    /// Whether dims came from dims.json (else from the variants).
+    pub custom_dims: bool,
+}
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const DIMS_FILE: &str = "dims.json";
+pub const HISTORY_FILE: &str = "fibvla.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| ConfigError::Parse {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+impl CheckpointConfig {
+    /// Reads `config.json`, `dims.json` (if present) and `fibvla.json` (if present).
+    pub fn load(dir: &Path) -> Result<Self, ConfigError> {
+        let pi0: Pi0Config = read_json(&dir.join(CONFIG_FILE))?;
+        pi0.validate()?;
+        let dims_path = dir.join(DIMS_FILE);
+        let (dims, custom_dims) = if dims_path.exists() {
+            (read_json::<ModelDims>(&dims_path)?, true)
+        } else {
+            let vlm = GemmaDims::variant(&pi0.paligemma_variant).ok_or_else(|| {
+                invalid(CONFIG_FILE, format!("unknown paligemma_variant {:?} (gemma_2b, or give dims.json)", pi0.paligemma_variant))
+            })?;
+            let expert = GemmaDims::variant(&pi0.action_expert_variant).ok_or_else(|| {
+                invalid(CONFIG_FILE, format!("unknown action_expert_variant {:?} (gemma_300m, or give dims.json)", pi0.action_expert_variant))
+            })?;
+            (
+                ModelDims {
+                    vlm,
+                    expert,
+                    image_size: pi0.image_resolution[0],
+                    ..ModelDims::pi0()
+                },
+                false,
+            )
+        };
+        dims.validate()?;
+        if dims.image_size != pi0.image_resolution[0] {
+            return Err(invalid(
+                DIMS_FILE,
+                format!("image_size {} differs from config.json image_resolution {:?}", dims.image_size, pi0.image_resolution),
+            ));
+        }
+        let history_path = dir.join(HISTORY_FILE);
+        let history = if history_path.exists() {
+            read_json::<HistoryConfig>(&history_path)?
+        } else {
+            HistoryConfig::default()
+        };
+        history.validate()?;
+        Ok(Self {
+            pi0,
+            dims,
+            history,
+            custom_dims,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn features_keep_document_order() {
+        let json = r#"{"type":"pi0","input_features":{
+            "observation.images.z":{"type":"VISUAL","shape":[3,224,224]},
+            "observation.state":{"type":"STATE","shape":[8]},
+            "observation.images.a":{"type":"VISUAL","shape":[3,224,224]}},
+            "output_features":{"action":{"type":"ACTION","shape":[7]}},
+            "empty_cameras":1, "some_future_field": 3}"#;
+        let c: Pi0Config = serde_json::from_str(json).unwrap();
+        assert_eq!(c.cameras(), vec!["z", "a", "empty_camera_0"]);
+        assert_eq!((c.state_dim(), c.action_dim()), (8, 7));
+        assert_eq!(c.rest.get("some_future_field"), Some(&serde_json::json!(3)));
+        let back = serde_json::to_string(&c).unwrap();
+        assert!(back.find("observation.images.z") < back.find("observation.images.a"));
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn dims_validation_names_the_problem() {
+        let mut d = ModelDims::pi0();
+        d.validate().unwrap();
+        assert_eq!(d.patches_per_image(), 256);
+        d.expert.depth = 3;
+        assert!(d.validate().unwrap_err().to_string().contains("depth"));
+        let mut d = ModelDims::pi0();
+        d.image_size = 225;
+        assert!(d.validate().unwrap_err().to_string().contains("patch_size"));
+    }
+
+    #[test]
+    fn history_config_parses() {
+        let h: HistoryConfig = serde_json::from_str(
+            r#"{"sampling":{"scheme":"fibonacci","n":8},"fusion":"channels","state_history":true,"execute_steps":3}"#,
+        )
+        .unwrap();
+        h.validate().unwrap();
+        assert_eq!(h.state_tokens(&h.sampling_set().unwrap()), 9);
+        assert!(!h.is_plain_pi0());
+        assert!(HistoryConfig::default().is_plain_pi0());
+        let bad: HistoryConfig = serde_json::from_str(
+            r#"{"sampling":{"scheme":"logarithmic","q_min":1.0,"r":1.5,"n":8}}"#,
+        )
+        .unwrap();
+        assert!(bad.validate().unwrap_err().to_string().contains("i = 5"));
+    }
+}

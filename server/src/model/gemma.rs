@@ -1,0 +1,226 @@
+//! A Gemma decoder whose layers expose their halves, so two weight sets (the
+//! VLM and the action expert) can share one attention per layer
+//! (PI0_LEROBOT.md §7), and whose K/V per layer are ours to cache.
+//!
+//! Because prefix tokens never attend to the suffix, the joint forward of
+//! pi0 splits exactly into passes: the VLM over the prefix (its K/V
+//! cached), then the expert over later tokens attending to the cached K/V
+//! plus their own. [`Stream::forward`] is one such pass.
+
+use super::config::GemmaDims;
+use super::layers::{apply, attention, linear, rms_norm, rope, Kernels};
+use super::weights::{Weights, WeightsError};
+use candle_core::{Result, Tensor};
+use candle_nn::Linear;
+
+const RMS_EPS: f32 = 1e-6;
+
+struct Layer {
+    /// `1 + input_layernorm.weight`.
+    input_norm: Tensor,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    post_norm: Tensor,
+    gate: Linear,
+    up: Linear,
+    down: Linear,
+}
+
+/// One weight set (VLM or expert) over all layers.
+pub struct Stream {
+    layers: Vec<Layer>,
+    final_norm: Tensor,
+    dims: GemmaDims,
+    kernels: Kernels,
+}
+
+/// One layer's keys and values after RoPE: `[B, KV, T, D]` each.
+#[derive(Debug, Clone)]
+pub struct LayerKv {
+    pub k: Tensor,
+    pub v: Tensor,
+}
+
+/// Per-layer K/V of tokens already processed, attended to by later passes.
+/// Either segments concatenated per call (training: differentiable) or a
+/// buffer preallocated once per request whose tail each denoising step
+/// overwrites (inference: no per-step copy of the prefix).
+pub enum Past<'a> {
+    None,
+    Segments(&'a [Vec<LayerKv>]),
+    Buffer(&'a [KvBuffer]),
+}
+
+/// `[B, KV, prefix + tail, D]` keys and values with the prefix filled in.
+pub struct KvBuffer {
+    k: Tensor,
+    v: Tensor,
+    prefix: usize,
+}
+
+impl KvBuffer {
+    /// Copies the given segments into a buffer with `tail` free positions.
+    pub fn new(segments: &[&LayerKv], tail: usize) -> Result<Self> {
+        let ks: Vec<&Tensor> = segments.iter().map(|s| &s.k).collect();
+        let vs: Vec<&Tensor> = segments.iter().map(|s| &s.v).collect();
+        let k = Tensor::cat(&ks, 2)?;
+        let v = Tensor::cat(&vs, 2)?;
+        let prefix = k.dim(2)?;
+        let pad = |t: &Tensor| -> Result<Tensor> { t.pad_with_zeros(2, 0, tail)?.contiguous() };
+        Ok(Self {
+            k: pad(&k)?,
+            v: pad(&v)?,
+            prefix,
+        })
+    }
+
+    /// Writes this step's K/V after the prefix and returns the full tensors.
+    fn fill(&self, kv: &LayerKv) -> Result<(Tensor, Tensor)> {
+        self.k.slice_set(&kv.k.contiguous()?, 2, self.prefix)?;
+        self.v.slice_set(&kv.v.contiguous()?, 2, self.prefix)?;
+        Ok((self.k.clone(), self.v.clone()))
+    }
+}
+
+/// What a pass returns: the last layer's hidden states (after the stream's
+/// final norm) unless skipped, and the pass's own K/V per layer.
+pub struct PassOutput {
+    pub hidden: Option<Tensor>,
+    pub kv: Vec<LayerKv>,
+}
+
+impl Stream {
+    pub fn new(w: &Weights, prefix: &str, dims: GemmaDims, kernels: Kernels) -> std::result::Result<Self, WeightsError> {
+        let lin = |name: String| -> std::result::Result<Linear, WeightsError> { Ok(linear(w.get(&name)?, None)) };
+        let scale = |name: String| -> std::result::Result<Tensor, WeightsError> {
+            let t = w.get(&name)?;
+            (t + 1.0).map_err(|source| WeightsError::Candle { name, source })
+        };
+        let mut layers = Vec::with_capacity(dims.depth);
+        for i in 0..dims.depth {
+            let l = format!("{prefix}.layers.{i}");
+            layers.push(Layer {
+                input_norm: scale(format!("{l}.input_layernorm.weight"))?,
+                q: lin(format!("{l}.self_attn.q_proj.weight"))?,
+                k: lin(format!("{l}.self_attn.k_proj.weight"))?,
+                v: lin(format!("{l}.self_attn.v_proj.weight"))?,
+                o: lin(format!("{l}.self_attn.o_proj.weight"))?,
+                post_norm: scale(format!("{l}.post_attention_layernorm.weight"))?,
+                gate: lin(format!("{l}.mlp.gate_proj.weight"))?,
+                up: lin(format!("{l}.mlp.up_proj.weight"))?,
+                down: lin(format!("{l}.mlp.down_proj.weight"))?,
+            });
+        }
+        Ok(Self {
+            layers,
+            final_norm: scale(format!("{prefix}.norm.weight"))?,
+            dims,
+            kernels,
+        })
+    }
+
+    pub fn dims(&self) -> &GemmaDims {
+        &self.dims
+    }
+
+    /// One pass over `x [B, T, width]` at RoPE tables `cos`/`sin`
+    /// `[B, T, head_dim/2]`, attending to `past` then to itself, with an
+    /// optional additive mask over all keys (`[B|1, 1, T|1, past + T]`).
+    /// With `need_hidden = false` the last layer stops after its K/V (its
+    /// outputs are unused when only the cache matters).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        past: Past<'_>,
+        mask: Option<&Tensor>,
+        need_hidden: bool,
+    ) -> Result<PassOutput> {
+        let (b, t, _) = x.dims3()?;
+        let d = &self.dims;
+        let k = self.kernels;
+        let scale = (d.head_dim as f64).powf(-0.5);
+        let mut x = x.clone();
+        let mut kv = Vec::with_capacity(self.layers.len());
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let h = rms_norm(&x, &layer.input_norm, RMS_EPS, k)?;
+            let heads = |lin: &Linear, n: usize| -> Result<Tensor> {
+                apply(lin, &h)?.reshape((b, t, n, d.head_dim))?.transpose(1, 2)
+            };
+            let q = rope(&heads(&layer.q, d.num_heads)?, cos, sin, k)?;
+            let own = LayerKv {
+                k: rope(&heads(&layer.k, d.num_kv_heads)?, cos, sin, k)?,
+                v: heads(&layer.v, d.num_kv_heads)?.contiguous()?,
+            };
+            let (keys, values) = match past {
+                Past::None => (own.k.clone(), own.v.clone()),
+                Past::Segments(segs) => {
+                    let mut ks: Vec<&Tensor> = segs.iter().map(|s| &s[i].k).collect();
+                    let mut vs: Vec<&Tensor> = segs.iter().map(|s| &s[i].v).collect();
+                    ks.push(&own.k);
+                    vs.push(&own.v);
+                    (Tensor::cat(&ks, 2)?, Tensor::cat(&vs, 2)?)
+                }
+                Past::Buffer(bufs) => bufs[i].fill(&own)?,
+            };
+            kv.push(own);
+            if i == last && !need_hidden {
+                return Ok(PassOutput { hidden: None, kv });
+            }
+            let att = attention(&q, &keys, &values, mask, scale, k)?;
+            x = (x + apply(&layer.o, &att)?)?;
+            let h = rms_norm(&x, &layer.post_norm, RMS_EPS, k)?;
+            let mlp = apply(&layer.down, &(apply(&layer.gate, &h)?.gelu()? * apply(&layer.up, &h)?)?)?;
+            x = (x + mlp)?;
+        }
+        let hidden = rms_norm(&x, &self.final_norm, RMS_EPS, k)?;
+        Ok(PassOutput {
+            hidden: Some(hidden),
+            kv,
+        })
+    }
+}
+
+/// RoPE frequencies computed as transformers' Gemma rotary embedding does,
+/// in float32: `inv_freq_i = 1 / base^(2i / D)`, `θ = pos · inv_freq_i`.
+#[derive(Debug, Clone)]
+pub struct Rope {
+    inv_freq: Vec<f32>,
+}
+
+impl Rope {
+    pub fn new(head_dim: usize, base: f32) -> Self {
+        let inv_freq = (0..head_dim / 2)
+            .map(|i| 1.0f32 / base.powf((2 * i) as f32 / head_dim as f32))
+            .collect();
+        Self { inv_freq }
+    }
+
+    /// `cos`, `sin` `[B, T, D/2]` for per-row positions.
+    pub fn tables(&self, positions: &[Vec<u32>], device: &candle_core::Device) -> Result<(Tensor, Tensor)> {
+        let b = positions.len();
+        let t = positions.first().map_or(0, |p| p.len());
+        let half = self.inv_freq.len();
+        let mut cos = Vec::with_capacity(b * t * half);
+        let mut sin = Vec::with_capacity(b * t * half);
+        for row in positions {
+            for &p in row {
+                for &f in &self.inv_freq {
+                    // The product rounds to f32 as torch's does; cos/sin of
+                    // that f32 angle are then correctly rounded via f64.
+                    let theta = (p as f32 * f) as f64;
+                    cos.push(theta.cos() as f32);
+                    sin.push(theta.sin() as f32);
+                }
+            }
+        }
+        Ok((
+            Tensor::from_vec(cos, (b, t, half), device)?,
+            Tensor::from_vec(sin, (b, t, half), device)?,
+        ))
+    }
+}

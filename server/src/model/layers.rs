@@ -1,0 +1,194 @@
+//! Building blocks shared by the vision tower and the Gemma streams, each in
+//! two kernel flavours: candle's fused CPU kernels for inference, and
+//! compositions of differentiable primitives for training (candle's fused
+//! kernels have no backward pass).
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::Linear;
+
+/// Which implementation of norms, softmax and RoPE to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Kernels {
+    /// Fused kernels (inference).
+    #[default]
+    Fast,
+    /// Differentiable compositions (training).
+    Autograd,
+}
+
+/// The additive mask value LeRobot uses for disallowed attention. Finite on
+/// purpose: a fully masked row must not produce NaN.
+pub const MASK_VALUE: f32 = -2.381_976_3e38;
+
+/// A linear layer, weight `[out, in]`.
+pub fn linear(w: Tensor, b: Option<Tensor>) -> Linear {
+    Linear::new(w, b)
+}
+
+pub fn apply(layer: &Linear, x: &Tensor) -> Result<Tensor> {
+    layer.forward(x)
+}
+
+/// Gemma's RMSNorm, `x · rsqrt(mean(x²) + eps) · scale`, where `scale` is
+/// already `1 + w` (checkpoints store the offset from 1).
+pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f32, k: Kernels) -> Result<Tensor> {
+    match k {
+        Kernels::Fast => candle_nn::ops::rms_norm(&x.contiguous()?, scale, eps),
+        Kernels::Autograd => candle_nn::ops::rms_norm_slow(x, scale, eps),
+    }
+}
+
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32, k: Kernels) -> Result<Tensor> {
+    match k {
+        Kernels::Fast => candle_nn::ops::layer_norm(&x.contiguous()?, w, b, eps),
+        Kernels::Autograd => candle_nn::ops::layer_norm_slow(x, w, b, eps),
+    }
+}
+
+pub fn softmax_last(x: &Tensor, k: Kernels) -> Result<Tensor> {
+    match k {
+        Kernels::Fast => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
+        Kernels::Autograd => candle_nn::ops::softmax(x, D::Minus1),
+    }
+}
+
+/// Non-interleaved ("rotate half") RoPE on `[B, H, T, D]` with per-row
+/// tables `cos`, `sin` of shape `[B, T, D/2]`.
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, k: Kernels) -> Result<Tensor> {
+    match k {
+        Kernels::Fast => candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin),
+        Kernels::Autograd => {
+            let half = x.dim(D::Minus1)? / 2;
+            let cos = Tensor::cat(&[cos, cos], D::Minus1)?.unsqueeze(1)?;
+            let sin = Tensor::cat(&[sin, sin], D::Minus1)?.unsqueeze(1)?;
+            let x1 = x.narrow(D::Minus1, 0, half)?;
+            let x2 = x.narrow(D::Minus1, half, half)?;
+            let rotated = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+            x.broadcast_mul(&cos)? + rotated.broadcast_mul(&sin)?
+        }
+    }
+}
+
+/// Multi-head attention with grouped (multi-query) K/V, never repeating K/V:
+/// `q [B, H, Tq, D]`, `k`/`v [B, KV, Tk, D]`, optional additive `mask`
+/// broadcastable to `[B, H, Tq, Tk]`. Returns `[B, Tq, H·D]`.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let (b, h, tq, d) = q.dims4()?;
+    let (_, kv, tk, _) = k.dims4()?;
+    let groups = h / kv;
+    // Heads of one group share a K/V head: fold them into the query rows.
+    let q = q.contiguous()?.reshape((b, kv, groups * tq, d))?;
+    let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?;
+    let scores = match mask {
+        Some(m) => scores
+            .reshape((b, h, tq, tk))?
+            .broadcast_add(m)?
+            .reshape((b, kv, groups * tq, tk))?,
+        None => scores,
+    };
+    let probs = softmax_last(&scores, kernels)?;
+    let out = probs.matmul(&v.contiguous()?)?; // [B, KV, G·Tq, D]
+    out.reshape((b, h, tq, d))?
+        .transpose(1, 2)?
+        .reshape((b, tq, h * d))
+}
+
+/// Additive key-padding mask `[B, 1, 1, S]` from per-row valid flags.
+pub fn key_padding_mask(valid: &[Vec<bool>], device: &candle_core::Device) -> Result<Tensor> {
+    let b = valid.len();
+    let s = valid.first().map_or(0, |r| r.len());
+    let data: Vec<f32> = valid
+        .iter()
+        .flat_map(|row| row.iter().map(|&ok| if ok { 0.0 } else { MASK_VALUE }))
+        .collect();
+    Tensor::from_vec(data, (b, 1, 1, s), device)
+}
+
+/// `x · sigmoid(x)`.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    x.silu()
+}
+
+/// Converts a tensor to f32 (checkpoints may mix bf16, f16 and f32).
+pub fn to_f32(t: Tensor) -> Result<Tensor> {
+    if t.dtype() == DType::F32 {
+        Ok(t)
+    } else {
+        t.to_dtype(DType::F32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn t(data: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_slice(data, shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn rms_norm_uses_one_plus_w_and_both_kernels_agree() {
+        let x = t(&[1.0, 2.0, 3.0, 4.0], &[1, 4]);
+        let w = t(&[0.0, 0.5, -0.5, 1.0], &[4]);
+        let scale = (w + 1.0).unwrap();
+        let fast = rms_norm(&x, &scale, 1e-6, Kernels::Fast).unwrap();
+        let slow = rms_norm(&x, &scale, 1e-6, Kernels::Autograd).unwrap();
+        let rms = ((1.0f32 + 4.0 + 9.0 + 16.0) / 4.0 + 1e-6).sqrt();
+        let want = [1.0 / rms, 2.0 * 1.5 / rms, 3.0 * 0.5 / rms, 4.0 * 2.0 / rms];
+        for (a, b) in fast.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().zip(want) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        let diff = (fast - slow).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
+    }
+
+    /// RoPE pairs dimension i with i + D/2 (not interleaved), and both
+    /// kernels agree.
+    #[test]
+    fn rope_is_rotate_half() {
+        let d = 4;
+        let x = t(&[1.0, 2.0, 3.0, 4.0], &[1, 1, 1, d]);
+        let theta = [0.3f32, 0.7];
+        let cos = t(&[theta[0].cos(), theta[1].cos()], &[1, 1, 2]);
+        let sin = t(&[theta[0].sin(), theta[1].sin()], &[1, 1, 2]);
+        let fast = rope(&x, &cos, &sin, Kernels::Fast).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let slow = rope(&x, &cos, &sin, Kernels::Autograd).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // Pair (x0, x2) rotates by θ0, pair (x1, x3) by θ1.
+        let want = [
+            1.0 * theta[0].cos() - 3.0 * theta[0].sin(),
+            2.0 * theta[1].cos() - 4.0 * theta[1].sin(),
+            3.0 * theta[0].cos() + 1.0 * theta[0].sin(),
+            4.0 * theta[1].cos() + 2.0 * theta[1].sin(),
+        ];
+        for i in 0..4 {
+            assert!((fast[i] - want[i]).abs() < 1e-6, "{fast:?} vs {want:?}");
+            assert!((slow[i] - want[i]).abs() < 1e-6);
+        }
+    }
+
+    /// Grouped attention equals attention with K/V repeated per head.
+    #[test]
+    fn grouped_attention_matches_repeated_kv() {
+        let dev = Device::Cpu;
+        let q = Tensor::arange(0f32, 2.0 * 4.0 * 3.0 * 2.0, &dev).unwrap().reshape((2, 4, 3, 2)).unwrap().affine(0.05, -0.3).unwrap();
+        let k = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev).unwrap().reshape((2, 1, 5, 2)).unwrap().affine(-0.07, 0.2).unwrap();
+        let v = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev).unwrap().reshape((2, 1, 5, 2)).unwrap().affine(0.1, 0.0).unwrap();
+        let mask = key_padding_mask(&[vec![true; 5], vec![true, true, false, true, false]], &dev).unwrap();
+        let grouped = attention(&q, &k, &v, Some(&mask), 0.5, Kernels::Fast).unwrap();
+        let kr = k.repeat((1, 4, 1, 1)).unwrap();
+        let vr = v.repeat((1, 4, 1, 1)).unwrap();
+        let scores = (q.matmul(&kr.t().unwrap()).unwrap() * 0.5).unwrap().broadcast_add(&mask).unwrap();
+        let probs = candle_nn::ops::softmax(&scores, D::Minus1).unwrap();
+        let naive = probs.matmul(&vr).unwrap().transpose(1, 2).unwrap().reshape((2, 3, 8)).unwrap();
+        let diff = (grouped - naive).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-6, "{diff}");
+    }
+}

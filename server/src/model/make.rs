@@ -1,0 +1,203 @@
+//! Generated checkpoints in LeRobot's layout, for tests, benchmarks and as
+//! training initialisation: `config.json`, `model.safetensors`, `dims.json`
+//! (non-standard sizes), `fibvla.json` (history extensions),
+//! `tokenizer.json` and identity normalisation statistics.
+
+use super::config::{
+    Feature, FeatureType, GemmaDims, HistoryConfig, ModelDims, OrderedFeatures, Pi0Config, VisionDims, ACTION_FEATURE,
+    CONFIG_FILE, DIMS_FILE, HISTORY_FILE, IMAGE_FEATURE_PREFIX, STATE_FEATURE, WEIGHTS_FILE,
+};
+use super::flow::gaussian;
+use super::normalize::{write_stats, Stats};
+use super::text::{byte_level_tokenizer_json, TOKENIZER_FILE};
+use super::weights::{manifest, ParamSpec};
+use super::ModelError;
+use candle_core::{Device, Tensor};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Model sizes for generated checkpoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// Tests: a forward pass in milliseconds.
+    Tiny,
+    /// Benchmarks: pi0's head geometry (8 query heads, 1 KV head, head_dim
+    /// 256) and 224 px images, few layers; ~0.1–1 s per CPU inference.
+    Small,
+    /// Real pi0 size (3.3 B parameters, 13 GB in f32).
+    Full,
+}
+
+impl Preset {
+    pub fn dims(self) -> ModelDims {
+        match self {
+            Self::Tiny => ModelDims {
+                vlm: GemmaDims { width: 64, depth: 2, mlp_dim: 96, num_heads: 8, num_kv_heads: 1, head_dim: 8 },
+                expert: GemmaDims { width: 32, depth: 2, mlp_dim: 80, num_heads: 8, num_kv_heads: 1, head_dim: 8 },
+                vision: VisionDims { hidden_size: 48, intermediate_size: 56, num_hidden_layers: 2, num_attention_heads: 4, patch_size: 8 },
+                vocab_size: 1024,
+                image_size: 32,
+            },
+            Self::Small => ModelDims {
+                vlm: GemmaDims { width: 512, depth: 4, mlp_dim: 2048, num_heads: 8, num_kv_heads: 1, head_dim: 256 },
+                expert: GemmaDims { width: 256, depth: 4, mlp_dim: 1024, num_heads: 8, num_kv_heads: 1, head_dim: 256 },
+                vision: VisionDims { hidden_size: 384, intermediate_size: 1536, num_hidden_layers: 6, num_attention_heads: 6, patch_size: 14 },
+                vocab_size: 1024,
+                image_size: 224,
+            },
+            Self::Full => ModelDims::pi0(),
+        }
+    }
+}
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct MakeOptions {
+    pub dims: ModelDims,
+    pub seed: u64,
+    pub cameras: Vec<String>,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub chunk: usize,
+    pub history: HistoryConfig,
+    /// Write dims.json even for the standard sizes.
+    pub standard_dims: bool,
+}
+
+impl MakeOptions {
+    pub fn new(preset: Preset, seed: u64) -> Self {
+        Self {
+            dims: preset.dims(),
+            seed,
+            cameras: vec!["image".into(), "wrist_image".into()],
+            state_dim: 8,
+            action_dim: 7,
+            chunk: 50,
+            history: HistoryConfig::default(),
+            standard_dims: preset == Preset::Full,
+        }
+    }
+
+    /// LeRobot's PI0Config for these options.
+    pub fn pi0_config(&self) -> Pi0Config {
+        let s = self.dims.image_size;
+        let mut inputs: Vec<(String, Feature)> = self
+            .cameras
+            .iter()
+            .map(|c| {
+                (format!("{IMAGE_FEATURE_PREFIX}{c}"), Feature { kind: FeatureType::Visual, shape: vec![3, s, s] })
+            })
+            .collect();
+        inputs.push((STATE_FEATURE.into(), Feature { kind: FeatureType::State, shape: vec![self.state_dim] }));
+        let outputs = vec![(ACTION_FEATURE.into(), Feature { kind: FeatureType::Action, shape: vec![self.action_dim] })];
+        let mut rest = serde_json::Map::new();
+        rest.insert("n_obs_steps".into(), 1.into());
+        rest.insert("dtype".into(), "float32".into());
+        rest.insert(
+            "normalization_mapping".into(),
+            serde_json::json!({"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"}),
+        );
+        Pi0Config {
+            kind: "pi0".into(),
+            input_features: OrderedFeatures(inputs),
+            output_features: OrderedFeatures(outputs),
+            paligemma_variant: "gemma_2b".into(),
+            action_expert_variant: "gemma_300m".into(),
+            chunk_size: self.chunk,
+            n_action_steps: self.chunk,
+            max_state_dim: 32,
+            max_action_dim: 32,
+            num_inference_steps: 10,
+            min_period: 4e-3,
+            max_period: 4.0,
+            image_resolution: vec![s, s],
+            empty_cameras: 0,
+            tokenizer_max_length: 48,
+            rest,
+        }
+    }
+}
+
+/// FNV-1a of a name: a per-tensor seed independent of iteration order.
+fn name_hash(name: &str) -> u64 {
+    name.bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// Initial value of one parameter: norms at identity, biases zero, weights
+/// `N(0, 1/fan_in)`, embeddings scaled so `embedding · √width` is O(1).
+fn init(spec: &ParamSpec, seed: u64, dims: &ModelDims) -> Vec<f32> {
+    let n: usize = spec.shape.iter().product();
+    let name = spec.name.as_str();
+    let is_layer_norm = name.contains("layer_norm") || name.contains("post_layernorm");
+    let is_rms_norm = name.ends_with("input_layernorm.weight")
+        || name.ends_with("post_attention_layernorm.weight")
+        || name.ends_with(".norm.weight");
+    if is_layer_norm {
+        return vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; n];
+    }
+    if is_rms_norm || name.ends_with(".bias") {
+        return vec![0.0; n];
+    }
+    let std = if name.ends_with("embed_tokens.weight") {
+        1.0 / (dims.vlm.width as f64).sqrt()
+    } else if name.ends_with("position_embedding.weight") || name.ends_with("state_offset_embedding.weight") {
+        0.02
+    } else {
+        let fan_in: usize = spec.shape[1..].iter().product::<usize>().max(1);
+        1.0 / (fan_in as f64).sqrt()
+    };
+    gaussian(seed ^ name_hash(name), n)
+        .into_iter()
+        .map(|v| (v as f64 * std) as f32)
+        .collect()
+}
+
+/// Seeded random tensors for every parameter of `manifest`.
+pub fn random_weights(specs: &[ParamSpec], dims: &ModelDims, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>, ModelError> {
+    specs
+        .iter()
+        .map(|spec| {
+            let t = Tensor::from_vec(init(spec, seed, dims), spec.shape.as_slice(), device)?;
+            Ok((spec.name.clone(), t))
+        })
+        .collect()
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<(), ModelError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))?;
+    std::fs::write(path, text + "\n").map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))
+}
+
+/// The manifest of a checkpoint made with these options.
+pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError> {
+    let set = opts.history.sampling_set()?;
+    Ok(manifest(&opts.dims, &opts.history, opts.history.state_tokens(&set), (32, 32)))
+}
+
+/// Writes config files, tokenizer and identity statistics (no weights).
+pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
+    opts.dims.validate()?;
+    opts.history.validate()?;
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io(dir.display().to_string(), e.to_string()))?;
+    write_json(&dir.join(CONFIG_FILE), &opts.pi0_config())?;
+    if !(opts.standard_dims && opts.dims == ModelDims::pi0()) {
+        write_json(&dir.join(DIMS_FILE), &opts.dims)?;
+    }
+    if !opts.history.is_plain_pi0() {
+        write_json(&dir.join(HISTORY_FILE), &opts.history)?;
+    }
+    let tok = dir.join(TOKENIZER_FILE);
+    std::fs::write(&tok, byte_level_tokenizer_json()).map_err(|e| ModelError::Io(tok.display().to_string(), e.to_string()))?;
+    write_stats(dir, &Stats::identity(opts.state_dim), &Stats::identity(opts.action_dim))
+}
+
+/// Writes a complete random checkpoint.
+pub fn make_checkpoint(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
+    write_metadata(opts, dir)?;
+    let specs = options_manifest(opts)?;
+    let weights = random_weights(&specs, &opts.dims, opts.seed, &Device::Cpu)?;
+    let path = dir.join(WEIGHTS_FILE);
+    candle_core::safetensors::save(&weights, &path)?;
+    Ok(())
+}

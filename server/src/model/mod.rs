@@ -1,0 +1,95 @@
+//! The pi0 / FibVLA model in candle: configuration, weights, the vision
+//! tower, the two Gemma streams with joint attention, the flow-matching
+//! sampler, tokenisation and normalisation. Knows nothing of sessions or
+//! transports: it takes prepared rows and returns action chunks.
+
+pub mod config;
+pub mod flow;
+pub mod gemma;
+pub mod layers;
+pub mod lerobot;
+pub mod make;
+pub mod normalize;
+pub mod pi0;
+pub mod siglip;
+pub mod text;
+pub mod weights;
+
+pub use config::{CheckpointConfig, Fusion, HistoryConfig, ModelDims};
+pub use layers::Kernels;
+pub use pi0::{ModelSpec, ModelTiming, Pi0Model, PreparedRow, SlotInput};
+
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ModelError {
+    #[error(transparent)]
+    Config(#[from] config::ConfigError),
+    #[error(transparent)]
+    Weights(#[from] weights::WeightsError),
+    #[error(transparent)]
+    Text(#[from] text::TextError),
+    #[error(transparent)]
+    Normalize(#[from] normalize::NormalizeError),
+    #[error("model computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{0}: {1}")]
+    Io(String, String),
+    #[error("invalid input: {0}")]
+    Input(String),
+}
+
+/// A checkpoint loaded for inference: the model, its tokenizer (if the
+/// checkpoint ships one) and its normaliser.
+pub struct LoadedCheckpoint {
+    pub model: Pi0Model,
+    pub tokenizer: Option<text::PromptTokenizer>,
+    pub normalizer: normalize::Normalizer,
+    pub dir: PathBuf,
+}
+
+impl LoadedCheckpoint {
+    pub fn load(dir: &Path, device: &Device, kernels: Kernels) -> Result<Self, ModelError> {
+        let config = CheckpointConfig::load(dir)?;
+        let spec = ModelSpec::new(config)?;
+        let cfg = &spec.config;
+        let expected = weights::manifest(
+            &cfg.dims,
+            &cfg.history,
+            spec.state_tokens,
+            (spec.state_pad, spec.action_pad),
+        );
+        let w = weights::Weights::load(&dir.join(config::WEIGHTS_FILE), &expected, device)?;
+        let tok_path = dir.join(text::TOKENIZER_FILE);
+        let tokenizer = if tok_path.exists() {
+            Some(text::PromptTokenizer::load(&tok_path, spec.max_tokens)?)
+        } else {
+            None
+        };
+        let modes = normalization_modes(&cfg.pi0);
+        let normalizer = normalize::Normalizer::load(dir, spec.state_dim, spec.action_dim, modes)?;
+        let model = Pi0Model::new(spec, &w, kernels, device)?;
+        Ok(Self {
+            model,
+            tokenizer,
+            normalizer,
+            dir: dir.to_path_buf(),
+        })
+    }
+}
+
+/// (STATE, ACTION) modes from config.json's `normalization_mapping`.
+fn normalization_modes(cfg: &config::Pi0Config) -> (&str, &str) {
+    let map = cfg.rest.get("normalization_mapping");
+    let mode = |k: &str| {
+        map.and_then(|m| m.get(k))
+            .and_then(|v| v.as_str())
+            .unwrap_or("MEAN_STD")
+    };
+    (mode("STATE"), mode("ACTION"))
+}
+
+#[cfg(test)]
+mod parity_tests;

@@ -1,0 +1,488 @@
+//! pi0 as LeRobot implements it (PI0_LEROBOT.md §4–§9), with FibVLA's
+//! temporal extensions (SPEC §2.4): state-history tokens and the hindsight
+//! image fused into the vision input.
+//!
+//! Inference per request: vision over every present image slot, one VLM
+//! pass over the prefix (its K/V cached), one expert pass over the state
+//! token(s) (they never attend to the actions, so their K/V join the cache
+//! once instead of being recomputed at every step as LeRobot does — same
+//! numbers, less work), then `num_inference_steps` Euler steps, each one
+//! expert pass over the action tokens attending to the cache.
+
+use super::config::{CheckpointConfig, Fusion};
+use super::flow::{euler_dt, euler_times, time_embedding};
+use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
+use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
+use super::siglip::VisionTower;
+use super::weights::{Weights, WeightsError, EMBED_TOKENS, EXPERT, LANGUAGE, STATE_OFFSET_EMBEDDING};
+use crate::imaging::PlanarImage;
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::Linear;
+use std::sync::Arc;
+use std::time::Instant;
+
+const ROPE_BASE: f32 = 10_000.0;
+
+/// One image slot of a request, in the model's slot order.
+#[derive(Debug, Clone)]
+pub enum SlotInput {
+    /// A missing camera: masked, never computed.
+    Missing,
+    /// Pixels in [0, 1] at model resolution (3 planes), with the hindsight
+    /// image for channel fusion.
+    Image {
+        pixels: Arc<PlanarImage>,
+        hindsight: Option<Arc<PlanarImage>>,
+    },
+    /// Image tokens computed earlier (`[P, vlm_width]`), e.g. a cached
+    /// history frame in frame-stacking mode.
+    Tokens(Tensor),
+}
+
+/// One row of a batch, prepared by the temporal core and the engine.
+#[derive(Debug, Clone)]
+pub struct PreparedRow {
+    pub slots: Vec<SlotInput>,
+    /// Valid language token ids (no padding).
+    pub tokens: Vec<u32>,
+    /// Normalised states, one per state token, each `state_dim` long (zero
+    /// padding to max_state_dim happens here).
+    pub states: Vec<Vec<f32>>,
+    /// `chunk × max_action_dim` standard-normal noise.
+    pub noise: Vec<f32>,
+}
+
+/// Milliseconds per stage of one model call.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModelTiming {
+    pub vision_ms: f64,
+    pub prefix_ms: f64,
+    pub denoise_ms: Vec<f64>,
+}
+
+impl ModelTiming {
+    pub fn denoise_total_ms(&self) -> f64 {
+        self.denoise_ms.iter().sum()
+    }
+}
+
+/// Intermediates for parity tests.
+#[derive(Debug, Default)]
+pub struct Trace {
+    pub prefix_embeddings: Option<Tensor>,
+    pub prefix_kv_layer0: Option<LayerKv>,
+    pub velocities: Vec<Tensor>,
+}
+
+/// The sizes the model was built with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSpec {
+    pub config: CheckpointConfig,
+    pub cameras: Vec<String>,
+    pub chunk: usize,
+    pub steps: usize,
+    pub state_pad: usize,
+    pub action_pad: usize,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub state_tokens: usize,
+    pub image_size: usize,
+    pub max_tokens: usize,
+}
+
+impl ModelSpec {
+    pub fn new(config: CheckpointConfig) -> std::result::Result<Self, super::config::ConfigError> {
+        let set = config.history.sampling_set()?;
+        let p = &config.pi0;
+        Ok(Self {
+            cameras: p.cameras(),
+            chunk: p.chunk_size,
+            steps: p.num_inference_steps,
+            state_pad: p.max_state_dim,
+            action_pad: p.max_action_dim,
+            state_dim: p.state_dim(),
+            action_dim: p.action_dim(),
+            state_tokens: config.history.state_tokens(&set),
+            image_size: config.dims.image_size,
+            max_tokens: p.tokenizer_max_length,
+            config,
+        })
+    }
+
+    pub fn fusion(&self) -> Fusion {
+        self.config.history.fusion
+    }
+
+    /// Image slots per request: cameras, plus a hindsight slot per camera
+    /// (slot fusion), or one slot per camera and offset (frame stacking).
+    pub fn slot_count(&self) -> usize {
+        let c = self.cameras.len();
+        match self.fusion() {
+            Fusion::None | Fusion::Channels => c,
+            Fusion::Slot => 2 * c,
+            Fusion::Stack => {
+                let n = self.config.history.sampling_set().map_or(1, |s| s.with_zero().len());
+                c * n
+            }
+        }
+    }
+}
+
+pub struct Pi0Model {
+    spec: ModelSpec,
+    vision: VisionTower,
+    embed_tokens: Tensor,
+    embed_scale: f64,
+    vlm: Stream,
+    expert: Stream,
+    state_proj: Linear,
+    action_in_proj: Linear,
+    action_time_mlp_in: Linear,
+    action_time_mlp_out: Linear,
+    action_out_proj: Linear,
+    state_offset: Option<Tensor>,
+    rope: Rope,
+    device: Device,
+}
+
+fn head(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
+    Ok(linear(w.get(&format!("{name}.weight"))?, Some(w.get(&format!("{name}.bias"))?)))
+}
+
+impl Pi0Model {
+    pub fn new(spec: ModelSpec, w: &Weights, kernels: Kernels, device: &Device) -> std::result::Result<Self, WeightsError> {
+        let dims = spec.config.dims;
+        Ok(Self {
+            vision: VisionTower::new(w, &dims, kernels)?,
+            embed_tokens: w.get(EMBED_TOKENS)?,
+            // transformers keeps √width as a float32 scalar.
+            embed_scale: (dims.vlm.width as f64).sqrt() as f32 as f64,
+            vlm: Stream::new(w, LANGUAGE, dims.vlm, kernels)?,
+            expert: Stream::new(w, EXPERT, dims.expert, kernels)?,
+            state_proj: head(w, "state_proj")?,
+            action_in_proj: head(w, "action_in_proj")?,
+            action_time_mlp_in: head(w, "action_time_mlp_in")?,
+            action_time_mlp_out: head(w, "action_time_mlp_out")?,
+            action_out_proj: head(w, "action_out_proj")?,
+            state_offset: if spec.config.history.state_history {
+                Some(w.get(STATE_OFFSET_EMBEDDING)?)
+            } else {
+                None
+            },
+            rope: Rope::new(dims.vlm.head_dim, ROPE_BASE),
+            device: device.clone(),
+            spec,
+        })
+    }
+
+    pub fn spec(&self) -> &ModelSpec {
+        &self.spec
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Whether the hindsight image changes the output (channel fusion with
+    /// non-zero hindsight weights, or slot fusion).
+    pub fn uses_hindsight(&self) -> bool {
+        match self.spec.fusion() {
+            Fusion::Channels => self.vision.uses_hindsight(),
+            Fusion::Slot => true,
+            Fusion::None | Fusion::Stack => false,
+        }
+    }
+
+    /// `[N, 3, S, S]` in [−1, 1] from planar [0, 1] images.
+    fn pixel_batch(&self, images: &[&PlanarImage]) -> Result<Tensor> {
+        let s = self.spec.image_size;
+        let mut data = Vec::with_capacity(images.len() * 3 * s * s);
+        for img in images {
+            if img.channels != 3 || img.height != s || img.width != s {
+                candle_core::bail!(
+                    "image slot is {}x{}x{}, the model expects 3x{s}x{s}",
+                    img.channels,
+                    img.height,
+                    img.width
+                );
+            }
+            data.extend(img.data.iter().map(|&v| v * 2.0 - 1.0));
+        }
+        Tensor::from_vec(data, (images.len(), 3, s, s), &self.device)
+    }
+
+    /// Image tokens `[N, P, vlm_width]` (vision tower + projector).
+    pub fn encode_images(&self, images: &[&PlanarImage], hindsight: Option<&[&PlanarImage]>) -> Result<Tensor> {
+        let px = self.pixel_batch(images)?;
+        let hs = match hindsight {
+            Some(h) if self.vision.uses_hindsight() => Some(self.pixel_batch(h)?),
+            _ => None,
+        };
+        self.vision.forward(&px, hs.as_ref())
+    }
+
+    /// Per row, the image tokens of each slot (None for missing slots).
+    fn encode_slots(&self, rows: &[PreparedRow]) -> Result<Vec<Vec<Option<Tensor>>>> {
+        let zero = PlanarImage::zeros(3, self.spec.image_size, self.spec.image_size);
+        let with_hindsight = self.vision.uses_hindsight()
+            && rows.iter().flat_map(|r| &r.slots).any(|s| matches!(s, SlotInput::Image { hindsight: Some(_), .. }));
+        let mut pixels: Vec<&PlanarImage> = Vec::new();
+        let mut hindsight: Vec<&PlanarImage> = Vec::new();
+        for slot in rows.iter().flat_map(|r| &r.slots) {
+            if let SlotInput::Image { pixels: p, hindsight: h } = slot {
+                pixels.push(p);
+                if with_hindsight {
+                    hindsight.push(h.as_deref().unwrap_or(&zero));
+                }
+            }
+        }
+        let tokens = if pixels.is_empty() {
+            None
+        } else {
+            Some(self.encode_images(&pixels, (!hindsight.is_empty()).then_some(&hindsight[..]))?)
+        };
+        let mut next = 0;
+        let mut out = Vec::with_capacity(rows.len());
+        for row in rows {
+            let mut slots = Vec::with_capacity(row.slots.len());
+            for slot in &row.slots {
+                slots.push(match slot {
+                    SlotInput::Missing => None,
+                    SlotInput::Tokens(t) => Some(t.clone()),
+                    SlotInput::Image { .. } => {
+                        let t = tokens.as_ref().map(|t| t.get(next)).transpose()?;
+                        next += 1;
+                        t
+                    }
+                });
+            }
+            out.push(slots);
+        }
+        Ok(out)
+    }
+
+    /// The prefix `[B, Lmax, width]` of valid tokens only (missing cameras
+    /// and language padding are dropped: they never influence valid tokens
+    /// or positions), per-row valid lengths, and the padding flags.
+    fn embed_prefix(&self, rows: &[PreparedRow], slot_tokens: &[Vec<Option<Tensor>>]) -> Result<(Tensor, Vec<usize>)> {
+        let mut parts = Vec::with_capacity(rows.len());
+        for (row, slots) in rows.iter().zip(slot_tokens) {
+            let mut pieces: Vec<Tensor> = slots.iter().flatten().cloned().collect();
+            if row.tokens.iter().any(|&t| t as usize >= self.spec.config.dims.vocab_size) {
+                candle_core::bail!("token id out of range for vocab size {}", self.spec.config.dims.vocab_size);
+            }
+            if !row.tokens.is_empty() {
+                let ids = Tensor::from_vec(row.tokens.clone(), row.tokens.len(), &self.device)?;
+                pieces.push((self.embed_tokens.index_select(&ids, 0)? * self.embed_scale)?);
+            }
+            if pieces.is_empty() {
+                candle_core::bail!("a request needs at least one image or one language token");
+            }
+            parts.push(Tensor::cat(&pieces, 0)?);
+        }
+        let lens: Vec<usize> = parts.iter().map(|p| p.dim(0)).collect::<Result<_>>()?;
+        let max = lens.iter().copied().max().unwrap_or(0);
+        let padded: Vec<Tensor> = parts
+            .iter()
+            .zip(&lens)
+            .map(|(p, &l)| p.pad_with_zeros(0, 0, max - l))
+            .collect::<Result<_>>()?;
+        Ok((Tensor::stack(&padded, 0)?, lens))
+    }
+
+    /// `[B, Ns, 32]`-padded states → state tokens `[B, Ns, expert_width]`.
+    fn embed_states(&self, rows: &[PreparedRow]) -> Result<Tensor> {
+        let (ns, pad) = (self.spec.state_tokens, self.spec.state_pad);
+        let mut data = vec![0f32; rows.len() * ns * pad];
+        for (b, row) in rows.iter().enumerate() {
+            if row.states.len() != ns {
+                candle_core::bail!("row {b} has {} states, the model takes {ns}", row.states.len());
+            }
+            for (i, s) in row.states.iter().enumerate() {
+                if s.len() > pad {
+                    candle_core::bail!("state has {} values, more than max_state_dim {pad}", s.len());
+                }
+                let at = (b * ns + i) * pad;
+                data[at..at + s.len()].copy_from_slice(s);
+            }
+        }
+        let states = Tensor::from_vec(data, (rows.len(), ns, pad), &self.device)?;
+        let tokens = apply(&self.state_proj, &states)?;
+        match &self.state_offset {
+            Some(e) => tokens.broadcast_add(e),
+            None => Ok(tokens),
+        }
+    }
+
+    /// Action tokens for noisy actions `x [B, H, 32]` at flow time `t`.
+    fn embed_actions(&self, x: &Tensor, times: &[f32]) -> Result<Tensor> {
+        let (b, h, _) = x.dims3()?;
+        let we = self.spec.config.dims.expert.width;
+        let p = &self.spec.config.pi0;
+        let mut emb = Vec::with_capacity(b * we);
+        for &t in times {
+            emb.extend(time_embedding(t, we, p.min_period, p.max_period));
+        }
+        let time = Tensor::from_vec(emb, (b, 1, we), &self.device)?.broadcast_as((b, h, we))?;
+        let a = apply(&self.action_in_proj, x)?;
+        let hid = apply(&self.action_time_mlp_in, &Tensor::cat(&[&a, &time], D::Minus1)?)?;
+        apply(&self.action_time_mlp_out, &silu(&hid)?)
+    }
+
+    /// Positions `start_b + 0..n` per row.
+    fn positions(starts: &[usize], n: usize) -> Vec<Vec<u32>> {
+        starts
+            .iter()
+            .map(|&s| (0..n).map(|i| (s + i) as u32).collect())
+            .collect()
+    }
+
+    /// Key-padding mask over `[prefix (Lmax) | extra]` when rows have
+    /// different prefix lengths; `None` when nothing is padded.
+    fn prefix_mask(&self, lens: &[usize], extra: usize) -> Result<Option<Tensor>> {
+        let max = lens.iter().copied().max().unwrap_or(0);
+        if lens.iter().all(|&l| l == max) {
+            return Ok(None);
+        }
+        let valid: Vec<Vec<bool>> = lens
+            .iter()
+            .map(|&l| (0..max + extra).map(|j| j < l || j >= max).collect())
+            .collect();
+        key_padding_mask(&valid, &self.device).map(Some)
+    }
+
+    /// The VLM pass over the prefix: per-layer K/V and per-row valid lengths.
+    fn prefix_pass(
+        &self,
+        rows: &[PreparedRow],
+        slot_tokens: &[Vec<Option<Tensor>>],
+        trace: Option<&mut Trace>,
+    ) -> Result<(Vec<LayerKv>, Vec<usize>)> {
+        let (prefix, lens) = self.embed_prefix(rows, slot_tokens)?;
+        let max = prefix.dim(1)?;
+        // Padding (rows shorter than the longest) repeats the last valid
+        // position; it is masked anyway.
+        let pos: Vec<Vec<u32>> = lens
+            .iter()
+            .map(|&l| (0..max).map(|i| i.min(l.saturating_sub(1)) as u32).collect())
+            .collect();
+        let (cos, sin) = self.rope.tables(&pos, &self.device)?;
+        let mask = self.prefix_mask(&lens, 0)?;
+        let kv = self.vlm.forward(&prefix, &cos, &sin, Past::None, mask.as_ref(), false)?.kv;
+        if let Some(tr) = trace {
+            tr.prefix_embeddings = Some(prefix);
+            tr.prefix_kv_layer0 = kv.first().cloned();
+        }
+        Ok((kv, lens))
+    }
+
+    /// The prefix and state passes: per-layer K/V of everything the action
+    /// tokens attend to, and the per-row valid prefix lengths.
+    fn cache_context(
+        &self,
+        rows: &[PreparedRow],
+        slot_tokens: &[Vec<Option<Tensor>>],
+        trace: Option<&mut Trace>,
+    ) -> Result<(Vec<LayerKv>, Vec<LayerKv>, Vec<usize>)> {
+        let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
+        let states = self.embed_states(rows)?;
+        let ns = states.dim(1)?;
+        let (cos, sin) = self.rope.tables(&Self::positions(&lens, ns), &self.device)?;
+        let mask = self.prefix_mask(&lens, ns)?;
+        let segs = [prefix_kv];
+        let state_kv = self.expert.forward(&states, &cos, &sin, Past::Segments(&segs), mask.as_ref(), false)?.kv;
+        let [prefix_kv] = segs;
+        Ok((prefix_kv, state_kv, lens))
+    }
+
+    /// Denoised actions `[B, chunk, max_action_dim]` (normalised, padded).
+    pub fn sample_actions(&self, rows: &[PreparedRow], mut trace: Option<&mut Trace>) -> Result<(Tensor, ModelTiming)> {
+        let mut timing = ModelTiming::default();
+        let start = Instant::now();
+        let b = rows.len();
+        let (h, ap) = (self.spec.chunk, self.spec.action_pad);
+        for (i, row) in rows.iter().enumerate() {
+            if row.noise.len() != h * ap {
+                candle_core::bail!("row {i} noise has {} values, expected {}", row.noise.len(), h * ap);
+            }
+        }
+        let slot_tokens = self.encode_slots(rows)?;
+        timing.vision_ms = start.elapsed().as_secs_f64() * 1e3;
+        let prefix_start = Instant::now();
+        let (prefix_kv, state_kv, lens) = self.cache_context(rows, &slot_tokens, trace.as_deref_mut())?;
+        timing.prefix_ms = prefix_start.elapsed().as_secs_f64() * 1e3;
+        let ns = self.spec.state_tokens;
+        let buffers: Vec<KvBuffer> = prefix_kv
+            .iter()
+            .zip(&state_kv)
+            .map(|(p, s)| KvBuffer::new(&[p, s], h))
+            .collect::<Result<_>>()?;
+        drop(prefix_kv);
+        let starts: Vec<usize> = lens.iter().map(|l| l + ns).collect();
+        let (cos, sin) = self.rope.tables(&Self::positions(&starts, h), &self.device)?;
+        let mask = self.prefix_mask(&lens, ns + h)?;
+        let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
+        let mut x = Tensor::from_vec(noise, (b, h, ap), &self.device)?;
+        let dt = euler_dt(self.spec.steps) as f64;
+        for t in euler_times(self.spec.steps) {
+            let step = Instant::now();
+            let tokens = self.embed_actions(&x, &vec![t; b])?;
+            let out = self.expert.forward(&tokens, &cos, &sin, Past::Buffer(&buffers), mask.as_ref(), true)?;
+            let hidden = out.hidden.expect("hidden requested");
+            let v = apply(&self.action_out_proj, &hidden)?;
+            x = (x + (&v * dt)?)?;
+            if let Some(tr) = trace.as_deref_mut() {
+                tr.velocities.push(v);
+            }
+            timing.denoise_ms.push(step.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok((x, timing))
+    }
+
+    /// pi0's flow-matching loss (PI0_LEROBOT.md §9) for target actions
+    /// `[B, chunk, 32]` (normalised, zero-padded), noise and times given:
+    /// mean of `(v − (ε − a))²` over the first `action_dim` dims. The suffix
+    /// (state tokens, then action tokens) runs as one pass in which state
+    /// tokens do not see the actions: the joint forward of LeRobot.
+    pub fn flow_loss(&self, rows: &[PreparedRow], actions: &Tensor, times: &[f32]) -> Result<Tensor> {
+        let b = rows.len();
+        let (h, ap) = (self.spec.chunk, self.spec.action_pad);
+        let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
+        let eps = Tensor::from_vec(noise, (b, h, ap), &self.device)?;
+        let t = Tensor::from_vec(times.to_vec(), (b, 1, 1), &self.device)?;
+        let x_t = (eps.broadcast_mul(&t)? + actions.broadcast_mul(&(1.0 - &t)?)?)?;
+        let u = (&eps - actions)?;
+
+        let slot_tokens = self.encode_slots(rows)?;
+        let (prefix_kv, lens) = self.prefix_pass(rows, &slot_tokens, None)?;
+        let max = lens.iter().copied().max().unwrap_or(0);
+
+        let states = self.embed_states(rows)?;
+        let ns = states.dim(1)?;
+        let suffix = Tensor::cat(&[&states, &self.embed_actions(&x_t, times)?], 1)?;
+        let (cos, sin) = self.rope.tables(&Self::positions(&lens, ns + h), &self.device)?;
+        // [B, 1, ns + h, max + ns + h]: padding keys masked for every row,
+        // action keys masked for state-token rows.
+        let total = max + ns + h;
+        let mut m = vec![0f32; b * (ns + h) * total];
+        for (r, &l) in lens.iter().enumerate() {
+            for q in 0..ns + h {
+                for key in 0..total {
+                    let pad = key >= l && key < max;
+                    let future = q < ns && key >= max + ns;
+                    if pad || future {
+                        m[(r * (ns + h) + q) * total + key] = MASK_VALUE;
+                    }
+                }
+            }
+        }
+        let mask = Tensor::from_vec(m, (b, 1, ns + h, total), &self.device)?;
+        let segs = [prefix_kv];
+        let out = self.expert.forward(&suffix, &cos, &sin, Past::Segments(&segs), Some(&mask), true)?;
+        let hidden = out.hidden.expect("hidden requested").narrow(1, ns, h)?;
+        let v = apply(&self.action_out_proj, &hidden)?;
+        let ad = self.spec.action_dim;
+        let err = (v - u)?.narrow(D::Minus1, 0, ad)?;
+        err.sqr()?.mean_all()?.to_dtype(DType::F32)
+    }
+}

@@ -1,0 +1,169 @@
+//! The SigLIP vision tower and PaliGemma's projector (PI0_LEROBOT.md §3.1).
+//!
+//! Our own implementation rather than candle-transformers' `siglip`: the
+//! patch embedding must take the hindsight image as extra channels whose
+//! weights can be skipped when they are zero (a pi0 checkpoint then gives
+//! bit-identical actions), and it runs as one matmul over all patches.
+
+use super::config::ModelDims;
+use super::layers::{apply, attention, layer_norm, linear, Kernels};
+use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
+use candle_core::{Result, Tensor};
+use candle_nn::Linear;
+
+const LN_EPS: f32 = 1e-6;
+
+struct EncoderLayer {
+    ln1: (Tensor, Tensor),
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    ln2: (Tensor, Tensor),
+    fc1: Linear,
+    fc2: Linear,
+}
+
+pub struct VisionTower {
+    /// `[hidden, 3·p·p]`: the RGB part of the patch embedding as a matrix.
+    patch_rgb: Tensor,
+    /// `[hidden, 3·p·p]` for the hindsight channels; `None` when absent or
+    /// all zero.
+    patch_hindsight: Option<Tensor>,
+    patch_bias: Tensor,
+    position: Tensor,
+    layers: Vec<EncoderLayer>,
+    post_ln: (Tensor, Tensor),
+    projector: Linear,
+    heads: usize,
+    patch: usize,
+    image_size: usize,
+    kernels: Kernels,
+}
+
+fn lin(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
+    Ok(linear(w.get(&format!("{name}.weight"))?, Some(w.get(&format!("{name}.bias"))?)))
+}
+
+fn norm(w: &Weights, name: &str) -> std::result::Result<(Tensor, Tensor), WeightsError> {
+    Ok((w.get(&format!("{name}.weight"))?, w.get(&format!("{name}.bias"))?))
+}
+
+fn candle_err(name: &str) -> impl Fn(candle_core::Error) -> WeightsError + '_ {
+    move |source| WeightsError::Candle {
+        name: name.to_string(),
+        source,
+    }
+}
+
+impl VisionTower {
+    pub fn new(w: &Weights, dims: &ModelDims, kernels: Kernels) -> std::result::Result<Self, WeightsError> {
+        let v = &dims.vision;
+        let name = format!("{VISION}.embeddings.patch_embedding.weight");
+        let conv = w.get(&name)?; // [hidden, C, p, p]
+        let channels = conv.dim(1).map_err(candle_err(&name))?;
+        let p = v.patch_size;
+        let rgb = conv
+            .narrow(1, 0, 3)
+            .and_then(|t| t.contiguous())
+            .and_then(|t| t.reshape((v.hidden_size, 3 * p * p)))
+            .map_err(candle_err(&name))?;
+        let hindsight = if channels == 6 {
+            let h = conv
+                .narrow(1, 3, 3)
+                .and_then(|t| t.contiguous())
+                .and_then(|t| t.reshape((v.hidden_size, 3 * p * p)))
+                .map_err(candle_err(&name))?;
+            // All-zero hindsight weights (a pi0 checkpoint loaded for
+            // channel fusion) contribute exactly nothing: skip them. Kept
+            // while training, where they are parameters that will move.
+            let zero = kernels == Kernels::Fast
+                && h.abs()
+                    .and_then(|a| a.max_all())
+                    .and_then(|m| m.to_scalar::<f32>())
+                    .map_err(candle_err(&name))?
+                    == 0.0;
+            (!zero).then_some(h)
+        } else {
+            None
+        };
+        let mut layers = Vec::with_capacity(v.num_hidden_layers);
+        for i in 0..v.num_hidden_layers {
+            let l = format!("{VISION}.encoder.layers.{i}");
+            layers.push(EncoderLayer {
+                ln1: norm(w, &format!("{l}.layer_norm1"))?,
+                q: lin(w, &format!("{l}.self_attn.q_proj"))?,
+                k: lin(w, &format!("{l}.self_attn.k_proj"))?,
+                v: lin(w, &format!("{l}.self_attn.v_proj"))?,
+                out: lin(w, &format!("{l}.self_attn.out_proj"))?,
+                ln2: norm(w, &format!("{l}.layer_norm2"))?,
+                fc1: lin(w, &format!("{l}.mlp.fc1"))?,
+                fc2: lin(w, &format!("{l}.mlp.fc2"))?,
+            });
+        }
+        Ok(Self {
+            patch_rgb: rgb,
+            patch_hindsight: hindsight,
+            patch_bias: w.get(&format!("{VISION}.embeddings.patch_embedding.bias"))?,
+            position: w.get(&format!("{VISION}.embeddings.position_embedding.weight"))?,
+            layers,
+            post_ln: norm(w, &format!("{VISION}.post_layernorm"))?,
+            projector: lin(w, PROJECTOR)?,
+            heads: v.num_attention_heads,
+            patch: p,
+            image_size: dims.image_size,
+            kernels,
+        })
+    }
+
+    /// Whether the hindsight channels carry weights (else CTE input is moot).
+    pub fn uses_hindsight(&self) -> bool {
+        self.patch_hindsight.is_some()
+    }
+
+    /// `[N, 3, S, S]` → `[N, P, 3·p·p]`, each patch vector ordered
+    /// (channel, row, column) like the conv weight.
+    fn patches(&self, images: &Tensor) -> Result<Tensor> {
+        let (n, c, s, _) = images.dims4()?;
+        let (p, side) = (self.patch, s / self.patch);
+        images
+            .reshape((n, c, side, p, side, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((n, side * side, c * p * p))
+    }
+
+    /// Image tokens `[N, P, vlm_width]` for images `[N, 3, S, S]` in [−1, 1],
+    /// with optional hindsight images of the same shape.
+    pub fn forward(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
+        let (n, _, s, _) = images.dims4()?;
+        if s != self.image_size {
+            candle_core::bail!("vision input is {s}px, the model expects {}px", self.image_size);
+        }
+        let mut x = self.patches(images)?.broadcast_matmul(&self.patch_rgb.t()?)?;
+        if let (Some(w), Some(h)) = (&self.patch_hindsight, hindsight) {
+            x = (x + self.patches(h)?.broadcast_matmul(&w.t()?)?)?;
+        }
+        let mut x = x.broadcast_add(&self.patch_bias)?.broadcast_add(&self.position)?;
+        let k = self.kernels;
+        let (_, tokens, hidden) = x.dims3()?;
+        let head_dim = hidden / self.heads;
+        let scale = (head_dim as f64).powf(-0.5);
+        let split = |t: Tensor| -> Result<Tensor> {
+            t.reshape((n, tokens, self.heads, head_dim))?.transpose(1, 2)
+        };
+        for layer in &self.layers {
+            let h = layer_norm(&x, &layer.ln1.0, &layer.ln1.1, LN_EPS, k)?;
+            let q = split(apply(&layer.q, &h)?)?;
+            let kk = split(apply(&layer.k, &h)?)?;
+            let v = split(apply(&layer.v, &h)?)?;
+            let att = attention(&q, &kk, &v, None, scale, k)?;
+            x = (x + apply(&layer.out, &att)?)?;
+            let h = layer_norm(&x, &layer.ln2.0, &layer.ln2.1, LN_EPS, k)?;
+            let h = apply(&layer.fc2, &apply(&layer.fc1, &h)?.gelu()?)?;
+            x = (x + h)?;
+        }
+        let x = layer_norm(&x, &self.post_ln.0, &self.post_ln.1, LN_EPS, k)?;
+        apply(&self.projector, &x)
+    }
+}

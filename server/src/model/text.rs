@@ -1,0 +1,143 @@
+//! Prompt tokenisation as LeRobot does it for pi0 (PI0_LEROBOT.md §10.4):
+//! the task with a trailing "\n", BOS prepended by the tokenizer, truncated
+//! to `tokenizer_max_length`. Padding is not materialised: padded tokens
+//! never influence the actions.
+
+use std::path::Path;
+use thiserror::Error;
+use tokenizers::Tokenizer;
+
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+pub const PAD_ID: u32 = 0;
+pub const EOS_ID: u32 = 1;
+pub const BOS_ID: u32 = 2;
+
+#[derive(Debug, Error)]
+pub enum TextError {
+    #[error("cannot load tokenizer {path}: {reason}")]
+    Load { path: String, reason: String },
+    #[error("cannot tokenize the prompt: {0}")]
+    Encode(String),
+    #[error("cannot build the tokenizer: {0}")]
+    Build(String),
+}
+
+pub struct PromptTokenizer {
+    inner: Tokenizer,
+    max_len: usize,
+}
+
+impl PromptTokenizer {
+    pub fn load(path: &Path, max_len: usize) -> Result<Self, TextError> {
+        let inner = Tokenizer::from_file(path).map_err(|e| TextError::Load {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Ok(Self { inner, max_len })
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+
+    /// Token ids of a prompt, LeRobot's way.
+    pub fn encode(&self, prompt: &str) -> Result<Vec<u32>, TextError> {
+        let text = if prompt.ends_with('\n') {
+            prompt.to_string()
+        } else {
+            format!("{prompt}\n")
+        };
+        let enc = self
+            .inner
+            .encode(text, true)
+            .map_err(|e| TextError::Encode(e.to_string()))?;
+        let mut ids = enc.get_ids().to_vec();
+        ids.truncate(self.max_len);
+        Ok(ids)
+    }
+}
+
+/// A small byte-level tokenizer for generated checkpoints: `<pad>` 0,
+/// `<eos>` 1, `<bos>` 2 (Gemma's ids), then one token per byte, BOS
+/// prepended. Any text tokenizes; 259 ids in all.
+pub fn byte_level_tokenizer_json() -> String {
+    use serde_json::{json, Map, Value};
+    let mut vocab = Map::new();
+    vocab.insert("<pad>".into(), json!(PAD_ID));
+    vocab.insert("<eos>".into(), json!(EOS_ID));
+    vocab.insert("<bos>".into(), json!(BOS_ID));
+    for (i, ch) in byte_level_alphabet().into_iter().enumerate() {
+        vocab.insert(ch.to_string(), json!(3 + i));
+    }
+    let special = |id: u32, content: &str| {
+        json!({"id": id, "content": content, "single_word": false, "lstrip": false,
+               "rstrip": false, "normalized": false, "special": true})
+    };
+    let doc = json!({
+        "version": "1.0",
+        "truncation": null,
+        "padding": null,
+        "added_tokens": [special(PAD_ID, "<pad>"), special(EOS_ID, "<eos>"), special(BOS_ID, "<bos>")],
+        "normalizer": null,
+        "pre_tokenizer": {"type": "ByteLevel", "add_prefix_space": false, "trim_offsets": true, "use_regex": false},
+        "post_processor": {
+            "type": "TemplateProcessing",
+            "single": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
+            "pair": [{"SpecialToken": {"id": "<bos>", "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}},
+                     {"Sequence": {"id": "B", "type_id": 1}}],
+            "special_tokens": {"<bos>": {"id": "<bos>", "ids": [BOS_ID], "tokens": ["<bos>"]}}
+        },
+        "decoder": {"type": "ByteLevel", "add_prefix_space": false, "trim_offsets": true, "use_regex": false},
+        "model": {"type": "BPE", "dropout": null, "unk_token": null, "continuing_subword_prefix": null,
+                  "end_of_word_suffix": null, "fuse_unk": false, "byte_fallback": false,
+                  "vocab": Value::Object(vocab), "merges": []}
+    });
+    serde_json::to_string_pretty(&doc).unwrap_or_default()
+}
+
+/// GPT-2's byte → printable-char map (what the ByteLevel pre-tokenizer emits).
+fn byte_level_alphabet() -> Vec<char> {
+    let mut bytes: Vec<u32> = (b'!' as u32..=b'~' as u32)
+        .chain(0xA1..=0xAC)
+        .chain(0xAE..=0xFF)
+        .collect();
+    let mut chars = bytes.clone();
+    let mut n = 0;
+    for b in 0..256u32 {
+        if !bytes.contains(&b) {
+            bytes.push(b);
+            chars.push(256 + n);
+            n += 1;
+        }
+    }
+    let mut pairs: Vec<(u32, u32)> = bytes.into_iter().zip(chars).collect();
+    pairs.sort_unstable();
+    pairs
+        .into_iter()
+        .filter_map(|(_, c)| char::from_u32(c))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn byte_tokenizer_follows_lerobots_prompt_rule() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(TOKENIZER_FILE);
+        std::fs::write(&path, byte_level_tokenizer_json()).unwrap();
+        let tok = PromptTokenizer::load(&path, 48).unwrap();
+        assert_eq!(tok.vocab_size(), 259);
+        let ids = tok.encode("hi").unwrap();
+        // BOS, 'h', 'i', '\n' — each byte b maps to a distinct id ≥ 3.
+        assert_eq!(ids.len(), 4);
+        assert_eq!(ids[0], BOS_ID);
+        assert!(ids[1..].iter().all(|&i| i >= 3));
+        assert_eq!(tok.encode("hi\n").unwrap(), ids, "no second newline");
+        assert_ne!(tok.encode("ho").unwrap(), ids);
+        let long = "x".repeat(100);
+        assert_eq!(tok.encode(&long).unwrap().len(), 48, "truncated");
+        assert!(tok.encode("ünïcode ✓").unwrap().len() > 5);
+    }
+}

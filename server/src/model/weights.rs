@@ -1,0 +1,295 @@
+//! Parameter names, the expected manifest for given dims, and loading a
+//! LeRobot `model.safetensors` by its own names (PI0_LEROBOT.md §11).
+
+use super::config::{Fusion, HistoryConfig, ModelDims};
+use candle_core::{DType, Device, Tensor};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use thiserror::Error;
+
+pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+pub const LANGUAGE: &str = "paligemma_with_expert.paligemma.model.language_model";
+pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+pub const VLM_LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+pub const EMBED_TOKENS: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+/// FibVLA: one learned embedding per offset of K', added to the state tokens.
+pub const STATE_OFFSET_EMBEDDING: &str = "state_offset_embedding.weight";
+pub const PATCH_EMBEDDING: &str =
+    "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight";
+
+#[derive(Debug, Error)]
+pub enum WeightsError {
+    #[error("cannot read weights {path}: {reason}")]
+    Read { path: String, reason: String },
+    #[error("missing tensor {name} (expected shape {expected:?})")]
+    Missing { name: String, expected: Vec<usize> },
+    #[error("tensor {name} has shape {actual:?} but the model expects {expected:?}")]
+    Shape {
+        name: String,
+        expected: Vec<usize>,
+        actual: Vec<usize>,
+    },
+    #[error("unexpected tensor {name} {shape:?}: not a pi0/FibVLA parameter for these dims")]
+    Unexpected { name: String, shape: Vec<usize> },
+    #[error("{count} problems loading the checkpoint:\n  {}", .problems.join("\n  "))]
+    Many {
+        count: usize,
+        problems: Vec<String>,
+    },
+    #[error("tensor op failed while loading {name}: {source}")]
+    Candle {
+        name: String,
+        source: candle_core::Error,
+    },
+}
+
+/// One expected parameter.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct ParamSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+}
+
+fn push(out: &mut Vec<ParamSpec>, name: String, shape: &[usize]) {
+    out.push(ParamSpec {
+        name,
+        shape: shape.to_vec(),
+    });
+}
+
+/// Input channels of the patch embedding: 6 with channel fusion (RGB +
+/// hindsight RGB), else 3.
+pub fn patch_channels(history: &HistoryConfig) -> usize {
+    if history.fusion == Fusion::Channels {
+        6
+    } else {
+        3
+    }
+}
+
+/// Every parameter the model reads, with its shape (PI0_LEROBOT.md §11.2),
+/// plus the FibVLA extensions the history config enables. `pad` is
+/// max_state_dim / max_action_dim (32).
+pub fn manifest(dims: &ModelDims, history: &HistoryConfig, state_tokens: usize, pad: (usize, usize)) -> Vec<ParamSpec> {
+    let mut out = Vec::new();
+    let vis = &dims.vision;
+    let (h, f) = (vis.hidden_size, vis.intermediate_size);
+    let p = vis.patch_size;
+    push(&mut out, format!("{VISION}.embeddings.patch_embedding.weight"), &[h, patch_channels(history), p, p]);
+    push(&mut out, format!("{VISION}.embeddings.patch_embedding.bias"), &[h]);
+    push(&mut out, format!("{VISION}.embeddings.position_embedding.weight"), &[dims.patches_per_image(), h]);
+    for i in 0..vis.num_hidden_layers {
+        let l = format!("{VISION}.encoder.layers.{i}");
+        for n in ["layer_norm1", "layer_norm2"] {
+            push(&mut out, format!("{l}.{n}.weight"), &[h]);
+            push(&mut out, format!("{l}.{n}.bias"), &[h]);
+        }
+        for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            push(&mut out, format!("{l}.self_attn.{n}.weight"), &[h, h]);
+            push(&mut out, format!("{l}.self_attn.{n}.bias"), &[h]);
+        }
+        push(&mut out, format!("{l}.mlp.fc1.weight"), &[f, h]);
+        push(&mut out, format!("{l}.mlp.fc1.bias"), &[f]);
+        push(&mut out, format!("{l}.mlp.fc2.weight"), &[h, f]);
+        push(&mut out, format!("{l}.mlp.fc2.bias"), &[h]);
+    }
+    push(&mut out, format!("{VISION}.post_layernorm.weight"), &[h]);
+    push(&mut out, format!("{VISION}.post_layernorm.bias"), &[h]);
+    push(&mut out, format!("{PROJECTOR}.weight"), &[dims.vlm.width, h]);
+    push(&mut out, format!("{PROJECTOR}.bias"), &[dims.vlm.width]);
+    push(&mut out, EMBED_TOKENS.to_string(), &[dims.vocab_size, dims.vlm.width]);
+    for (prefix, g) in [(LANGUAGE, &dims.vlm), (EXPERT, &dims.expert)] {
+        let w = g.width;
+        for i in 0..g.depth {
+            let l = format!("{prefix}.layers.{i}");
+            push(&mut out, format!("{l}.input_layernorm.weight"), &[w]);
+            push(&mut out, format!("{l}.post_attention_layernorm.weight"), &[w]);
+            push(&mut out, format!("{l}.self_attn.q_proj.weight"), &[g.num_heads * g.head_dim, w]);
+            push(&mut out, format!("{l}.self_attn.k_proj.weight"), &[g.num_kv_heads * g.head_dim, w]);
+            push(&mut out, format!("{l}.self_attn.v_proj.weight"), &[g.num_kv_heads * g.head_dim, w]);
+            push(&mut out, format!("{l}.self_attn.o_proj.weight"), &[w, g.num_heads * g.head_dim]);
+            push(&mut out, format!("{l}.mlp.gate_proj.weight"), &[g.mlp_dim, w]);
+            push(&mut out, format!("{l}.mlp.up_proj.weight"), &[g.mlp_dim, w]);
+            push(&mut out, format!("{l}.mlp.down_proj.weight"), &[w, g.mlp_dim]);
+        }
+        push(&mut out, format!("{prefix}.norm.weight"), &[w]);
+    }
+    let we = dims.expert.width;
+    let (state_pad, action_pad) = pad;
+    for (name, o, i) in [
+        ("state_proj", we, state_pad),
+        ("action_in_proj", we, action_pad),
+        ("action_time_mlp_in", we, 2 * we),
+        ("action_time_mlp_out", we, we),
+        ("action_out_proj", action_pad, we),
+    ] {
+        push(&mut out, format!("{name}.weight"), &[o, i]);
+        push(&mut out, format!("{name}.bias"), &[o]);
+    }
+    if history.state_history {
+        push(&mut out, STATE_OFFSET_EMBEDDING.to_string(), &[state_tokens, we]);
+    }
+    out
+}
+
+/// Parameters LeRobot checkpoints carry that pi0 never reads.
+pub fn is_unused(name: &str) -> bool {
+    name == VLM_LM_HEAD || name == EXPERT_LM_HEAD
+}
+
+/// LeRobot's key rules: optional leading `model.`, legacy `time_mlp_*`
+/// names.
+pub fn canonical_name(raw: &str) -> String {
+    let name = raw.strip_prefix("model.").unwrap_or(raw);
+    match name.strip_prefix("time_mlp_") {
+        Some(rest) => format!("action_time_mlp_{rest}"),
+        None => name.to_string(),
+    }
+}
+
+/// Named f32 tensors the model is built from.
+#[derive(Debug, Default, Clone)]
+pub struct Weights {
+    tensors: HashMap<String, Tensor>,
+}
+
+impl Weights {
+    pub fn from_map(tensors: HashMap<String, Tensor>) -> Self {
+        Self { tensors }
+    }
+
+    pub fn get(&self, name: &str) -> Result<Tensor, WeightsError> {
+        self.tensors
+            .get(name)
+            .cloned()
+            .ok_or_else(|| WeightsError::Missing {
+                name: name.to_string(),
+                expected: vec![],
+            })
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    pub fn insert(&mut self, name: impl Into<String>, t: Tensor) {
+        self.tensors.insert(name.into(), t);
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &String> {
+        self.tensors.keys()
+    }
+
+    pub fn into_map(self) -> HashMap<String, Tensor> {
+        self.tensors
+    }
+
+    /// Loads `model.safetensors`, applies the loader rules and checks the
+    /// result against `expected`, reporting every missing, mis-shaped or
+    /// unexpected tensor at once. A 3-channel patch embedding loads into a
+    /// channel-fusion model with zero weights for the hindsight channels
+    /// (so a pi0 checkpoint gives pi0's actions).
+    pub fn load(path: &Path, expected: &[ParamSpec], device: &Device) -> Result<Self, WeightsError> {
+        let raw = candle_core::safetensors::load(path, device).map_err(|e| WeightsError::Read {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        let mut tensors: HashMap<String, Tensor> = HashMap::with_capacity(raw.len());
+        for (name, t) in raw {
+            let name = canonical_name(&name);
+            if is_unused(&name) && name != VLM_LM_HEAD {
+                continue;
+            }
+            tensors.insert(name, t);
+        }
+        // Hub checkpoints converted from openpi hold only the (tied) lm_head.
+        if !tensors.contains_key(EMBED_TOKENS) {
+            if let Some(head) = tensors.remove(VLM_LM_HEAD) {
+                tensors.insert(EMBED_TOKENS.to_string(), head);
+            }
+        }
+        tensors.remove(VLM_LM_HEAD);
+        let mut problems = Vec::new();
+        let mut out = HashMap::with_capacity(expected.len());
+        for spec in expected {
+            let Some(t) = tensors.remove(&spec.name) else {
+                problems.push(WeightsError::Missing {
+                    name: spec.name.clone(),
+                    expected: spec.shape.clone(),
+                });
+                continue;
+            };
+            let t = match widen_patch_embedding(&spec.name, t, &spec.shape) {
+                Ok(t) => t,
+                Err(e) => {
+                    problems.push(e);
+                    continue;
+                }
+            };
+            if t.dims() != spec.shape.as_slice() {
+                problems.push(WeightsError::Shape {
+                    name: spec.name.clone(),
+                    expected: spec.shape.clone(),
+                    actual: t.dims().to_vec(),
+                });
+                continue;
+            }
+            let t = t.to_dtype(DType::F32).map_err(|source| WeightsError::Candle {
+                name: spec.name.clone(),
+                source,
+            })?;
+            out.insert(spec.name.clone(), t);
+        }
+        let mut leftovers: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        for (name, t) in tensors {
+            leftovers.insert(name, t.dims().to_vec());
+        }
+        for (name, shape) in leftovers {
+            problems.push(WeightsError::Unexpected { name, shape });
+        }
+        match problems.len() {
+            0 => Ok(Self { tensors: out }),
+            1 => Err(problems.remove(0)),
+            count => Err(WeightsError::Many {
+                count,
+                problems: problems.iter().map(|p| p.to_string()).collect(),
+            }),
+        }
+    }
+}
+
+/// A 3-input-channel patch embedding where 6 are expected: append zero
+/// weights for the hindsight channels.
+fn widen_patch_embedding(name: &str, t: Tensor, expected: &[usize]) -> Result<Tensor, WeightsError> {
+    if name != PATCH_EMBEDDING || expected.get(1) != Some(&6) || t.dims().get(1) != Some(&3) {
+        return Ok(t);
+    }
+    let zeros = t.zeros_like();
+    zeros
+        .and_then(|z| Tensor::cat(&[&t, &z], 1))
+        .map_err(|source| WeightsError::Candle {
+            name: name.to_string(),
+            source,
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn canonical_names() {
+        assert_eq!(canonical_name("model.state_proj.weight"), "state_proj.weight");
+        assert_eq!(canonical_name("state_proj.weight"), "state_proj.weight");
+        assert_eq!(canonical_name("model.time_mlp_in.bias"), "action_time_mlp_in.bias");
+    }
+
+    #[test]
+    fn full_manifest_count_matches_lerobot() {
+        let m = manifest(&ModelDims::pi0(), &HistoryConfig::default(), 1, (32, 32));
+        // 778 in LeRobot's state dict, of which the two lm_heads are unused.
+        assert_eq!(m.len(), 776);
+    }
+}

@@ -1,0 +1,134 @@
+#!/usr/bin/env python
+"""Times LeRobot's own PI0Policy.predict_action_chunk on a LeRobot-layout checkpoint directory.
+
+    .venv-ref/bin/python tests/reference/bench_lerobot.py CKPT_DIR [--threads 2] [--iters 10] [--warmup 2]
+
+CKPT_DIR holds config.json + model.safetensors as written by LeRobot's save_pretrained. If it also
+holds a dims.json (schema in tests/reference/README.md, e.g. tests/fixtures/pi0_tiny/checkpoint/dims.json),
+the model is shrunk with the same technique as make_fixtures.py (shrink_pi0) before loading, so a
+small random checkpoint loads into LeRobot's code. Without dims.json the full gemma_2b/gemma_300m
+model is built.
+
+The batch is built from the checkpoint's config: every VISUAL input feature present as a
+float32 [B,3,R,R] image in [0,1] at the model's resolution R (config.image_resolution, so no
+resize runs), observation.state of the configured STATE shape, tokenizer_max_length language
+tokens (BOS + random ids, `--valid-tokens` valid, right padded) and fixed noise. Everything is fed
+as predict_action_chunk receives it after the preprocessor. Device: CPU.
+
+Prints exactly one JSON object on stdout:
+  {"median_ms":..,"p90_ms":..,"iters":..,"threads":..,"torch":..,"lerobot":..,  + a few extra fields}
+Everything else (LeRobot's load messages) goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.metadata as md
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from make_fixtures import shrink_pi0  # noqa: E402
+
+
+def build_batch(config, batch_size: int, valid_tokens: int, seed: int, vocab: int):
+    from lerobot.configs import FeatureType
+
+    g = torch.Generator().manual_seed(seed)
+    res = tuple(config.image_resolution)
+    batch = {}
+    for key, feat in config.input_features.items():
+        if feat.type == FeatureType.VISUAL:
+            batch[key] = torch.rand((batch_size, 3, *res), generator=g, dtype=torch.float32)
+        elif feat.type == FeatureType.STATE:
+            batch[key] = torch.randn((batch_size, *feat.shape), generator=g, dtype=torch.float32)
+    length = int(config.tokenizer_max_length)
+    n = max(1, min(valid_tokens, length))
+    tokens = torch.zeros((batch_size, length), dtype=torch.int64)
+    tokens[:, 0] = 2
+    tokens[:, 1:n] = torch.randint(3, min(vocab, 1024), (batch_size, n - 1), generator=g)
+    mask = torch.zeros((batch_size, length), dtype=torch.bool)
+    mask[:, :n] = True
+    batch["observation.language.tokens"] = tokens
+    batch["observation.language.attention_mask"] = mask
+    noise = torch.randn(
+        (batch_size, config.chunk_size, config.max_action_dim), generator=g, dtype=torch.float32
+    )
+    return batch, noise
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--valid-tokens", type=int, default=20)
+    ap.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="override config.dtype")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    torch.set_num_threads(args.threads)
+
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+
+    ckpt = args.checkpoint
+    dims_path = ckpt / "dims.json"
+    dims = json.loads(dims_path.read_text()) if dims_path.exists() else None
+
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(sys.stderr):
+        config = PreTrainedConfig.from_pretrained(str(ckpt))
+        config.device = "cpu"
+        if args.dtype is not None:
+            config.dtype = args.dtype
+        with shrink_pi0(dims):
+            policy = PI0Policy.from_pretrained(str(ckpt), config=config)
+    policy.eval()
+    load_s = time.perf_counter() - t0
+    vocab = int(dims["vocab_size"]) if dims is not None else 257152
+    batch, noise = build_batch(policy.config, args.batch, args.valid_tokens, args.seed, vocab)
+
+    def once():
+        return policy.predict_action_chunk({k: v for k, v in batch.items()}, noise=noise.clone())
+
+    for _ in range(args.warmup):
+        once()
+    times = []
+    for _ in range(args.iters):
+        t = time.perf_counter()
+        out = once()
+        times.append((time.perf_counter() - t) * 1000.0)
+    arr = np.array(times)
+    n_cams = sum(1 for k in batch if k.startswith("observation.images."))
+    result = {
+        "median_ms": float(np.median(arr)),
+        "p90_ms": float(np.percentile(arr, 90)),
+        "iters": args.iters,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "lerobot": md.version("lerobot"),
+        "warmup": args.warmup,
+        "min_ms": float(arr.min()),
+        "mean_ms": float(arr.mean()),
+        "batch": args.batch,
+        "cameras": n_cams,
+        "dtype": policy.config.dtype,
+        "shrunk": dims is not None,
+        "load_s": round(load_s, 3),
+        "actions_shape": list(out.shape),
+        "checkpoint": str(ckpt),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
