@@ -1,0 +1,146 @@
+//! Several arms as one robot (`configs/piper-dual.toml`: 2 × 7 = 14-d state),
+//! and opening the buses a config names.
+
+use std::time::Duration;
+
+use super::arm::{Arm, ArmError};
+use super::bus::{BusError, CanBus};
+use super::clock::{Clock, SystemClock};
+use super::config::{BusConfig, PiperConfig, ARM_DOF};
+use super::safety::{Filtered, SafetyError, WatchdogState};
+use super::sim::{sim_on_new_bus, spawn_realtime, SimConfig, SimThread};
+
+pub struct ArmGroup<B: CanBus, C: Clock> {
+    arms: Vec<Arm<B, C>>,
+}
+
+impl<B: CanBus, C: Clock> ArmGroup<B, C> {
+    pub fn new(arms: Vec<Arm<B, C>>) -> Self {
+        Self { arms }
+    }
+
+    pub fn arms(&self) -> &[Arm<B, C>] {
+        &self.arms
+    }
+
+    pub fn arms_mut(&mut self) -> &mut [Arm<B, C>] {
+        &mut self.arms
+    }
+
+    pub fn state_dim(&self) -> usize {
+        ARM_DOF * self.arms.len()
+    }
+
+    /// Enables every arm; if one fails, the ones already enabled are disabled again.
+    pub fn enable(&mut self) -> Result<(), ArmError> {
+        for i in 0..self.arms.len() {
+            if let Err(e) = self.arms[i].enable() {
+                for a in &mut self.arms[..i] {
+                    let _ = a.disable();
+                }
+                return Err(e);
+            }
+        }
+        Ok(())
+    }
+
+    /// The arms' states concatenated in config order.
+    pub fn state(&self) -> Result<Vec<f32>, ArmError> {
+        let mut v = Vec::with_capacity(self.state_dim());
+        for a in &self.arms {
+            v.extend_from_slice(&a.state()?);
+        }
+        Ok(v)
+    }
+
+    /// Splits a `7 × n` action into per-arm commands.
+    pub fn command(&mut self, action: &[f32]) -> Result<Vec<Filtered>, ArmError> {
+        if action.len() != self.state_dim() {
+            return Err(ArmError::Safety {
+                arm: "all".into(),
+                source: SafetyError::WrongLength {
+                    got: action.len(),
+                    want: self.state_dim(),
+                },
+            });
+        }
+        self.arms
+            .iter_mut()
+            .zip(action.chunks(ARM_DOF))
+            .map(|(a, chunk)| a.command(chunk))
+            .collect()
+    }
+
+    pub fn tick(&mut self) -> Result<Vec<WatchdogState>, ArmError> {
+        self.arms.iter_mut().map(Arm::tick).collect()
+    }
+
+    /// Shuts every arm down even if one fails; reports the first failure.
+    pub fn shutdown(&mut self, settle: Duration) -> Result<(), ArmError> {
+        let mut first = None;
+        for a in &mut self.arms {
+            if let Err(e) = a.shutdown(settle) {
+                tracing::error!(arm = a.name(), error = %e, "shutdown failed");
+                first.get_or_insert(e);
+            }
+        }
+        first.map_or(Ok(()), Err)
+    }
+}
+
+/// Opens one configured bus. `Sim` starts a real-time simulated arm, returned
+/// alongside so that it lives as long as the bus is used.
+pub fn open_bus(
+    bus: &BusConfig,
+    sim: &SimConfig,
+) -> Result<(Box<dyn CanBus>, Option<SimThread>), BusError> {
+    match bus {
+        #[cfg(target_os = "linux")]
+        BusConfig::Socketcan { interface } => Ok((
+            Box::new(super::bus::socketcan::SocketCanBus::open(interface)?),
+            None,
+        )),
+        #[cfg(not(target_os = "linux"))]
+        BusConfig::Socketcan { .. } => Err(BusError::Unsupported("SocketCAN")),
+        BusConfig::Slcan {
+            device,
+            bitrate,
+            serial_baud,
+        } => Ok((
+            Box::new(super::bus::slcan::SlcanBus::open(
+                device,
+                *bitrate,
+                *serial_baud,
+            )?),
+            None,
+        )),
+        BusConfig::Sim => {
+            let (shared, endpoint) = sim_on_new_bus(sim.clone());
+            Ok((Box::new(endpoint), Some(spawn_realtime(shared))))
+        }
+    }
+}
+
+/// The arms of a config on the wall clock. With `force_sim`, every arm gets a
+/// simulated twin instead of its configured bus (`fibvla-piper … --sim`).
+pub struct Connected {
+    pub arms: ArmGroup<Box<dyn CanBus>, SystemClock>,
+    /// Keep alive while the arms are used (dropping stops the simulators).
+    pub sims: Vec<SimThread>,
+}
+
+pub fn connect(cfg: &PiperConfig, force_sim: bool) -> Result<Connected, BusError> {
+    let clock = SystemClock::new();
+    let mut arms = Vec::new();
+    let mut sims = Vec::new();
+    for a in &cfg.arms {
+        let bus_cfg = if force_sim { &BusConfig::Sim } else { &a.bus };
+        let (bus, sim) = open_bus(bus_cfg, &cfg.sim)?;
+        sims.extend(sim);
+        arms.push(Arm::new(bus, clock.clone(), a, &cfg.safety, &cfg.watchdog));
+    }
+    Ok(Connected {
+        arms: ArmGroup::new(arms),
+        sims,
+    })
+}

@@ -1,0 +1,108 @@
+//! The plug-in API every simulator implements.
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// One camera of an environment.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CameraSpec {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Static facts about an environment (plus the current instruction).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// Registry name, e.g. `shell-game`.
+    pub name: String,
+    /// The current episode's instruction. It may change on `reset` (reach
+    /// names a different colour per episode), so read it after `reset`.
+    pub instruction: String,
+    /// Cameras in the order `Frame::images` lists them.
+    pub cameras: Vec<CameraSpec>,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// Steps after which an episode is `done` at the latest.
+    pub max_steps: usize,
+    /// Control rate (Hz): also the fps of recorded episodes.
+    pub control_hz: f32,
+}
+
+/// An observation: one image per camera (in `EnvSpec::cameras` order) and
+/// the proprioceptive state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub images: Vec<(String, RgbImage)>,
+    pub state: Vec<f32>,
+}
+
+impl Frame {
+    pub fn image(&self, camera: &str) -> Option<&RgbImage> {
+        self.images
+            .iter()
+            .find_map(|(name, img)| (name == camera).then_some(img))
+    }
+}
+
+/// The result of one `step`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    /// The observation after the action.
+    pub frame: Frame,
+    pub reward: f32,
+    /// The episode is over; further `step`s fail until `reset`.
+    pub done: bool,
+    /// The task is solved. Meaningful when `done` (some envs only judge at
+    /// the end); never true while a later step could still fail the task.
+    pub success: bool,
+}
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum EnvError {
+    #[error("action has {got} values, the environment expects {expected}")]
+    ActionLength { expected: usize, got: usize },
+    #[error("action value {index} is not finite ({value})")]
+    NonFiniteAction { index: usize, value: f32 },
+    #[error("the episode is over (after {steps} steps); call reset")]
+    EpisodeOver { steps: usize },
+    #[error("unknown environment {name:?}; known: {known}")]
+    UnknownEnv { name: String, known: String },
+    #[error("invalid {env} configuration: {reason}")]
+    InvalidConfig { env: String, reason: String },
+}
+
+/// A simulator the policy server can be tested and trained on.
+///
+/// Contract: a freshly constructed environment is already reset (seed 0);
+/// `reset` is deterministic given the seed; `step` validates its input and
+/// returns an error rather than panicking; `expert_action` reads privileged
+/// state (it may know what the observation hides) and does not advance the
+/// episode.
+pub trait Environment: Send {
+    fn spec(&self) -> EnvSpec;
+    /// Starts a new episode; returns its first observation (step 0).
+    fn reset(&mut self, seed: u64) -> Frame;
+    /// Applies one action; returns the next observation.
+    fn step(&mut self, action: &[f32]) -> Result<StepOutcome, EnvError>;
+    /// The scripted expert's action for the current observation.
+    fn expert_action(&self) -> Vec<f32>;
+}
+
+/// Checks length and finiteness: the common part of every `step`.
+pub fn check_action(action: &[f32], expected: usize) -> Result<(), EnvError> {
+    if action.len() != expected {
+        return Err(EnvError::ActionLength {
+            expected,
+            got: action.len(),
+        });
+    }
+    match action.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(EnvError::NonFiniteAction {
+            index,
+            value: action[index],
+        }),
+        None => Ok(()),
+    }
+}
