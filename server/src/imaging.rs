@@ -93,7 +93,9 @@ impl ImageFormat {
 pub enum ImageError {
     #[error("image is empty (no {0} bytes)")]
     Empty(&'static str),
-    #[error("image size {width}x{height} is invalid: each side must be between 1 and {MAX_IMAGE_SIDE}")]
+    #[error(
+        "image size {width}x{height} is invalid: each side must be between 1 and {MAX_IMAGE_SIDE}"
+    )]
     BadSize { width: u32, height: u32 },
     #[error("raw_rgb has {got} bytes but {width}x{height}x3 = {expected} were expected")]
     RawLength {
@@ -107,7 +109,9 @@ pub enum ImageError {
         format: &'static str,
         reason: String,
     },
-    #[error("decoded {format} image is {actual_w}x{actual_h} but the message says {width}x{height}")]
+    #[error(
+        "decoded {format} image is {actual_w}x{actual_h} but the message says {width}x{height}"
+    )]
     SizeMismatch {
         format: &'static str,
         width: u32,

@@ -5,6 +5,7 @@
 //! `engine` (sessions, caches, scheduling, batching) → `transport` and
 //! `http` (thin adapters) → the `fibvla` binary.
 
+pub mod engine;
 pub mod imaging;
 pub mod model;
 pub mod temporal;

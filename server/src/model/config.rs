@@ -124,29 +124,50 @@ impl ModelDims {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         let (v, e) = (&self.vlm, &self.expert);
-        let check = |ok: bool, msg: String| if ok { Ok(()) } else { Err(invalid("dims.json", msg)) };
+        let check = |ok: bool, msg: String| {
+            if ok {
+                Ok(())
+            } else {
+                Err(invalid("dims.json", msg))
+            }
+        };
         check(
             v.depth == e.depth && v.num_heads == e.num_heads && v.num_kv_heads == e.num_kv_heads && v.head_dim == e.head_dim,
             format!("vlm and expert must share depth, heads, kv heads and head_dim to attend jointly (vlm {v:?}, expert {e:?})"),
         )?;
         for (name, g) in [("vlm", v), ("expert", e)] {
             check(
-                g.width > 0 && g.depth > 0 && g.mlp_dim > 0 && g.head_dim > 0 && g.head_dim % 2 == 0,
+                g.width > 0
+                    && g.depth > 0
+                    && g.mlp_dim > 0
+                    && g.head_dim > 0
+                    && g.head_dim % 2 == 0,
                 format!("{name}: sizes must be positive and head_dim even, got {g:?}"),
             )?;
             check(
                 g.num_kv_heads > 0 && g.num_heads % g.num_kv_heads == 0,
-                format!("{name}: num_heads {} must be a multiple of num_kv_heads {}", g.num_heads, g.num_kv_heads),
+                format!(
+                    "{name}: num_heads {} must be a multiple of num_kv_heads {}",
+                    g.num_heads, g.num_kv_heads
+                ),
             )?;
         }
         let vis = &self.vision;
         check(
-            vis.hidden_size > 0 && vis.num_attention_heads > 0 && vis.hidden_size % vis.num_attention_heads == 0,
-            format!("vision.hidden_size {} must be a positive multiple of num_attention_heads {}", vis.hidden_size, vis.num_attention_heads),
+            vis.hidden_size > 0
+                && vis.num_attention_heads > 0
+                && vis.hidden_size % vis.num_attention_heads == 0,
+            format!(
+                "vision.hidden_size {} must be a positive multiple of num_attention_heads {}",
+                vis.hidden_size, vis.num_attention_heads
+            ),
         )?;
         check(
             vis.patch_size > 0 && self.image_size % vis.patch_size == 0,
-            format!("image_size {} must be a multiple of patch_size {}", self.image_size, vis.patch_size),
+            format!(
+                "image_size {} must be a multiple of patch_size {}",
+                self.image_size, vis.patch_size
+            ),
         )?;
         check(self.vocab_size > 0, "vocab_size must be positive".into())
     }
@@ -289,7 +310,11 @@ impl Pi0Config {
             .0
             .iter()
             .filter(|(_, f)| f.kind == FeatureType::Visual)
-            .map(|(k, _)| k.strip_prefix(IMAGE_FEATURE_PREFIX).unwrap_or(k).to_string())
+            .map(|(k, _)| {
+                k.strip_prefix(IMAGE_FEATURE_PREFIX)
+                    .unwrap_or(k)
+                    .to_string()
+            })
             .collect();
         cams.extend((0..self.empty_cameras).map(|i| format!("empty_camera_{i}")));
         cams
@@ -316,13 +341,29 @@ impl Pi0Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = "config.json";
         if self.kind != "pi0" {
-            return Err(invalid(f, format!("type is {:?}; only \"pi0\" checkpoints are supported", self.kind)));
+            return Err(invalid(
+                f,
+                format!(
+                    "type is {:?}; only \"pi0\" checkpoints are supported",
+                    self.kind
+                ),
+            ));
         }
-        if self.image_resolution.len() != 2 || self.image_resolution[0] != self.image_resolution[1] {
-            return Err(invalid(f, format!("image_resolution must be square, got {:?}", self.image_resolution)));
+        if self.image_resolution.len() != 2 || self.image_resolution[0] != self.image_resolution[1]
+        {
+            return Err(invalid(
+                f,
+                format!(
+                    "image_resolution must be square, got {:?}",
+                    self.image_resolution
+                ),
+            ));
         }
         if self.chunk_size == 0 || self.num_inference_steps == 0 || self.tokenizer_max_length == 0 {
-            return Err(invalid(f, "chunk_size, num_inference_steps and tokenizer_max_length must be positive"));
+            return Err(invalid(
+                f,
+                "chunk_size, num_inference_steps and tokenizer_max_length must be positive",
+            ));
         }
         if self.state_dim() > self.max_state_dim || self.action_dim() > self.max_action_dim {
             return Err(invalid(
@@ -409,7 +450,60 @@ impl Default for HistoryConfig {
     }
 }
 
+/// Named history configurations: FibVLA and the paper's ablations and
+/// baselines, all with N = 8 offsets except the 10-frame stacking baseline.
+pub const HISTORY_PRESETS: &[&str] = &[
+    "none",
+    "fibvla",
+    "fibvla-slot",
+    "wo-cte",
+    "wo-sampling",
+    "logarithmic",
+    "long-short",
+    "dense10",
+];
+
 impl HistoryConfig {
+    /// A named configuration (see [`HISTORY_PRESETS`]).
+    pub fn preset(name: &str) -> Option<Self> {
+        let fib = SamplingScheme::Fibonacci { n: 8 };
+        let with = |sampling, fusion, state_history| Self {
+            sampling,
+            fusion,
+            state_history,
+            cte: CteConfig::default(),
+            execute_steps: 3,
+        };
+        Some(match name {
+            "none" | "pi0" => Self::default(),
+            "fibvla" | "fibvla-channels" => with(fib, Fusion::Channels, true),
+            "fibvla-slot" => with(fib, Fusion::Slot, true),
+            "wo-cte" => with(fib, Fusion::None, true),
+            "wo-sampling" => with(SamplingScheme::Dense { window: 8 }, Fusion::Channels, true),
+            "logarithmic" => with(
+                SamplingScheme::Logarithmic {
+                    q_min: 1.0,
+                    r: 1.7,
+                    n: 8,
+                    allow_violation: false,
+                },
+                Fusion::Channels,
+                true,
+            ),
+            "long-short" => with(
+                SamplingScheme::LongShort {
+                    short: 4,
+                    stride: 8,
+                    long: 4,
+                },
+                Fusion::Channels,
+                true,
+            ),
+            "dense10" => with(SamplingScheme::Dense { window: 10 }, Fusion::Stack, false),
+            _ => return None,
+        })
+    }
+
     pub fn sampling_set(&self) -> Result<SamplingSet, ConfigError> {
         self.sampling
             .build()
@@ -478,10 +572,22 @@ impl CheckpointConfig {
             (read_json::<ModelDims>(&dims_path)?, true)
         } else {
             let vlm = GemmaDims::variant(&pi0.paligemma_variant).ok_or_else(|| {
-                invalid(CONFIG_FILE, format!("unknown paligemma_variant {:?} (gemma_2b, or give dims.json)", pi0.paligemma_variant))
+                invalid(
+                    CONFIG_FILE,
+                    format!(
+                        "unknown paligemma_variant {:?} (gemma_2b, or give dims.json)",
+                        pi0.paligemma_variant
+                    ),
+                )
             })?;
             let expert = GemmaDims::variant(&pi0.action_expert_variant).ok_or_else(|| {
-                invalid(CONFIG_FILE, format!("unknown action_expert_variant {:?} (gemma_300m, or give dims.json)", pi0.action_expert_variant))
+                invalid(
+                    CONFIG_FILE,
+                    format!(
+                        "unknown action_expert_variant {:?} (gemma_300m, or give dims.json)",
+                        pi0.action_expert_variant
+                    ),
+                )
             })?;
             (
                 ModelDims {
@@ -497,7 +603,10 @@ impl CheckpointConfig {
         if dims.image_size != pi0.image_resolution[0] {
             return Err(invalid(
                 DIMS_FILE,
-                format!("image_size {} differs from config.json image_resolution {:?}", dims.image_size, pi0.image_resolution),
+                format!(
+                    "image_size {} differs from config.json image_resolution {:?}",
+                    dims.image_size, pi0.image_resolution
+                ),
             ));
         }
         let history_path = dir.join(HISTORY_FILE);
@@ -564,5 +673,19 @@ mod tests {
         )
         .unwrap();
         assert!(bad.validate().unwrap_err().to_string().contains("i = 5"));
+    }
+
+    #[test]
+    fn every_preset_is_valid() {
+        for name in HISTORY_PRESETS {
+            let h = HistoryConfig::preset(name).unwrap();
+            h.validate().unwrap();
+            let n = h.sampling_set().unwrap().len();
+            assert!(
+                n == 8 || *name == "none" || *name == "dense10",
+                "{name}: N = {n}"
+            );
+        }
+        assert!(HistoryConfig::preset("nope").is_none());
     }
 }

@@ -107,7 +107,10 @@ mod tests {
         let n = gaussian(1, 100_000);
         let mean = n.iter().map(|&x| x as f64).sum::<f64>() / n.len() as f64;
         let var = n.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n.len() as f64;
-        assert!(mean.abs() < 0.02 && (var - 1.0).abs() < 0.02, "mean {mean} var {var}");
+        assert!(
+            mean.abs() < 0.02 && (var - 1.0).abs() < 0.02,
+            "mean {mean} var {var}"
+        );
         assert_ne!(request_seed(1, 2), request_seed(1, 3));
     }
 }

@@ -92,8 +92,15 @@ pub struct PassOutput {
 }
 
 impl Stream {
-    pub fn new(w: &Weights, prefix: &str, dims: GemmaDims, kernels: Kernels) -> std::result::Result<Self, WeightsError> {
-        let lin = |name: String| -> std::result::Result<Linear, WeightsError> { Ok(linear(w.get(&name)?, None)) };
+    pub fn new(
+        w: &Weights,
+        prefix: &str,
+        dims: GemmaDims,
+        kernels: Kernels,
+    ) -> std::result::Result<Self, WeightsError> {
+        let lin = |name: String| -> std::result::Result<Linear, WeightsError> {
+            Ok(linear(w.get(&name)?, None))
+        };
         let scale = |name: String| -> std::result::Result<Tensor, WeightsError> {
             let t = w.get(&name)?;
             (t + 1.0).map_err(|source| WeightsError::Candle { name, source })
@@ -149,7 +156,9 @@ impl Stream {
         for (i, layer) in self.layers.iter().enumerate() {
             let h = rms_norm(&x, &layer.input_norm, RMS_EPS, k)?;
             let heads = |lin: &Linear, n: usize| -> Result<Tensor> {
-                apply(lin, &h)?.reshape((b, t, n, d.head_dim))?.transpose(1, 2)
+                apply(lin, &h)?
+                    .reshape((b, t, n, d.head_dim))?
+                    .transpose(1, 2)
             };
             let q = rope(&heads(&layer.q, d.num_heads)?, cos, sin, k)?;
             let own = LayerKv {
@@ -174,7 +183,10 @@ impl Stream {
             let att = attention(&q, &keys, &values, mask, scale, k)?;
             x = (x + apply(&layer.o, &att)?)?;
             let h = rms_norm(&x, &layer.post_norm, RMS_EPS, k)?;
-            let mlp = apply(&layer.down, &(apply(&layer.gate, &h)?.gelu()? * apply(&layer.up, &h)?)?)?;
+            let mlp = apply(
+                &layer.down,
+                &(apply(&layer.gate, &h)?.gelu()? * apply(&layer.up, &h)?)?,
+            )?;
             x = (x + mlp)?;
         }
         let hidden = rms_norm(&x, &self.final_norm, RMS_EPS, k)?;
@@ -201,7 +213,11 @@ impl Rope {
     }
 
     /// `cos`, `sin` `[B, T, D/2]` for per-row positions.
-    pub fn tables(&self, positions: &[Vec<u32>], device: &candle_core::Device) -> Result<(Tensor, Tensor)> {
+    pub fn tables(
+        &self,
+        positions: &[Vec<u32>],
+        device: &candle_core::Device,
+    ) -> Result<(Tensor, Tensor)> {
         let b = positions.len();
         let t = positions.first().map_or(0, |p| p.len());
         let half = self.inv_freq.len();

@@ -87,10 +87,12 @@ pub fn attention(
     let q = q.contiguous()?.reshape((b, kv, groups * tq, d))?;
     let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?;
     let scores = match mask {
-        Some(m) => scores
-            .reshape((b, h, tq, tk))?
-            .broadcast_add(m)?
-            .reshape((b, kv, groups * tq, tk))?,
+        Some(m) => {
+            scores
+                .reshape((b, h, tq, tk))?
+                .broadcast_add(m)?
+                .reshape((b, kv, groups * tq, tk))?
+        }
         None => scores,
     };
     let probs = softmax_last(&scores, kernels)?;
@@ -143,7 +145,14 @@ mod tests {
         let slow = rms_norm(&x, &scale, 1e-6, Kernels::Autograd).unwrap();
         let rms = ((1.0f32 + 4.0 + 9.0 + 16.0) / 4.0 + 1e-6).sqrt();
         let want = [1.0 / rms, 2.0 * 1.5 / rms, 3.0 * 0.5 / rms, 4.0 * 2.0 / rms];
-        for (a, b) in fast.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().zip(want) {
+        for (a, b) in fast
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .zip(want)
+        {
             assert!((a - b).abs() < 1e-6);
         }
         let diff = (fast - slow).unwrap().abs().unwrap().max_all().unwrap();
@@ -159,8 +168,18 @@ mod tests {
         let theta = [0.3f32, 0.7];
         let cos = t(&[theta[0].cos(), theta[1].cos()], &[1, 1, 2]);
         let sin = t(&[theta[0].sin(), theta[1].sin()], &[1, 1, 2]);
-        let fast = rope(&x, &cos, &sin, Kernels::Fast).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let slow = rope(&x, &cos, &sin, Kernels::Autograd).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let fast = rope(&x, &cos, &sin, Kernels::Fast)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let slow = rope(&x, &cos, &sin, Kernels::Autograd)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         // Pair (x0, x2) rotates by θ0, pair (x1, x3) by θ1.
         let want = [
             1.0 * theta[0].cos() - 3.0 * theta[0].sin(),
@@ -178,17 +197,49 @@ mod tests {
     #[test]
     fn grouped_attention_matches_repeated_kv() {
         let dev = Device::Cpu;
-        let q = Tensor::arange(0f32, 2.0 * 4.0 * 3.0 * 2.0, &dev).unwrap().reshape((2, 4, 3, 2)).unwrap().affine(0.05, -0.3).unwrap();
-        let k = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev).unwrap().reshape((2, 1, 5, 2)).unwrap().affine(-0.07, 0.2).unwrap();
-        let v = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev).unwrap().reshape((2, 1, 5, 2)).unwrap().affine(0.1, 0.0).unwrap();
-        let mask = key_padding_mask(&[vec![true; 5], vec![true, true, false, true, false]], &dev).unwrap();
+        let q = Tensor::arange(0f32, 2.0 * 4.0 * 3.0 * 2.0, &dev)
+            .unwrap()
+            .reshape((2, 4, 3, 2))
+            .unwrap()
+            .affine(0.05, -0.3)
+            .unwrap();
+        let k = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev)
+            .unwrap()
+            .reshape((2, 1, 5, 2))
+            .unwrap()
+            .affine(-0.07, 0.2)
+            .unwrap();
+        let v = Tensor::arange(0f32, 2.0 * 5.0 * 2.0, &dev)
+            .unwrap()
+            .reshape((2, 1, 5, 2))
+            .unwrap()
+            .affine(0.1, 0.0)
+            .unwrap();
+        let mask =
+            key_padding_mask(&[vec![true; 5], vec![true, true, false, true, false]], &dev).unwrap();
         let grouped = attention(&q, &k, &v, Some(&mask), 0.5, Kernels::Fast).unwrap();
         let kr = k.repeat((1, 4, 1, 1)).unwrap();
         let vr = v.repeat((1, 4, 1, 1)).unwrap();
-        let scores = (q.matmul(&kr.t().unwrap()).unwrap() * 0.5).unwrap().broadcast_add(&mask).unwrap();
+        let scores = (q.matmul(&kr.t().unwrap()).unwrap() * 0.5)
+            .unwrap()
+            .broadcast_add(&mask)
+            .unwrap();
         let probs = candle_nn::ops::softmax(&scores, D::Minus1).unwrap();
-        let naive = probs.matmul(&vr).unwrap().transpose(1, 2).unwrap().reshape((2, 3, 8)).unwrap();
-        let diff = (grouped - naive).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let naive = probs
+            .matmul(&vr)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((2, 3, 8))
+            .unwrap();
+        let diff = (grouped - naive)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-6, "{diff}");
     }
 }

@@ -31,7 +31,11 @@ fn images(t: &Tensor, name: &str) -> Result<Vec<PlanarImage>, ModelError> {
     let (t, h, w) = match dims.as_slice() {
         [_, 3, h, w] => (t, *h, *w),
         [_, h, w, 3] => (t.permute((0, 3, 1, 2))?.contiguous()?, *h, *w),
-        _ => return Err(input(format!("{name} has shape {dims:?}; expected [B, 3, H, W] or [B, H, W, 3]"))),
+        _ => {
+            return Err(input(format!(
+                "{name} has shape {dims:?}; expected [B, 3, H, W] or [B, H, W, 3]"
+            )))
+        }
     };
     let b = dims[0];
     let flat = t.flatten_all()?.to_vec1::<f32>()?;
@@ -51,14 +55,21 @@ fn images(t: &Tensor, name: &str) -> Result<Vec<PlanarImage>, ModelError> {
 
 fn rows_of(t: &Tensor, name: &str, b: usize) -> Result<Vec<Vec<f32>>, ModelError> {
     if t.dim(0)? != b {
-        return Err(input(format!("{name} has batch {} but the images have {b}", t.dim(0)?)));
+        return Err(input(format!(
+            "{name} has batch {} but the images have {b}",
+            t.dim(0)?
+        )));
     }
     let t = t.to_dtype(DType::F32)?.flatten_from(1)?;
     Ok(t.to_vec2::<f32>()?)
 }
 
 /// Converts a LeRobot batch to prepared rows for `spec`.
-pub fn rows_from_batch(spec: &ModelSpec, batch: &HashMap<String, Tensor>, seed: u64) -> Result<Vec<PreparedRow>, ModelError> {
+pub fn rows_from_batch(
+    spec: &ModelSpec,
+    batch: &HashMap<String, Tensor>,
+    seed: u64,
+) -> Result<Vec<PreparedRow>, ModelError> {
     let size = spec.image_size;
     let mut per_camera: Vec<Option<Vec<PlanarImage>>> = Vec::new();
     let mut b = None;
@@ -68,10 +79,17 @@ pub fn rows_from_batch(spec: &ModelSpec, batch: &HashMap<String, Tensor>, seed: 
             Some(t) => {
                 let imgs = images(t, &key)?;
                 if b.is_some_and(|b| b != imgs.len()) {
-                    return Err(input(format!("{key} has batch {} unlike the other cameras", imgs.len())));
+                    return Err(input(format!(
+                        "{key} has batch {} unlike the other cameras",
+                        imgs.len()
+                    )));
                 }
                 b = Some(imgs.len());
-                Some(imgs.iter().map(|i| resize_with_pad(i, size, size)).collect())
+                Some(
+                    imgs.iter()
+                        .map(|i| resize_with_pad(i, size, size))
+                        .collect(),
+                )
             }
             None => None,
         });
@@ -79,44 +97,75 @@ pub fn rows_from_batch(spec: &ModelSpec, batch: &HashMap<String, Tensor>, seed: 
     for key in batch.keys() {
         if let Some(cam) = key.strip_prefix(IMAGE_FEATURE_PREFIX) {
             if !spec.cameras.iter().any(|c| c == cam) {
-                return Err(input(format!("{key}: camera {cam} is not one of the model's {:?}", spec.cameras)));
+                return Err(input(format!(
+                    "{key}: camera {cam} is not one of the model's {:?}",
+                    spec.cameras
+                )));
             }
         }
     }
-    let state = batch.get(STATE_FEATURE).ok_or_else(|| input(format!("missing {STATE_FEATURE}")))?;
+    let state = batch
+        .get(STATE_FEATURE)
+        .ok_or_else(|| input(format!("missing {STATE_FEATURE}")))?;
     let b = b.unwrap_or(state.dim(0)?);
-    let tokens = batch.get(TOKENS).ok_or_else(|| input(format!("missing {TOKENS}")))?;
-    let tokens = rows_of(&tokens.to_dtype(DType::I64)?.to_dtype(DType::F64)?, TOKENS, b)?;
+    let tokens = batch
+        .get(TOKENS)
+        .ok_or_else(|| input(format!("missing {TOKENS}")))?;
+    let tokens = rows_of(
+        &tokens.to_dtype(DType::I64)?.to_dtype(DType::F64)?,
+        TOKENS,
+        b,
+    )?;
     let mask = match batch.get(TOKEN_MASK) {
         Some(m) => rows_of(&m.to_dtype(DType::F32)?, TOKEN_MASK, b)?,
         None => tokens.iter().map(|r| vec![1.0; r.len()]).collect(),
     };
     let states: Vec<Vec<Vec<f32>>> = if spec.state_tokens > 1 {
         let hist = batch.get(STATE_HISTORY).ok_or_else(|| {
-            input(format!("this checkpoint uses state history: give {STATE_HISTORY} [B, {}, S]", spec.state_tokens))
+            input(format!(
+                "this checkpoint uses state history: give {STATE_HISTORY} [B, {}, S]",
+                spec.state_tokens
+            ))
         })?;
         let dims = hist.dims3()?;
         if dims.0 != b || dims.1 != spec.state_tokens {
-            return Err(input(format!("{STATE_HISTORY} has shape {:?}, expected [{b}, {}, S]", hist.dims(), spec.state_tokens)));
+            return Err(input(format!(
+                "{STATE_HISTORY} has shape {:?}, expected [{b}, {}, S]",
+                hist.dims(),
+                spec.state_tokens
+            )));
         }
         hist.to_dtype(DType::F32)?.to_vec3::<f32>()?
     } else {
-        rows_of(state, STATE_FEATURE, b)?.into_iter().map(|s| vec![s]).collect()
+        rows_of(state, STATE_FEATURE, b)?
+            .into_iter()
+            .map(|s| vec![s])
+            .collect()
     };
     let hindsight: Vec<Option<Vec<PlanarImage>>> = spec
         .cameras
         .iter()
-        .map(|cam| batch.get(&format!("{HINDSIGHT_PREFIX}{cam}")).map(|t| images(t, cam)).transpose())
+        .map(|cam| {
+            batch
+                .get(&format!("{HINDSIGHT_PREFIX}{cam}"))
+                .map(|t| images(t, cam))
+                .transpose()
+        })
         .collect::<Result<_, _>>()?;
     let (h, ap) = (spec.chunk, spec.action_pad);
     let noise: Vec<Vec<f32>> = match batch.get(NOISE) {
         Some(n) => {
             if n.dims() != [b, h, ap] {
-                return Err(input(format!("noise has shape {:?}, expected [{b}, {h}, {ap}]", n.dims())));
+                return Err(input(format!(
+                    "noise has shape {:?}, expected [{b}, {h}, {ap}]",
+                    n.dims()
+                )));
             }
             rows_of(n, NOISE, b)?
         }
-        None => (0..b).map(|i| gaussian(seed.wrapping_add(i as u64), h * ap)).collect(),
+        None => (0..b)
+            .map(|i| gaussian(seed.wrapping_add(i as u64), h * ap))
+            .collect(),
     };
     let mut rows = Vec::with_capacity(b);
     for i in 0..b {
@@ -135,7 +184,10 @@ pub fn rows_from_batch(spec: &ModelSpec, batch: &HashMap<String, Tensor>, seed: 
             let extra: Vec<SlotInput> = hindsight
                 .iter()
                 .map(|hs| match hs {
-                    Some(h) => SlotInput::Image { pixels: Arc::new(h[i].clone()), hindsight: None },
+                    Some(h) => SlotInput::Image {
+                        pixels: Arc::new(h[i].clone()),
+                        hindsight: None,
+                    },
                     None => SlotInput::Missing,
                 })
                 .collect();
@@ -155,7 +207,9 @@ pub fn rows_from_batch(spec: &ModelSpec, batch: &HashMap<String, Tensor>, seed: 
         });
     }
     if spec.fusion() == Fusion::Stack {
-        return Err(input("frame-stacking checkpoints take their history from a session, not a single batch"));
+        return Err(input(
+            "frame-stacking checkpoints take their history from a session, not a single batch",
+        ));
     }
     Ok(rows)
 }

@@ -4,8 +4,9 @@
 //! `tokenizer.json` and identity normalisation statistics.
 
 use super::config::{
-    Feature, FeatureType, GemmaDims, HistoryConfig, ModelDims, OrderedFeatures, Pi0Config, VisionDims, ACTION_FEATURE,
-    CONFIG_FILE, DIMS_FILE, HISTORY_FILE, IMAGE_FEATURE_PREFIX, STATE_FEATURE, WEIGHTS_FILE,
+    Feature, FeatureType, GemmaDims, HistoryConfig, ModelDims, OrderedFeatures, Pi0Config,
+    VisionDims, ACTION_FEATURE, CONFIG_FILE, DIMS_FILE, HISTORY_FILE, IMAGE_FEATURE_PREFIX,
+    STATE_FEATURE, WEIGHTS_FILE,
 };
 use super::flow::gaussian;
 use super::normalize::{write_stats, Stats};
@@ -32,16 +33,56 @@ impl Preset {
     pub fn dims(self) -> ModelDims {
         match self {
             Self::Tiny => ModelDims {
-                vlm: GemmaDims { width: 64, depth: 2, mlp_dim: 96, num_heads: 8, num_kv_heads: 1, head_dim: 8 },
-                expert: GemmaDims { width: 32, depth: 2, mlp_dim: 80, num_heads: 8, num_kv_heads: 1, head_dim: 8 },
-                vision: VisionDims { hidden_size: 48, intermediate_size: 56, num_hidden_layers: 2, num_attention_heads: 4, patch_size: 8 },
+                vlm: GemmaDims {
+                    width: 64,
+                    depth: 2,
+                    mlp_dim: 96,
+                    num_heads: 8,
+                    num_kv_heads: 1,
+                    head_dim: 8,
+                },
+                expert: GemmaDims {
+                    width: 32,
+                    depth: 2,
+                    mlp_dim: 80,
+                    num_heads: 8,
+                    num_kv_heads: 1,
+                    head_dim: 8,
+                },
+                vision: VisionDims {
+                    hidden_size: 48,
+                    intermediate_size: 56,
+                    num_hidden_layers: 2,
+                    num_attention_heads: 4,
+                    patch_size: 8,
+                },
                 vocab_size: 1024,
                 image_size: 32,
             },
             Self::Small => ModelDims {
-                vlm: GemmaDims { width: 512, depth: 4, mlp_dim: 2048, num_heads: 8, num_kv_heads: 1, head_dim: 256 },
-                expert: GemmaDims { width: 256, depth: 4, mlp_dim: 1024, num_heads: 8, num_kv_heads: 1, head_dim: 256 },
-                vision: VisionDims { hidden_size: 384, intermediate_size: 1536, num_hidden_layers: 6, num_attention_heads: 6, patch_size: 14 },
+                vlm: GemmaDims {
+                    width: 512,
+                    depth: 4,
+                    mlp_dim: 2048,
+                    num_heads: 8,
+                    num_kv_heads: 1,
+                    head_dim: 256,
+                },
+                expert: GemmaDims {
+                    width: 256,
+                    depth: 4,
+                    mlp_dim: 1024,
+                    num_heads: 8,
+                    num_kv_heads: 1,
+                    head_dim: 256,
+                },
+                vision: VisionDims {
+                    hidden_size: 384,
+                    intermediate_size: 1536,
+                    num_hidden_layers: 6,
+                    num_attention_heads: 6,
+                    patch_size: 14,
+                },
                 vocab_size: 1024,
                 image_size: 224,
             },
@@ -85,11 +126,29 @@ impl MakeOptions {
             .cameras
             .iter()
             .map(|c| {
-                (format!("{IMAGE_FEATURE_PREFIX}{c}"), Feature { kind: FeatureType::Visual, shape: vec![3, s, s] })
+                (
+                    format!("{IMAGE_FEATURE_PREFIX}{c}"),
+                    Feature {
+                        kind: FeatureType::Visual,
+                        shape: vec![3, s, s],
+                    },
+                )
             })
             .collect();
-        inputs.push((STATE_FEATURE.into(), Feature { kind: FeatureType::State, shape: vec![self.state_dim] }));
-        let outputs = vec![(ACTION_FEATURE.into(), Feature { kind: FeatureType::Action, shape: vec![self.action_dim] })];
+        inputs.push((
+            STATE_FEATURE.into(),
+            Feature {
+                kind: FeatureType::State,
+                shape: vec![self.state_dim],
+            },
+        ));
+        let outputs = vec![(
+            ACTION_FEATURE.into(),
+            Feature {
+                kind: FeatureType::Action,
+                shape: vec![self.action_dim],
+            },
+        )];
         let mut rest = serde_json::Map::new();
         rest.insert("n_obs_steps".into(), 1.into());
         rest.insert("dtype".into(), "float32".into());
@@ -120,8 +179,9 @@ impl MakeOptions {
 
 /// FNV-1a of a name: a per-tensor seed independent of iteration order.
 fn name_hash(name: &str) -> u64 {
-    name.bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 /// Initial value of one parameter: norms at identity, biases zero, weights
@@ -141,7 +201,9 @@ fn init(spec: &ParamSpec, seed: u64, dims: &ModelDims) -> Vec<f32> {
     }
     let std = if name.ends_with("embed_tokens.weight") {
         1.0 / (dims.vlm.width as f64).sqrt()
-    } else if name.ends_with("position_embedding.weight") || name.ends_with("state_offset_embedding.weight") {
+    } else if name.ends_with("position_embedding.weight")
+        || name.ends_with("state_offset_embedding.weight")
+    {
         0.02
     } else {
         let fan_in: usize = spec.shape[1..].iter().product::<usize>().max(1);
@@ -154,7 +216,12 @@ fn init(spec: &ParamSpec, seed: u64, dims: &ModelDims) -> Vec<f32> {
 }
 
 /// Seeded random tensors for every parameter of `manifest`.
-pub fn random_weights(specs: &[ParamSpec], dims: &ModelDims, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>, ModelError> {
+pub fn random_weights(
+    specs: &[ParamSpec],
+    dims: &ModelDims,
+    seed: u64,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>, ModelError> {
     specs
         .iter()
         .map(|spec| {
@@ -165,21 +232,29 @@ pub fn random_weights(specs: &[ParamSpec], dims: &ModelDims, seed: u64, device: 
 }
 
 fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<(), ModelError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))?;
-    std::fs::write(path, text + "\n").map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))?;
+    std::fs::write(path, text + "\n")
+        .map_err(|e| ModelError::Io(path.display().to_string(), e.to_string()))
 }
 
 /// The manifest of a checkpoint made with these options.
 pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError> {
     let set = opts.history.sampling_set()?;
-    Ok(manifest(&opts.dims, &opts.history, opts.history.state_tokens(&set), (32, 32)))
+    Ok(manifest(
+        &opts.dims,
+        &opts.history,
+        opts.history.state_tokens(&set),
+        (32, 32),
+    ))
 }
 
 /// Writes config files, tokenizer and identity statistics (no weights).
 pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
     opts.dims.validate()?;
     opts.history.validate()?;
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io(dir.display().to_string(), e.to_string()))?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| ModelError::Io(dir.display().to_string(), e.to_string()))?;
     write_json(&dir.join(CONFIG_FILE), &opts.pi0_config())?;
     if !(opts.standard_dims && opts.dims == ModelDims::pi0()) {
         write_json(&dir.join(DIMS_FILE), &opts.dims)?;
@@ -188,8 +263,13 @@ pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> 
         write_json(&dir.join(HISTORY_FILE), &opts.history)?;
     }
     let tok = dir.join(TOKENIZER_FILE);
-    std::fs::write(&tok, byte_level_tokenizer_json()).map_err(|e| ModelError::Io(tok.display().to_string(), e.to_string()))?;
-    write_stats(dir, &Stats::identity(opts.state_dim), &Stats::identity(opts.action_dim))
+    std::fs::write(&tok, byte_level_tokenizer_json())
+        .map_err(|e| ModelError::Io(tok.display().to_string(), e.to_string()))?;
+    write_stats(
+        dir,
+        &Stats::identity(opts.state_dim),
+        &Stats::identity(opts.action_dim),
+    )
 }
 
 /// Writes a complete random checkpoint.

@@ -106,13 +106,20 @@ impl Normalizer {
     /// that, any `*normalizer_processor.safetensors`); identity when the
     /// checkpoint has none. `modes` are the feature modes from config.json's
     /// `normalization_mapping` (STATE, ACTION).
-    pub fn load(dir: &Path, state_dim: usize, action_dim: usize, modes: (&str, &str)) -> Result<Self, NormalizeError> {
+    pub fn load(
+        dir: &Path,
+        state_dim: usize,
+        action_dim: usize,
+        modes: (&str, &str),
+    ) -> Result<Self, NormalizeError> {
         let Some(file) = stats_file(dir)? else {
             return Ok(Self::identity());
         };
-        let tensors = candle_core::safetensors::load(&file, &Device::Cpu).map_err(|e| NormalizeError::Read {
-            path: file.display().to_string(),
-            reason: e.to_string(),
+        let tensors = candle_core::safetensors::load(&file, &Device::Cpu).map_err(|e| {
+            NormalizeError::Read {
+                path: file.display().to_string(),
+                reason: e.to_string(),
+            }
         })?;
         let state = read_stats(&tensors, "observation.state", modes.0)?;
         let action = read_stats(&tensors, "action", modes.1)?;
@@ -129,7 +136,11 @@ fn stats_file(dir: &Path) -> Result<Option<PathBuf>, NormalizeError> {
             path: pre.display().to_string(),
             reason: e.to_string(),
         })?;
-        let steps = json.get("steps").and_then(Value::as_array).cloned().unwrap_or_default();
+        let steps = json
+            .get("steps")
+            .and_then(Value::as_array)
+            .cloned()
+            .unwrap_or_default();
         for step in steps {
             let is_norm = step
                 .get("registry_name")
@@ -148,16 +159,20 @@ fn stats_file(dir: &Path) -> Result<Option<PathBuf>, NormalizeError> {
         .flatten()
         .map(|e| e.path())
         .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("policy_preprocessor") && n.ends_with("normalizer_processor.safetensors"))
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                n.starts_with("policy_preprocessor")
+                    && n.ends_with("normalizer_processor.safetensors")
+            })
         })
         .collect();
     found.sort();
     Ok(found.into_iter().next())
 }
 
-fn vec_of(tensors: &HashMap<String, Tensor>, key: &str) -> Result<Option<Vec<f32>>, NormalizeError> {
+fn vec_of(
+    tensors: &HashMap<String, Tensor>,
+    key: &str,
+) -> Result<Option<Vec<f32>>, NormalizeError> {
     let Some(t) = tensors.get(key) else {
         return Ok(None);
     };
@@ -168,17 +183,25 @@ fn vec_of(tensors: &HashMap<String, Tensor>, key: &str) -> Result<Option<Vec<f32
         .map_err(|e| NormalizeError::Invalid(format!("{key}: {e}")))
 }
 
-fn read_stats(tensors: &HashMap<String, Tensor>, feature: &str, mode: &str) -> Result<Stats, NormalizeError> {
+fn read_stats(
+    tensors: &HashMap<String, Tensor>,
+    feature: &str,
+    mode: &str,
+) -> Result<Stats, NormalizeError> {
     let get = |s: &str| vec_of(tensors, &format!("{feature}.{s}"));
     match mode {
         "IDENTITY" => Ok(Stats::Identity),
         "MEAN_STD" => match (get("mean")?, get("std")?) {
             (Some(mean), Some(std)) => Ok(Stats::MeanStd { mean, std }),
-            _ => Err(NormalizeError::Invalid(format!("{feature}: MEAN_STD needs {feature}.mean and {feature}.std"))),
+            _ => Err(NormalizeError::Invalid(format!(
+                "{feature}: MEAN_STD needs {feature}.mean and {feature}.std"
+            ))),
         },
         "MIN_MAX" => match (get("min")?, get("max")?) {
             (Some(min), Some(max)) => Ok(Stats::MinMax { min, max }),
-            _ => Err(NormalizeError::Invalid(format!("{feature}: MIN_MAX needs {feature}.min and {feature}.max"))),
+            _ => Err(NormalizeError::Invalid(format!(
+                "{feature}: MIN_MAX needs {feature}.min and {feature}.max"
+            ))),
         },
         other => Err(NormalizeError::Invalid(format!(
             "{feature}: normalisation mode {other} is not supported (IDENTITY, MEAN_STD, MIN_MAX)"
@@ -197,8 +220,14 @@ pub fn write_stats(dir: &Path, state: &Stats, action: &Stats) -> Result<(), supe
             _ => continue,
         };
         let n = mean.len();
-        tensors.insert(format!("{name}.mean"), Tensor::from_vec(mean, n, &Device::Cpu)?);
-        tensors.insert(format!("{name}.std"), Tensor::from_vec(std, n, &Device::Cpu)?);
+        tensors.insert(
+            format!("{name}.mean"),
+            Tensor::from_vec(mean, n, &Device::Cpu)?,
+        );
+        tensors.insert(
+            format!("{name}.std"),
+            Tensor::from_vec(std, n, &Device::Cpu)?,
+        );
     }
     if !tensors.is_empty() {
         candle_core::safetensors::save(&tensors, dir.join(file))?;
@@ -208,8 +237,11 @@ pub fn write_stats(dir: &Path, state: &Stats, action: &Stats) -> Result<(), supe
         "steps": [{"registry_name": "normalizer_processor", "config": {"eps": EPS}, "state_file": file}]
     });
     let path = dir.join(PREPROCESSOR_FILE);
-    std::fs::write(&path, serde_json::to_string_pretty(&steps).unwrap_or_default())
-        .map_err(|e| super::ModelError::Io(path.display().to_string(), e.to_string()))
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&steps).unwrap_or_default(),
+    )
+    .map_err(|e| super::ModelError::Io(path.display().to_string(), e.to_string()))
 }
 
 #[cfg(test)]

@@ -26,7 +26,16 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims(), "shapes differ");
     let a = a.to_dtype(DType::F32).unwrap();
     let b = b.to_dtype(DType::F32).unwrap();
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 /// LeRobot's prefix tensors hold masked slots and padding; ours only the
@@ -34,7 +43,12 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 /// (sequence on `dim`) for batch row `b`.
 fn valid_rows(t: &Tensor, mask: &Tensor, b: usize, dim: usize) -> Tensor {
     let m: Vec<u8> = mask.get(b).unwrap().to_vec1::<u8>().unwrap();
-    let idx: Vec<u32> = m.iter().enumerate().filter(|(_, &v)| v != 0).map(|(i, _)| i as u32).collect();
+    let idx: Vec<u32> = m
+        .iter()
+        .enumerate()
+        .filter(|(_, &v)| v != 0)
+        .map(|(i, _)| i as u32)
+        .collect();
     let idx = Tensor::from_vec(idx.clone(), idx.len(), &Device::Cpu).unwrap();
     t.get(b).unwrap().index_select(&idx, dim - 1).unwrap()
 }
@@ -46,7 +60,12 @@ struct Run {
 }
 
 fn run() -> Run {
-    let ckpt = LoadedCheckpoint::load(&fixture_dir().join("checkpoint"), &Device::Cpu, Kernels::Fast).expect("load");
+    let ckpt = LoadedCheckpoint::load(
+        &fixture_dir().join("checkpoint"),
+        &Device::Cpu,
+        Kernels::Fast,
+    )
+    .expect("load");
     Run {
         ckpt,
         inputs: load("inputs.safetensors"),
@@ -59,7 +78,11 @@ fn actions_match_lerobot() {
     let r = run();
     let rows = rows_from_batch(r.ckpt.model.spec(), &r.inputs, 0).unwrap();
     let mut trace = Trace::default();
-    let (actions, timing) = r.ckpt.model.sample_actions(&rows, Some(&mut trace)).unwrap();
+    let (actions, timing) = r
+        .ckpt
+        .model
+        .sample_actions(&rows, Some(&mut trace))
+        .unwrap();
     assert_eq!(timing.denoise_ms.len(), 10);
 
     // Where a divergence starts: prefix embeddings, then layer-0 K/V.
@@ -118,8 +141,14 @@ fn preprocessed_images_match_lerobot() {
 fn time_embedding_matches_lerobot() {
     let r = run();
     for k in 0..10 {
-        let t = r.expected[&format!("time_step_{k}")].to_vec1::<f32>().unwrap()[0];
-        let want = r.expected[&format!("time_emb_step_{k}")].get(0).unwrap().to_vec1::<f64>().unwrap();
+        let t = r.expected[&format!("time_step_{k}")]
+            .to_vec1::<f32>()
+            .unwrap()[0];
+        let want = r.expected[&format!("time_emb_step_{k}")]
+            .get(0)
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         let got = time_embedding(t, 32, 4e-3, 4.0);
         for (g, w) in got.iter().zip(&want) {
             assert_eq!(*g, *w as f32, "step {k}: f64 embedding rounded once");
@@ -130,7 +159,12 @@ fn time_embedding_matches_lerobot() {
 
 #[test]
 fn training_loss_matches_lerobot() {
-    let ckpt = LoadedCheckpoint::load(&fixture_dir().join("checkpoint"), &Device::Cpu, Kernels::Autograd).unwrap();
+    let ckpt = LoadedCheckpoint::load(
+        &fixture_dir().join("checkpoint"),
+        &Device::Cpu,
+        Kernels::Autograd,
+    )
+    .unwrap();
     let inputs = load("inputs.safetensors");
     let expected = load("expected.safetensors");
     let mut batch = inputs.clone();
@@ -141,7 +175,10 @@ fn training_loss_matches_lerobot() {
     let loss = ckpt.model.flow_loss(&rows, &actions, &times).unwrap();
     let want = expected["train_loss"].to_scalar::<f32>().unwrap();
     let got = loss.to_scalar::<f32>().unwrap();
-    assert!((got - want).abs() <= 1e-5 * want.abs().max(1.0), "loss {got} vs LeRobot {want}");
+    assert!(
+        (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+        "loss {got} vs LeRobot {want}"
+    );
 }
 
 #[test]
@@ -198,16 +235,22 @@ fn full_size_manifest_matches_lerobot() {
         .iter()
         .map(|e| {
             let name = canonical_name(e["name"].as_str().unwrap());
-            let shape = e["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+            let shape = e["shape"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap() as usize)
+                .collect();
             (name, shape)
         })
         .filter(|(n, _)| !is_unused(n))
         .collect();
     lerobot.sort();
-    let mut ours: Vec<(String, Vec<usize>)> = manifest(&ModelDims::pi0(), &HistoryConfig::default(), 1, (32, 32))
-        .into_iter()
-        .map(|p| (p.name, p.shape))
-        .collect();
+    let mut ours: Vec<(String, Vec<usize>)> =
+        manifest(&ModelDims::pi0(), &HistoryConfig::default(), 1, (32, 32))
+            .into_iter()
+            .map(|p| (p.name, p.shape))
+            .collect();
     ours.sort();
     assert_eq!(ours.len(), 776);
     assert_eq!(ours, lerobot);

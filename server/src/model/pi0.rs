@@ -14,7 +14,9 @@ use super::flow::{euler_dt, euler_times, time_embedding};
 use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
 use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
 use super::siglip::VisionTower;
-use super::weights::{Weights, WeightsError, EMBED_TOKENS, EXPERT, LANGUAGE, STATE_OFFSET_EMBEDDING};
+use super::weights::{
+    Weights, WeightsError, EMBED_TOKENS, EXPERT, LANGUAGE, STATE_OFFSET_EMBEDDING,
+};
 use crate::imaging::PlanarImage;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::Linear;
@@ -121,7 +123,11 @@ impl ModelSpec {
             Fusion::None | Fusion::Channels => c,
             Fusion::Slot => 2 * c,
             Fusion::Stack => {
-                let n = self.config.history.sampling_set().map_or(1, |s| s.with_zero().len());
+                let n = self
+                    .config
+                    .history
+                    .sampling_set()
+                    .map_or(1, |s| s.with_zero().len());
                 c * n
             }
         }
@@ -146,11 +152,19 @@ pub struct Pi0Model {
 }
 
 fn head(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
-    Ok(linear(w.get(&format!("{name}.weight"))?, Some(w.get(&format!("{name}.bias"))?)))
+    Ok(linear(
+        w.get(&format!("{name}.weight"))?,
+        Some(w.get(&format!("{name}.bias"))?),
+    ))
 }
 
 impl Pi0Model {
-    pub fn new(spec: ModelSpec, w: &Weights, kernels: Kernels, device: &Device) -> std::result::Result<Self, WeightsError> {
+    pub fn new(
+        spec: ModelSpec,
+        w: &Weights,
+        kernels: Kernels,
+        device: &Device,
+    ) -> std::result::Result<Self, WeightsError> {
         let dims = spec.config.dims;
         Ok(Self {
             vision: VisionTower::new(w, &dims, kernels)?,
@@ -212,7 +226,11 @@ impl Pi0Model {
     }
 
     /// Image tokens `[N, P, vlm_width]` (vision tower + projector).
-    pub fn encode_images(&self, images: &[&PlanarImage], hindsight: Option<&[&PlanarImage]>) -> Result<Tensor> {
+    pub fn encode_images(
+        &self,
+        images: &[&PlanarImage],
+        hindsight: Option<&[&PlanarImage]>,
+    ) -> Result<Tensor> {
         let px = self.pixel_batch(images)?;
         let hs = match hindsight {
             Some(h) if self.vision.uses_hindsight() => Some(self.pixel_batch(h)?),
@@ -225,11 +243,23 @@ impl Pi0Model {
     fn encode_slots(&self, rows: &[PreparedRow]) -> Result<Vec<Vec<Option<Tensor>>>> {
         let zero = PlanarImage::zeros(3, self.spec.image_size, self.spec.image_size);
         let with_hindsight = self.vision.uses_hindsight()
-            && rows.iter().flat_map(|r| &r.slots).any(|s| matches!(s, SlotInput::Image { hindsight: Some(_), .. }));
+            && rows.iter().flat_map(|r| &r.slots).any(|s| {
+                matches!(
+                    s,
+                    SlotInput::Image {
+                        hindsight: Some(_),
+                        ..
+                    }
+                )
+            });
         let mut pixels: Vec<&PlanarImage> = Vec::new();
         let mut hindsight: Vec<&PlanarImage> = Vec::new();
         for slot in rows.iter().flat_map(|r| &r.slots) {
-            if let SlotInput::Image { pixels: p, hindsight: h } = slot {
+            if let SlotInput::Image {
+                pixels: p,
+                hindsight: h,
+            } = slot
+            {
                 pixels.push(p);
                 if with_hindsight {
                     hindsight.push(h.as_deref().unwrap_or(&zero));
@@ -264,12 +294,23 @@ impl Pi0Model {
     /// The prefix `[B, Lmax, width]` of valid tokens only (missing cameras
     /// and language padding are dropped: they never influence valid tokens
     /// or positions), per-row valid lengths, and the padding flags.
-    fn embed_prefix(&self, rows: &[PreparedRow], slot_tokens: &[Vec<Option<Tensor>>]) -> Result<(Tensor, Vec<usize>)> {
+    fn embed_prefix(
+        &self,
+        rows: &[PreparedRow],
+        slot_tokens: &[Vec<Option<Tensor>>],
+    ) -> Result<(Tensor, Vec<usize>)> {
         let mut parts = Vec::with_capacity(rows.len());
         for (row, slots) in rows.iter().zip(slot_tokens) {
             let mut pieces: Vec<Tensor> = slots.iter().flatten().cloned().collect();
-            if row.tokens.iter().any(|&t| t as usize >= self.spec.config.dims.vocab_size) {
-                candle_core::bail!("token id out of range for vocab size {}", self.spec.config.dims.vocab_size);
+            if row
+                .tokens
+                .iter()
+                .any(|&t| t as usize >= self.spec.config.dims.vocab_size)
+            {
+                candle_core::bail!(
+                    "token id out of range for vocab size {}",
+                    self.spec.config.dims.vocab_size
+                );
             }
             if !row.tokens.is_empty() {
                 let ids = Tensor::from_vec(row.tokens.clone(), row.tokens.len(), &self.device)?;
@@ -296,11 +337,17 @@ impl Pi0Model {
         let mut data = vec![0f32; rows.len() * ns * pad];
         for (b, row) in rows.iter().enumerate() {
             if row.states.len() != ns {
-                candle_core::bail!("row {b} has {} states, the model takes {ns}", row.states.len());
+                candle_core::bail!(
+                    "row {b} has {} states, the model takes {ns}",
+                    row.states.len()
+                );
             }
             for (i, s) in row.states.iter().enumerate() {
                 if s.len() > pad {
-                    candle_core::bail!("state has {} values, more than max_state_dim {pad}", s.len());
+                    candle_core::bail!(
+                        "state has {} values, more than max_state_dim {pad}",
+                        s.len()
+                    );
                 }
                 let at = (b * ns + i) * pad;
                 data[at..at + s.len()].copy_from_slice(s);
@@ -325,7 +372,10 @@ impl Pi0Model {
         }
         let time = Tensor::from_vec(emb, (b, 1, we), &self.device)?.broadcast_as((b, h, we))?;
         let a = apply(&self.action_in_proj, x)?;
-        let hid = apply(&self.action_time_mlp_in, &Tensor::cat(&[&a, &time], D::Minus1)?)?;
+        let hid = apply(
+            &self.action_time_mlp_in,
+            &Tensor::cat(&[&a, &time], D::Minus1)?,
+        )?;
         apply(&self.action_time_mlp_out, &silu(&hid)?)
     }
 
@@ -364,11 +414,18 @@ impl Pi0Model {
         // position; it is masked anyway.
         let pos: Vec<Vec<u32>> = lens
             .iter()
-            .map(|&l| (0..max).map(|i| i.min(l.saturating_sub(1)) as u32).collect())
+            .map(|&l| {
+                (0..max)
+                    .map(|i| i.min(l.saturating_sub(1)) as u32)
+                    .collect()
+            })
             .collect();
         let (cos, sin) = self.rope.tables(&pos, &self.device)?;
         let mask = self.prefix_mask(&lens, 0)?;
-        let kv = self.vlm.forward(&prefix, &cos, &sin, Past::None, mask.as_ref(), false)?.kv;
+        let kv = self
+            .vlm
+            .forward(&prefix, &cos, &sin, Past::None, mask.as_ref(), false)?
+            .kv;
         if let Some(tr) = trace {
             tr.prefix_embeddings = Some(prefix);
             tr.prefix_kv_layer0 = kv.first().cloned();
@@ -387,29 +444,50 @@ impl Pi0Model {
         let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
         let states = self.embed_states(rows)?;
         let ns = states.dim(1)?;
-        let (cos, sin) = self.rope.tables(&Self::positions(&lens, ns), &self.device)?;
+        let (cos, sin) = self
+            .rope
+            .tables(&Self::positions(&lens, ns), &self.device)?;
         let mask = self.prefix_mask(&lens, ns)?;
         let segs = [prefix_kv];
-        let state_kv = self.expert.forward(&states, &cos, &sin, Past::Segments(&segs), mask.as_ref(), false)?.kv;
+        let state_kv = self
+            .expert
+            .forward(
+                &states,
+                &cos,
+                &sin,
+                Past::Segments(&segs),
+                mask.as_ref(),
+                false,
+            )?
+            .kv;
         let [prefix_kv] = segs;
         Ok((prefix_kv, state_kv, lens))
     }
 
     /// Denoised actions `[B, chunk, max_action_dim]` (normalised, padded).
-    pub fn sample_actions(&self, rows: &[PreparedRow], mut trace: Option<&mut Trace>) -> Result<(Tensor, ModelTiming)> {
+    pub fn sample_actions(
+        &self,
+        rows: &[PreparedRow],
+        mut trace: Option<&mut Trace>,
+    ) -> Result<(Tensor, ModelTiming)> {
         let mut timing = ModelTiming::default();
         let start = Instant::now();
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
         for (i, row) in rows.iter().enumerate() {
             if row.noise.len() != h * ap {
-                candle_core::bail!("row {i} noise has {} values, expected {}", row.noise.len(), h * ap);
+                candle_core::bail!(
+                    "row {i} noise has {} values, expected {}",
+                    row.noise.len(),
+                    h * ap
+                );
             }
         }
         let slot_tokens = self.encode_slots(rows)?;
         timing.vision_ms = start.elapsed().as_secs_f64() * 1e3;
         let prefix_start = Instant::now();
-        let (prefix_kv, state_kv, lens) = self.cache_context(rows, &slot_tokens, trace.as_deref_mut())?;
+        let (prefix_kv, state_kv, lens) =
+            self.cache_context(rows, &slot_tokens, trace.as_deref_mut())?;
         timing.prefix_ms = prefix_start.elapsed().as_secs_f64() * 1e3;
         let ns = self.spec.state_tokens;
         let buffers: Vec<KvBuffer> = prefix_kv
@@ -419,7 +497,9 @@ impl Pi0Model {
             .collect::<Result<_>>()?;
         drop(prefix_kv);
         let starts: Vec<usize> = lens.iter().map(|l| l + ns).collect();
-        let (cos, sin) = self.rope.tables(&Self::positions(&starts, h), &self.device)?;
+        let (cos, sin) = self
+            .rope
+            .tables(&Self::positions(&starts, h), &self.device)?;
         let mask = self.prefix_mask(&lens, ns + h)?;
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
         let mut x = Tensor::from_vec(noise, (b, h, ap), &self.device)?;
@@ -427,7 +507,14 @@ impl Pi0Model {
         for t in euler_times(self.spec.steps) {
             let step = Instant::now();
             let tokens = self.embed_actions(&x, &vec![t; b])?;
-            let out = self.expert.forward(&tokens, &cos, &sin, Past::Buffer(&buffers), mask.as_ref(), true)?;
+            let out = self.expert.forward(
+                &tokens,
+                &cos,
+                &sin,
+                Past::Buffer(&buffers),
+                mask.as_ref(),
+                true,
+            )?;
             let hidden = out.hidden.expect("hidden requested");
             let v = apply(&self.action_out_proj, &hidden)?;
             x = (x + (&v * dt)?)?;
@@ -444,7 +531,12 @@ impl Pi0Model {
     /// mean of `(v − (ε − a))²` over the first `action_dim` dims. The suffix
     /// (state tokens, then action tokens) runs as one pass in which state
     /// tokens do not see the actions: the joint forward of LeRobot.
-    pub fn flow_loss(&self, rows: &[PreparedRow], actions: &Tensor, times: &[f32]) -> Result<Tensor> {
+    pub fn flow_loss(
+        &self,
+        rows: &[PreparedRow],
+        actions: &Tensor,
+        times: &[f32],
+    ) -> Result<Tensor> {
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
@@ -460,7 +552,9 @@ impl Pi0Model {
         let states = self.embed_states(rows)?;
         let ns = states.dim(1)?;
         let suffix = Tensor::cat(&[&states, &self.embed_actions(&x_t, times)?], 1)?;
-        let (cos, sin) = self.rope.tables(&Self::positions(&lens, ns + h), &self.device)?;
+        let (cos, sin) = self
+            .rope
+            .tables(&Self::positions(&lens, ns + h), &self.device)?;
         // [B, 1, ns + h, max + ns + h]: padding keys masked for every row,
         // action keys masked for state-token rows.
         let total = max + ns + h;
@@ -478,7 +572,14 @@ impl Pi0Model {
         }
         let mask = Tensor::from_vec(m, (b, 1, ns + h, total), &self.device)?;
         let segs = [prefix_kv];
-        let out = self.expert.forward(&suffix, &cos, &sin, Past::Segments(&segs), Some(&mask), true)?;
+        let out = self.expert.forward(
+            &suffix,
+            &cos,
+            &sin,
+            Past::Segments(&segs),
+            Some(&mask),
+            true,
+        )?;
         let hidden = out.hidden.expect("hidden requested").narrow(1, ns, h)?;
         let v = apply(&self.action_out_proj, &hidden)?;
         let ad = self.spec.action_dim;

@@ -42,11 +42,17 @@ pub struct VisionTower {
 }
 
 fn lin(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
-    Ok(linear(w.get(&format!("{name}.weight"))?, Some(w.get(&format!("{name}.bias"))?)))
+    Ok(linear(
+        w.get(&format!("{name}.weight"))?,
+        Some(w.get(&format!("{name}.bias"))?),
+    ))
 }
 
 fn norm(w: &Weights, name: &str) -> std::result::Result<(Tensor, Tensor), WeightsError> {
-    Ok((w.get(&format!("{name}.weight"))?, w.get(&format!("{name}.bias"))?))
+    Ok((
+        w.get(&format!("{name}.weight"))?,
+        w.get(&format!("{name}.bias"))?,
+    ))
 }
 
 fn candle_err(name: &str) -> impl Fn(candle_core::Error) -> WeightsError + '_ {
@@ -57,7 +63,11 @@ fn candle_err(name: &str) -> impl Fn(candle_core::Error) -> WeightsError + '_ {
 }
 
 impl VisionTower {
-    pub fn new(w: &Weights, dims: &ModelDims, kernels: Kernels) -> std::result::Result<Self, WeightsError> {
+    pub fn new(
+        w: &Weights,
+        dims: &ModelDims,
+        kernels: Kernels,
+    ) -> std::result::Result<Self, WeightsError> {
         let v = &dims.vision;
         let name = format!("{VISION}.embeddings.patch_embedding.weight");
         let conv = w.get(&name)?; // [hidden, C, p, p]
@@ -138,19 +148,27 @@ impl VisionTower {
     pub fn forward(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
         let (n, _, s, _) = images.dims4()?;
         if s != self.image_size {
-            candle_core::bail!("vision input is {s}px, the model expects {}px", self.image_size);
+            candle_core::bail!(
+                "vision input is {s}px, the model expects {}px",
+                self.image_size
+            );
         }
-        let mut x = self.patches(images)?.broadcast_matmul(&self.patch_rgb.t()?)?;
+        let mut x = self
+            .patches(images)?
+            .broadcast_matmul(&self.patch_rgb.t()?)?;
         if let (Some(w), Some(h)) = (&self.patch_hindsight, hindsight) {
             x = (x + self.patches(h)?.broadcast_matmul(&w.t()?)?)?;
         }
-        let mut x = x.broadcast_add(&self.patch_bias)?.broadcast_add(&self.position)?;
+        let mut x = x
+            .broadcast_add(&self.patch_bias)?
+            .broadcast_add(&self.position)?;
         let k = self.kernels;
         let (_, tokens, hidden) = x.dims3()?;
         let head_dim = hidden / self.heads;
         let scale = (head_dim as f64).powf(-0.5);
         let split = |t: Tensor| -> Result<Tensor> {
-            t.reshape((n, tokens, self.heads, head_dim))?.transpose(1, 2)
+            t.reshape((n, tokens, self.heads, head_dim))?
+                .transpose(1, 2)
         };
         for layer in &self.layers {
             let h = layer_norm(&x, &layer.ln1.0, &layer.ln1.1, LN_EPS, k)?;

@@ -13,7 +13,8 @@ pub const LANGUAGE: &str = "paligemma_with_expert.paligemma.model.language_model
 pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
 pub const VLM_LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
-pub const EMBED_TOKENS: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+pub const EMBED_TOKENS: &str =
+    "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 /// FibVLA: one learned embedding per offset of K', added to the state tokens.
 pub const STATE_OFFSET_EMBEDDING: &str = "state_offset_embedding.weight";
 pub const PATCH_EMBEDDING: &str =
@@ -34,10 +35,7 @@ pub enum WeightsError {
     #[error("unexpected tensor {name} {shape:?}: not a pi0/FibVLA parameter for these dims")]
     Unexpected { name: String, shape: Vec<usize> },
     #[error("{count} problems loading the checkpoint:\n  {}", .problems.join("\n  "))]
-    Many {
-        count: usize,
-        problems: Vec<String>,
-    },
+    Many { count: usize, problems: Vec<String> },
     #[error("tensor op failed while loading {name}: {source}")]
     Candle {
         name: String,
@@ -72,14 +70,31 @@ pub fn patch_channels(history: &HistoryConfig) -> usize {
 /// Every parameter the model reads, with its shape (PI0_LEROBOT.md §11.2),
 /// plus the FibVLA extensions the history config enables. `pad` is
 /// max_state_dim / max_action_dim (32).
-pub fn manifest(dims: &ModelDims, history: &HistoryConfig, state_tokens: usize, pad: (usize, usize)) -> Vec<ParamSpec> {
+pub fn manifest(
+    dims: &ModelDims,
+    history: &HistoryConfig,
+    state_tokens: usize,
+    pad: (usize, usize),
+) -> Vec<ParamSpec> {
     let mut out = Vec::new();
     let vis = &dims.vision;
     let (h, f) = (vis.hidden_size, vis.intermediate_size);
     let p = vis.patch_size;
-    push(&mut out, format!("{VISION}.embeddings.patch_embedding.weight"), &[h, patch_channels(history), p, p]);
-    push(&mut out, format!("{VISION}.embeddings.patch_embedding.bias"), &[h]);
-    push(&mut out, format!("{VISION}.embeddings.position_embedding.weight"), &[dims.patches_per_image(), h]);
+    push(
+        &mut out,
+        format!("{VISION}.embeddings.patch_embedding.weight"),
+        &[h, patch_channels(history), p, p],
+    );
+    push(
+        &mut out,
+        format!("{VISION}.embeddings.patch_embedding.bias"),
+        &[h],
+    );
+    push(
+        &mut out,
+        format!("{VISION}.embeddings.position_embedding.weight"),
+        &[dims.patches_per_image(), h],
+    );
     for i in 0..vis.num_hidden_layers {
         let l = format!("{VISION}.encoder.layers.{i}");
         for n in ["layer_norm1", "layer_norm2"] {
@@ -97,22 +112,58 @@ pub fn manifest(dims: &ModelDims, history: &HistoryConfig, state_tokens: usize, 
     }
     push(&mut out, format!("{VISION}.post_layernorm.weight"), &[h]);
     push(&mut out, format!("{VISION}.post_layernorm.bias"), &[h]);
-    push(&mut out, format!("{PROJECTOR}.weight"), &[dims.vlm.width, h]);
+    push(
+        &mut out,
+        format!("{PROJECTOR}.weight"),
+        &[dims.vlm.width, h],
+    );
     push(&mut out, format!("{PROJECTOR}.bias"), &[dims.vlm.width]);
-    push(&mut out, EMBED_TOKENS.to_string(), &[dims.vocab_size, dims.vlm.width]);
+    push(
+        &mut out,
+        EMBED_TOKENS.to_string(),
+        &[dims.vocab_size, dims.vlm.width],
+    );
     for (prefix, g) in [(LANGUAGE, &dims.vlm), (EXPERT, &dims.expert)] {
         let w = g.width;
         for i in 0..g.depth {
             let l = format!("{prefix}.layers.{i}");
             push(&mut out, format!("{l}.input_layernorm.weight"), &[w]);
-            push(&mut out, format!("{l}.post_attention_layernorm.weight"), &[w]);
-            push(&mut out, format!("{l}.self_attn.q_proj.weight"), &[g.num_heads * g.head_dim, w]);
-            push(&mut out, format!("{l}.self_attn.k_proj.weight"), &[g.num_kv_heads * g.head_dim, w]);
-            push(&mut out, format!("{l}.self_attn.v_proj.weight"), &[g.num_kv_heads * g.head_dim, w]);
-            push(&mut out, format!("{l}.self_attn.o_proj.weight"), &[w, g.num_heads * g.head_dim]);
-            push(&mut out, format!("{l}.mlp.gate_proj.weight"), &[g.mlp_dim, w]);
+            push(
+                &mut out,
+                format!("{l}.post_attention_layernorm.weight"),
+                &[w],
+            );
+            push(
+                &mut out,
+                format!("{l}.self_attn.q_proj.weight"),
+                &[g.num_heads * g.head_dim, w],
+            );
+            push(
+                &mut out,
+                format!("{l}.self_attn.k_proj.weight"),
+                &[g.num_kv_heads * g.head_dim, w],
+            );
+            push(
+                &mut out,
+                format!("{l}.self_attn.v_proj.weight"),
+                &[g.num_kv_heads * g.head_dim, w],
+            );
+            push(
+                &mut out,
+                format!("{l}.self_attn.o_proj.weight"),
+                &[w, g.num_heads * g.head_dim],
+            );
+            push(
+                &mut out,
+                format!("{l}.mlp.gate_proj.weight"),
+                &[g.mlp_dim, w],
+            );
             push(&mut out, format!("{l}.mlp.up_proj.weight"), &[g.mlp_dim, w]);
-            push(&mut out, format!("{l}.mlp.down_proj.weight"), &[w, g.mlp_dim]);
+            push(
+                &mut out,
+                format!("{l}.mlp.down_proj.weight"),
+                &[w, g.mlp_dim],
+            );
         }
         push(&mut out, format!("{prefix}.norm.weight"), &[w]);
     }
@@ -129,7 +180,11 @@ pub fn manifest(dims: &ModelDims, history: &HistoryConfig, state_tokens: usize, 
         push(&mut out, format!("{name}.bias"), &[o]);
     }
     if history.state_history {
-        push(&mut out, STATE_OFFSET_EMBEDDING.to_string(), &[state_tokens, we]);
+        push(
+            &mut out,
+            STATE_OFFSET_EMBEDDING.to_string(),
+            &[state_tokens, we],
+        );
     }
     out
 }
@@ -191,7 +246,11 @@ impl Weights {
     /// unexpected tensor at once. A 3-channel patch embedding loads into a
     /// channel-fusion model with zero weights for the hindsight channels
     /// (so a pi0 checkpoint gives pi0's actions).
-    pub fn load(path: &Path, expected: &[ParamSpec], device: &Device) -> Result<Self, WeightsError> {
+    pub fn load(
+        path: &Path,
+        expected: &[ParamSpec],
+        device: &Device,
+    ) -> Result<Self, WeightsError> {
         let raw = candle_core::safetensors::load(path, device).map_err(|e| WeightsError::Read {
             path: path.display().to_string(),
             reason: e.to_string(),
@@ -236,10 +295,12 @@ impl Weights {
                 });
                 continue;
             }
-            let t = t.to_dtype(DType::F32).map_err(|source| WeightsError::Candle {
-                name: spec.name.clone(),
-                source,
-            })?;
+            let t = t
+                .to_dtype(DType::F32)
+                .map_err(|source| WeightsError::Candle {
+                    name: spec.name.clone(),
+                    source,
+                })?;
             out.insert(spec.name.clone(), t);
         }
         let mut leftovers: BTreeMap<String, Vec<usize>> = BTreeMap::new();
@@ -262,7 +323,11 @@ impl Weights {
 
 /// A 3-input-channel patch embedding where 6 are expected: append zero
 /// weights for the hindsight channels.
-fn widen_patch_embedding(name: &str, t: Tensor, expected: &[usize]) -> Result<Tensor, WeightsError> {
+fn widen_patch_embedding(
+    name: &str,
+    t: Tensor,
+    expected: &[usize],
+) -> Result<Tensor, WeightsError> {
     if name != PATCH_EMBEDDING || expected.get(1) != Some(&6) || t.dims().get(1) != Some(&3) {
         return Ok(t);
     }
@@ -281,9 +346,15 @@ mod tests {
 
     #[test]
     fn canonical_names() {
-        assert_eq!(canonical_name("model.state_proj.weight"), "state_proj.weight");
+        assert_eq!(
+            canonical_name("model.state_proj.weight"),
+            "state_proj.weight"
+        );
         assert_eq!(canonical_name("state_proj.weight"), "state_proj.weight");
-        assert_eq!(canonical_name("model.time_mlp_in.bias"), "action_time_mlp_in.bias");
+        assert_eq!(
+            canonical_name("model.time_mlp_in.bias"),
+            "action_time_mlp_in.bias"
+        );
     }
 
     #[test]

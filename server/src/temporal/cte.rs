@@ -49,7 +49,9 @@ pub enum CteError {
         value: String,
         why: &'static str,
     },
-    #[error("cte.split {split:?} does not fit {pairs} pairs: need mid_start <= far_start <= {pairs}")]
+    #[error(
+        "cte.split {split:?} does not fit {pairs} pairs: need mid_start <= far_start <= {pairs}"
+    )]
     BadSplit { split: Vec<usize>, pairs: usize },
     #[error("CTE needs {expected} frames (|K'|), got {got}")]
     FrameCount { expected: usize, got: usize },
@@ -248,7 +250,13 @@ mod tests {
     /// (frames are newest first) lights its old and new positions.
     fn single_motion(pairs: usize, moved_pair: usize) -> Vec<Vec<f32>> {
         (0..=pairs)
-            .map(|i| if i <= moved_pair { square_at(8, 8) } else { square_at(2, 2) })
+            .map(|i| {
+                if i <= moved_pair {
+                    square_at(8, 8)
+                } else {
+                    square_at(2, 2)
+                }
+            })
             .collect()
     }
 
@@ -264,8 +272,15 @@ mod tests {
             let out = hindsight(&refs, H, W, &cfg).unwrap();
             let expected = (cfg.tau - n as f32 * cfg.delta).max(0.0);
             let r = out.plane(0);
-            assert!((r[9 * W + 9] - expected).abs() < 1e-6, "pair {n}: {}", r[9 * W + 9]);
-            assert!((r[3 * W + 3] - expected).abs() < 1e-6, "old position, pair {n}");
+            assert!(
+                (r[9 * W + 9] - expected).abs() < 1e-6,
+                "pair {n}: {}",
+                r[9 * W + 9]
+            );
+            assert!(
+                (r[3 * W + 3] - expected).abs() < 1e-6,
+                "old position, pair {n}"
+            );
             assert_eq!(r[0], 0.0, "background");
             assert!(out.plane(1).iter().chain(out.plane(2)).all(|&v| v == 0.0));
         }
@@ -277,14 +292,28 @@ mod tests {
         let cfg = CteConfig::default();
         let ranges = cfg.ranges(8).unwrap();
         assert_eq!((ranges.mid_start, ranges.far_start), (3, 6));
-        for (pair, channel, age) in [(0, 0, 0), (2, 0, 2), (3, 1, 0), (5, 1, 2), (6, 2, 0), (7, 2, 1)] {
+        for (pair, channel, age) in [
+            (0, 0, 0),
+            (2, 0, 2),
+            (3, 1, 0),
+            (5, 1, 2),
+            (6, 2, 0),
+            (7, 2, 1),
+        ] {
             let frames = single_motion(8, pair);
             let refs: Vec<&[f32]> = frames.iter().map(|f| f.as_slice()).collect();
             let out = hindsight(&refs, H, W, &cfg).unwrap();
             for c in 0..3 {
                 let v = out.plane(c)[9 * W + 9];
-                let want = if c == channel { cfg.tau - age as f32 * cfg.delta } else { 0.0 };
-                assert!((v - want).abs() < 1e-6, "pair {pair} channel {c}: {v} != {want}");
+                let want = if c == channel {
+                    cfg.tau - age as f32 * cfg.delta
+                } else {
+                    0.0
+                };
+                assert!(
+                    (v - want).abs() < 1e-6,
+                    "pair {pair} channel {c}: {v} != {want}"
+                );
             }
         }
     }
@@ -292,7 +321,12 @@ mod tests {
     #[test]
     fn recent_motion_overrides_older_in_a_range() {
         // Motion in pair 2 and pair 0 of one range: pair 0 wins (τ).
-        let frames = [square_at(8, 8), square_at(5, 5), square_at(5, 5), square_at(2, 2)];
+        let frames = [
+            square_at(8, 8),
+            square_at(5, 5),
+            square_at(5, 5),
+            square_at(2, 2),
+        ];
         let refs: Vec<&[f32]> = frames.iter().map(|f| f.as_slice()).collect();
         let cfg = CteConfig {
             split: vec![3, 3],

@@ -30,11 +30,7 @@ pub enum SamplingScheme {
         allow_violation: bool,
     },
     /// `1..=short`, then `short + stride·j` for j = 1..=long.
-    LongShort {
-        short: u32,
-        stride: u32,
-        long: u32,
-    },
+    LongShort { short: u32, stride: u32, long: u32 },
     /// `1..=window`: a continuous window (TraceVLA / HiF-VLA style).
     Dense { window: u32 },
     /// No history: plain pi0.

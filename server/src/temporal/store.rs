@@ -152,8 +152,14 @@ mod tests {
     fn rejects_duplicates_and_out_of_order() {
         let mut s = StepStore::new();
         s.push(3, 'a').unwrap();
-        assert_eq!(s.push(3, 'b'), Err(StepError::Duplicate { step: 3, last: 3 }));
-        assert_eq!(s.push(2, 'b'), Err(StepError::OutOfOrder { step: 2, last: 3 }));
+        assert_eq!(
+            s.push(3, 'b'),
+            Err(StepError::Duplicate { step: 3, last: 3 })
+        );
+        assert_eq!(
+            s.push(2, 'b'),
+            Err(StepError::OutOfOrder { step: 2, last: 3 })
+        );
         assert!(s.push(3, 'b').unwrap_err().to_string().contains("step 3"));
         s.push(7, 'c').unwrap();
         assert_eq!(s.len(), 2);

@@ -1,0 +1,4 @@
+//! The `fibvla` command line: one module per subcommand.
+
+pub mod model_tools;
+pub mod sampling;

@@ -1,0 +1,126 @@
+//! `fibvla make-checkpoint` and `fibvla infer`.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use clap::Args;
+use fibvla::model::config::{HistoryConfig, HISTORY_PRESETS};
+use fibvla::model::lerobot::rows_from_batch;
+use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
+use fibvla::model::{Kernels, LoadedCheckpoint};
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct MakeArgs {
+    /// Model size.
+    #[arg(long, value_enum, default_value = "tiny")]
+    pub preset: Preset,
+    /// Seed of the random weights (same seed, same checkpoint).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output directory (LeRobot layout).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 8)]
+    pub state_dim: usize,
+    #[arg(long, default_value_t = 7)]
+    pub action_dim: usize,
+    /// Camera names, in slot order.
+    #[arg(long, value_delimiter = ',', default_value = "image,wrist_image")]
+    pub cameras: Vec<String>,
+    /// Actions per chunk.
+    #[arg(long, default_value_t = 50)]
+    pub chunk: usize,
+    /// History: a preset (none, fibvla, fibvla-slot, wo-cte, wo-sampling,
+    /// logarithmic, long-short, dense10) or a fibvla.json file.
+    #[arg(long, default_value = "none")]
+    pub history: String,
+}
+
+pub fn history_from_arg(arg: &str) -> Result<HistoryConfig> {
+    if let Some(h) = HistoryConfig::preset(arg) {
+        return Ok(h);
+    }
+    let text = std::fs::read_to_string(arg).with_context(|| {
+        format!(
+            "--history {arg:?} is neither a preset ({}) nor a readable file",
+            HISTORY_PRESETS.join(", ")
+        )
+    })?;
+    let h: HistoryConfig = serde_json::from_str(&text).with_context(|| format!("parsing {arg}"))?;
+    h.validate()?;
+    Ok(h)
+}
+
+pub fn make(args: MakeArgs) -> Result<()> {
+    let mut opts = MakeOptions::new(args.preset, args.seed);
+    if args.cameras.is_empty() || args.cameras.iter().any(|c| c.is_empty()) {
+        bail!("--cameras needs at least one non-empty name");
+    }
+    if args.state_dim == 0 || args.state_dim > 32 || args.action_dim == 0 || args.action_dim > 32 {
+        bail!("--state-dim and --action-dim must be within 1..=32 (pi0 pads to 32)");
+    }
+    if args.chunk == 0 {
+        bail!("--chunk must be at least 1");
+    }
+    opts.cameras = args.cameras;
+    opts.state_dim = args.state_dim;
+    opts.action_dim = args.action_dim;
+    opts.chunk = args.chunk;
+    opts.history = history_from_arg(&args.history)?;
+    make_checkpoint(&opts, &args.out)?;
+    println!(
+        "wrote {:?} checkpoint to {}",
+        args.preset,
+        args.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct InferArgs {
+    /// A LeRobot pi0 checkpoint directory (config.json + model.safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// A LeRobot-style batch: observation.images.<camera> f32 [B,3,H,W] in
+    /// [0,1], observation.state f32 [B,S], observation.language.tokens i64
+    /// [B,T], observation.language.attention_mask bool/u8 [B,T], optional
+    /// noise f32 [B,chunk,32].
+    #[arg(long)]
+    pub inputs: PathBuf,
+    /// Where to write `actions` [B,chunk,action_dim] and `actions_padded`.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Seed of the noise when the batch has none.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn infer(args: InferArgs) -> Result<()> {
+    let device = Device::Cpu;
+    let ckpt = LoadedCheckpoint::load(&args.checkpoint, &device, Kernels::Fast)
+        .with_context(|| format!("loading {}", args.checkpoint.display()))?;
+    let batch = candle_core::safetensors::load(&args.inputs, &device)
+        .with_context(|| format!("reading {}", args.inputs.display()))?;
+    let rows = rows_from_batch(ckpt.model.spec(), &batch, args.seed)?;
+    let (padded, timing) = ckpt.model.sample_actions(&rows, None)?;
+    let action_dim = ckpt.model.spec().action_dim;
+    let actions = padded.narrow(2, 0, action_dim)?.contiguous()?;
+    let out: std::collections::HashMap<String, Tensor> = [
+        ("actions".to_string(), actions),
+        ("actions_padded".to_string(), padded),
+    ]
+    .into();
+    candle_core::safetensors::save(&out, &args.output)
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "batch": rows.len(),
+            "output": args.output.display().to_string(),
+            "vision_ms": timing.vision_ms,
+            "prefix_ms": timing.prefix_ms,
+            "denoise_ms": timing.denoise_total_ms(),
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,208 @@
+//! The cache invariant: a session that uses every cache returns
+//! bit-identical chunks to one that recomputes everything from the raw
+//! frames, for every sampling scheme and fusion, over 200-step episodes with
+//! aligned and off-schedule requests and a reset in the middle; and the
+//! per-request work equals the schedule's prediction.
+
+use super::*;
+use crate::imaging::ImageFormat;
+use crate::model::config::HistoryConfig;
+use crate::model::make::{make_checkpoint, MakeOptions, Preset};
+use crate::model::{Kernels, LoadedCheckpoint};
+use bytes::Bytes;
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+
+pub(crate) fn tiny_checkpoint(history: &str, cameras: &[&str]) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = MakeOptions::new(Preset::Tiny, 3);
+    opts.history = HistoryConfig::preset(history).unwrap();
+    opts.cameras = cameras.iter().map(|c| c.to_string()).collect();
+    opts.chunk = 10;
+    make_checkpoint(&opts, dir.path()).unwrap();
+    dir
+}
+
+pub(crate) fn engine(dir: &std::path::Path, cache: bool) -> Engine {
+    let ckpt = LoadedCheckpoint::load(dir, &Device::Cpu, Kernels::Fast).unwrap();
+    let config = EngineConfig {
+        cache,
+        max_batch: 1,
+        ..EngineConfig::default()
+    };
+    Engine::start(ckpt, config).unwrap()
+}
+
+/// A 40×30 scene (non-square: resize-with-pad runs) with a square that
+/// moves every few steps, as raw RGB.
+pub(crate) fn scene(step: u64, camera: usize) -> ImageInput {
+    let (w, h) = (40u32, 30u32);
+    let mut px = vec![30u8; (w * h * 3) as usize];
+    let pos = ((step / 3) % 30) as u32 + camera as u32 * 2;
+    for y in 8..16 {
+        for x in pos..(pos + 8).min(w) {
+            let i = ((y * w + x) * 3) as usize;
+            px[i] = 220;
+            px[i + 1] = 180;
+            px[i + 2] = 40;
+        }
+    }
+    ImageInput {
+        camera: String::new(),
+        format: ImageFormat::RawRgb,
+        width: w,
+        height: h,
+        data: Bytes::from(px),
+    }
+}
+
+pub(crate) fn observation(
+    session: &str,
+    step: u64,
+    cameras: &[&str],
+    state_dim: usize,
+) -> Observation {
+    Observation {
+        session_id: session.into(),
+        step,
+        images: cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| ImageInput {
+                camera: c.to_string(),
+                ..scene(step, i)
+            })
+            .collect(),
+        state: (0..state_dim)
+            .map(|d| ((step as f32) * 0.1 + d as f32).sin())
+            .collect(),
+        prompt: None,
+    }
+}
+
+async fn open(e: &Engine) -> String {
+    e.open_session(OpenSession {
+        instruction: "touch the place that was marked".into(),
+        seed: Some(11),
+        ..OpenSession::default()
+    })
+    .await
+    .unwrap()
+    .session_id
+}
+
+/// Runs the same episode on a cached and an uncached engine and compares.
+async fn check_invariant(history: &str) {
+    let cams = ["image", "wrist"];
+    let dir = tiny_checkpoint(history, &cams);
+    let (cached, fresh) = (engine(dir.path(), true), engine(dir.path(), false));
+    let (a, b) = (open(&cached).await, open(&fresh).await);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let (mut chunks, mut reused) = (0, 0);
+    for i in 0..200u64 {
+        if i == 100 {
+            cached.reset_session(&a).await.unwrap();
+            fresh.reset_session(&b).await.unwrap();
+        }
+        // Steps restart after the reset; sometimes a client skips a step.
+        let step = if i < 100 { i } else { (i - 100) * 2 };
+        let force = rng.random_bool(0.15);
+        let ta = cached
+            .observe(observation(&a, step, &cams, 8), force)
+            .await
+            .unwrap();
+        let tb = fresh
+            .observe(observation(&b, step, &cams, 8), force)
+            .await
+            .unwrap();
+        assert_eq!(
+            ta.is_some(),
+            tb.is_some(),
+            "{history}: step {step} due on one engine only"
+        );
+        if let (Some(ta), Some(tb)) = (ta, tb) {
+            let (ca, cb) = (ta.wait().await.unwrap(), tb.wait().await.unwrap());
+            assert_eq!(ca.start_step, cb.start_step);
+            let bits = |c: &Chunk| c.actions.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&ca),
+                bits(&cb),
+                "{history}: chunk at step {step} differs (aligned {})",
+                ca.aligned
+            );
+            assert_eq!(cb.cache.frames_reused, 0, "no cache, no reuse");
+            chunks += 1;
+            reused += ca.cache.frames_reused;
+        }
+    }
+    assert!(chunks > 60, "{history}: only {chunks} chunks");
+    if history != "none" {
+        assert!(reused > 0, "{history}: the cached engine reused nothing");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cached_equals_recomputed_for_every_scheme() {
+    for history in [
+        "none",
+        "fibvla",
+        "fibvla-slot",
+        "wo-cte",
+        "wo-sampling",
+        "logarithmic",
+        "long-short",
+        "dense10",
+    ] {
+        check_invariant(history).await;
+    }
+}
+
+/// Streamed aligned requests do exactly the new work the schedule predicts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn work_per_request_matches_the_schedule() {
+    for history in ["fibvla", "logarithmic", "long-short", "wo-sampling"] {
+        let cams = ["image"];
+        let dir = tiny_checkpoint(history, &cams);
+        let e = engine(dir.path(), true);
+        let id = open(&e).await;
+        let set = HistoryConfig::preset(history)
+            .unwrap()
+            .sampling_set()
+            .unwrap();
+        let schedule = Schedule::new(set, e.info().execute_steps, 0);
+        for step in 0..150u64 {
+            if let Some(t) = e
+                .observe(observation(&id, step, &cams, 8), false)
+                .await
+                .unwrap()
+            {
+                assert!(
+                    schedule.is_aligned(step),
+                    "{history}: chunk at unaligned step {step}"
+                );
+                let c = t.wait().await.unwrap();
+                let plan = schedule.plan(step);
+                assert_eq!(
+                    c.cache.frames_computed as usize,
+                    plan.new_frames(),
+                    "{history}: step {step}"
+                );
+                assert_eq!(
+                    (c.cache.frames_computed + c.cache.frames_reused) as usize,
+                    plan.distinct_steps().len()
+                );
+                if step >= 60 {
+                    assert_eq!(
+                        c.cache.frames_computed as usize,
+                        schedule.new_frames_per_request()
+                    );
+                }
+            } else {
+                assert!(
+                    !schedule.is_aligned(step),
+                    "{history}: no chunk at aligned step {step}"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,76 @@
+//! The engine's one error type. Every variant says which field or state was
+//! wrong; transports map [`ErrorCode`] to their own status (gRPC code, HTTP
+//! status, Zenoh error reply, openpi error frame).
+
+use thiserror::Error;
+
+/// Transport-neutral error classes, named after gRPC's codes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorCode {
+    InvalidArgument,
+    NotFound,
+    FailedPrecondition,
+    ResourceExhausted,
+    Unavailable,
+    Internal,
+}
+
+impl ErrorCode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::InvalidArgument => "invalid_argument",
+            Self::NotFound => "not_found",
+            Self::FailedPrecondition => "failed_precondition",
+            Self::ResourceExhausted => "resource_exhausted",
+            Self::Unavailable => "unavailable",
+            Self::Internal => "internal",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum EngineError {
+    /// A field of the request is malformed, whatever the server's state.
+    #[error("{field}: {message}")]
+    InvalidArgument { field: String, message: String },
+    #[error("{0}")]
+    NotFound(String),
+    /// Well-formed, but not acceptable in the session's current state (e.g.
+    /// a step older than the last one).
+    #[error("{0}")]
+    FailedPrecondition(String),
+    /// A limit: the queue, the number of sessions, a message size.
+    #[error("{0}")]
+    ResourceExhausted(String),
+    /// The model is not ready or the server is shutting down.
+    #[error("{0}")]
+    Unavailable(String),
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl EngineError {
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::InvalidArgument {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    pub fn code(&self) -> ErrorCode {
+        match self {
+            Self::InvalidArgument { .. } => ErrorCode::InvalidArgument,
+            Self::NotFound(_) => ErrorCode::NotFound,
+            Self::FailedPrecondition(_) => ErrorCode::FailedPrecondition,
+            Self::ResourceExhausted(_) => ErrorCode::ResourceExhausted,
+            Self::Unavailable(_) => ErrorCode::Unavailable,
+            Self::Internal(_) => ErrorCode::Internal,
+        }
+    }
+
+    pub fn unknown_session(id: &str) -> Self {
+        Self::NotFound(format!(
+            "session_id: no open session {id:?} (closed, expired, or never opened)"
+        ))
+    }
+}

@@ -1,0 +1,611 @@
+//! The serving engine: the one API every transport calls. Sessions with
+//! their history, Fibonacci-aligned scheduling, the bounded model queue with
+//! batching and admission control, and metrics hooks. Knows nothing of
+//! gRPC, Zenoh, websockets or HTTP.
+
+pub mod error;
+pub mod metrics;
+pub mod session;
+pub mod types;
+pub mod worker;
+
+#[cfg(test)]
+mod cache_tests;
+
+pub use error::{EngineError, ErrorCode};
+pub use metrics::{Metrics, Transport};
+pub use types::*;
+
+use crate::imaging::{encode_png, PlanarImage};
+use crate::model::normalize::Normalizer;
+use crate::model::{LoadedCheckpoint, PreparedRow, SlotInput};
+use crate::temporal::Schedule;
+use session::{PreparedRequest, Session, SessionContext};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::oneshot;
+use worker::{BatchPolicy, Job, JobResult, SubmitError, Worker};
+
+/// Engine settings (the `[engine]` table of the server config).
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EngineConfig {
+    pub max_sessions: usize,
+    pub max_sessions_per_client: usize,
+    /// Idle sessions are closed after this many seconds.
+    pub session_ttl_s: f64,
+    pub max_batch: usize,
+    /// How long the first request of a batch waits for others, in ms.
+    pub batch_wait_ms: f64,
+    /// Requests the model queue holds before answering "overloaded".
+    pub queue_capacity: usize,
+    /// Reuse per-frame and per-pair work across requests.
+    pub cache: bool,
+    /// Largest accepted jump between consecutive steps.
+    pub max_step_gap: u64,
+    /// L when neither the session nor the checkpoint sets it.
+    pub execute_steps: Option<u32>,
+    pub max_prompt_bytes: usize,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        Self {
+            max_sessions: 256,
+            max_sessions_per_client: 64,
+            session_ttl_s: 300.0,
+            max_batch: 8,
+            batch_wait_ms: 2.0,
+            queue_capacity: 64,
+            cache: true,
+            max_step_gap: 10_000,
+            execute_steps: None,
+            max_prompt_bytes: 4096,
+        }
+    }
+}
+
+impl EngineConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_sessions == 0 || self.max_sessions_per_client == 0 {
+            return Err(
+                "engine.max_sessions and engine.max_sessions_per_client must be >= 1".into(),
+            );
+        }
+        if self.max_batch == 0 || self.queue_capacity == 0 {
+            return Err("engine.max_batch and engine.queue_capacity must be >= 1".into());
+        }
+        if !(self.batch_wait_ms.is_finite() && self.batch_wait_ms >= 0.0)
+            || !(self.session_ttl_s.is_finite() && self.session_ttl_s > 0.0)
+        {
+            return Err("engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0".into());
+        }
+        Ok(())
+    }
+}
+
+struct Inner {
+    ctx: Arc<SessionContext>,
+    info: PolicyInfo,
+    config: EngineConfig,
+    sessions: Mutex<HashMap<String, SessionSlot>>,
+    worker: Mutex<Worker>,
+    metrics: Arc<Metrics>,
+    action_normalizer: Normalizer,
+    action_dim: usize,
+    ready: AtomicBool,
+    closing: AtomicBool,
+    next_id: AtomicU64,
+    id_salt: u64,
+}
+
+/// A session and, outside its lock, who owns it (for per-client limits).
+struct SessionSlot {
+    client: String,
+    handle: Arc<tokio::sync::Mutex<Session>>,
+}
+
+/// Cheap to clone: all clones share one engine.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+/// A chunk being computed. Dropping it before it resolves tells the model
+/// thread the client has gone away.
+pub struct ChunkTicket {
+    rx: oneshot::Receiver<JobResult>,
+    engine: Engine,
+    session: Arc<tokio::sync::Mutex<Session>>,
+    meta: TicketMeta,
+}
+
+struct TicketMeta {
+    session_id: String,
+    step: u64,
+    aligned: bool,
+    next_step: u64,
+    execute_steps: u32,
+    cache: CacheReport,
+    preprocess_ms: f64,
+    arrived: Instant,
+    cache_tokens: Vec<(usize, usize, u64)>,
+}
+
+impl ChunkTicket {
+    pub fn step(&self) -> u64 {
+        self.meta.step
+    }
+
+    /// Waits for the model and returns the unnormalised chunk.
+    pub async fn wait(self) -> Result<Chunk, EngineError> {
+        let out = self
+            .rx
+            .await
+            .map_err(|_| {
+                EngineError::Unavailable("the model thread stopped before answering".into())
+            })?
+            .map_err(EngineError::Internal)?;
+        let inner = &self.engine.inner;
+        let m = self.meta;
+        if !m.cache_tokens.is_empty() && inner.ctx.cache {
+            let mut s = self.session.lock().await;
+            for (slot_index, tokens) in out.new_tokens {
+                if let Some(&(_, cam, step)) =
+                    m.cache_tokens.iter().find(|(s, _, _)| *s == slot_index)
+                {
+                    s.store_tokens(cam, step, tokens);
+                }
+            }
+        }
+        let (h, pad, ad) = (inner.ctx.chunk, inner.ctx.action_pad, inner.action_dim);
+        let mut actions = Vec::with_capacity(h * ad);
+        for row in out.actions.chunks_exact(pad).take(h) {
+            let mut a = row[..ad].to_vec();
+            inner.action_normalizer.action.unnormalize(&mut a);
+            actions.extend(a);
+        }
+        let timing = Timing {
+            queue_ms: out.queue_ms,
+            preprocess_ms: m.preprocess_ms,
+            vision_ms: out.timing.vision_ms,
+            prefix_ms: out.timing.prefix_ms,
+            denoise_ms: out.timing.denoise_total_ms(),
+            total_ms: m.arrived.elapsed().as_secs_f64() * 1e3,
+            batch_size: out.batch_size as u32,
+        };
+        inner.metrics.record_chunk(&timing, &m.cache, m.aligned);
+        if let Ok(mut s) = self.session.try_lock() {
+            s.stats.last_timing = Some(timing.clone());
+        }
+        Ok(Chunk {
+            session_id: m.session_id,
+            start_step: m.step,
+            horizon: h as u32,
+            action_dim: ad as u32,
+            execute_steps: m.execute_steps,
+            actions,
+            timing,
+            aligned: m.aligned,
+            cache: m.cache,
+            next_step: m.next_step,
+        })
+    }
+}
+
+impl Engine {
+    /// Starts the model thread and the session reaper. Call [`warm_up`]
+    /// before reporting ready.
+    pub fn start(ckpt: LoadedCheckpoint, config: EngineConfig) -> Result<Self, EngineError> {
+        config.validate().map_err(EngineError::Internal)?;
+        let spec = ckpt.model.spec().clone();
+        let history = &spec.config.history;
+        let set = history
+            .sampling_set()
+            .map_err(|e| EngineError::Internal(e.to_string()))?;
+        let execute_steps = config
+            .execute_steps
+            .unwrap_or(history.execute_steps)
+            .clamp(1, spec.chunk as u32);
+        let schedule = Schedule::new(set.clone(), execute_steps, 0);
+        let model_name = ckpt
+            .dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "pi0".into());
+        let info = PolicyInfo {
+            model: model_name,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            cameras: spec.cameras.clone(),
+            image_width: spec.image_size as u32,
+            image_height: spec.image_size as u32,
+            state_dim: spec.state_dim as u32,
+            action_dim: spec.action_dim as u32,
+            chunk_length: spec.chunk as u32,
+            execute_steps,
+            offsets: set.offsets().to_vec(),
+            sampling_scheme: history.sampling.name().to_string(),
+            fusion: history.fusion.name().to_string(),
+            state_history: history.state_history,
+            reused_from_previous: schedule.reused_from_previous() as u32,
+            new_frames_per_request: schedule.new_frames_per_request() as u32,
+            max_batch: config.max_batch as u32,
+        };
+        let ctx = SessionContext {
+            cameras: spec.cameras.clone(),
+            image_size: spec.image_size,
+            state_dim: spec.state_dim,
+            chunk: spec.chunk,
+            action_pad: spec.action_pad,
+            state_tokens: spec.state_tokens,
+            fusion: history.fusion,
+            set,
+            cte: history.cte.clone(),
+            default_execute_steps: execute_steps,
+            tokenizer: ckpt.tokenizer.map(Arc::new),
+            normalizer: ckpt.normalizer.clone(),
+            cache: config.cache,
+            max_step_gap: config.max_step_gap,
+            max_prompt_bytes: config.max_prompt_bytes,
+            vocab_size: spec.config.dims.vocab_size,
+        };
+        let metrics = Arc::new(Metrics::new());
+        let policy = BatchPolicy {
+            max_batch: config.max_batch,
+            max_wait: Duration::from_secs_f64(config.batch_wait_ms / 1e3),
+        };
+        let worker = Worker::start(ckpt.model, policy, config.queue_capacity, metrics.clone())
+            .map_err(|e| EngineError::Internal(format!("cannot start the model thread: {e}")))?;
+        let salt = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        let engine = Self {
+            inner: Arc::new(Inner {
+                ctx: Arc::new(ctx),
+                info,
+                config,
+                sessions: Mutex::new(HashMap::new()),
+                worker: Mutex::new(worker),
+                metrics,
+                action_normalizer: ckpt.normalizer,
+                action_dim: spec.action_dim,
+                ready: AtomicBool::new(false),
+                closing: AtomicBool::new(false),
+                next_id: AtomicU64::new(1),
+                id_salt: salt,
+            }),
+        };
+        if tokio::runtime::Handle::try_current().is_ok() {
+            tokio::spawn(reaper(Arc::downgrade(&engine.inner)));
+        }
+        Ok(engine)
+    }
+
+    pub fn info(&self) -> &PolicyInfo {
+        &self.inner.info
+    }
+
+    pub fn config(&self) -> &EngineConfig {
+        &self.inner.config
+    }
+
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.inner.metrics
+    }
+
+    /// Whether the model is loaded, warmed up and its thread alive.
+    pub fn is_ready(&self) -> bool {
+        self.inner.ready.load(Ordering::Relaxed)
+            && !self.inner.closing.load(Ordering::Relaxed)
+            && self.worker().is_healthy()
+    }
+
+    fn worker(&self) -> std::sync::MutexGuard<'_, Worker> {
+        self.inner.worker.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, SessionSlot>> {
+        self.inner
+            .sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// One inference on blank inputs, so the first client does not pay for
+    /// lazy initialisation; marks the engine ready.
+    pub async fn warm_up(&self) -> Result<(), EngineError> {
+        let ctx = &self.inner.ctx;
+        let blank = Arc::new(PlanarImage::zeros(3, ctx.image_size, ctx.image_size));
+        let slots_per_camera = match ctx.fusion {
+            crate::model::Fusion::Stack => ctx.set.with_zero().len(),
+            crate::model::Fusion::Slot => 2,
+            _ => 1,
+        };
+        let row = PreparedRow {
+            slots: (0..ctx.cameras.len() * slots_per_camera)
+                .map(|_| SlotInput::Image {
+                    pixels: blank.clone(),
+                    hindsight: Some(blank.clone()),
+                })
+                .collect(),
+            tokens: vec![crate::model::text::BOS_ID],
+            states: vec![vec![0.0; ctx.state_dim]; ctx.state_tokens],
+            noise: vec![0.0; ctx.chunk * ctx.action_pad],
+        };
+        let (tx, rx) = oneshot::channel();
+        self.submit(Job {
+            row,
+            cache_tokens: Vec::new(),
+            enqueued: Instant::now(),
+            span: tracing::Span::current(),
+            reply: tx,
+        })?;
+        rx.await
+            .map_err(|_| EngineError::Unavailable("model thread stopped during warm-up".into()))?
+            .map_err(|e| EngineError::Internal(format!("warm-up inference failed: {e}")))?;
+        self.inner.ready.store(true, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn submit(&self, job: Job) -> Result<(), EngineError> {
+        self.worker().submit(job).map_err(|e| match e {
+            SubmitError::Full(_) => {
+                self.inner.metrics.overloaded.inc();
+                EngineError::ResourceExhausted(e.to_string())
+            }
+            SubmitError::Stopped => EngineError::Unavailable(e.to_string()),
+        })
+    }
+
+    fn check_open(&self) -> Result<(), EngineError> {
+        if self.inner.closing.load(Ordering::Relaxed) {
+            return Err(EngineError::Unavailable(
+                "the server is shutting down".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    fn new_id(&self) -> String {
+        let n = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
+        format!(
+            "{:016x}",
+            crate::model::flow::request_seed(self.inner.id_salt, n)
+        )
+    }
+
+    pub async fn open_session(&self, open: OpenSession) -> Result<SessionOpened, EngineError> {
+        self.check_open()?;
+        let id = match &open.session_id {
+            Some(id) => {
+                validate_session_id(id)?;
+                id.clone()
+            }
+            None => self.new_id(),
+        };
+        let session = Session::new(id.clone(), &open, &self.inner.ctx)?;
+        let mut sessions = self.sessions();
+        if sessions.contains_key(&id) {
+            return Err(EngineError::FailedPrecondition(format!(
+                "session_id: a session {id:?} is already open"
+            )));
+        }
+        if sessions.len() >= self.inner.config.max_sessions {
+            return Err(EngineError::ResourceExhausted(format!(
+                "the server holds its maximum of {} sessions; close one or retry later",
+                self.inner.config.max_sessions
+            )));
+        }
+        let owned = sessions
+            .values()
+            .filter(|s| s.client == open.client)
+            .count();
+        if owned >= self.inner.config.max_sessions_per_client {
+            return Err(EngineError::ResourceExhausted(format!(
+                "client {:?} already holds {owned} sessions, the per-client maximum",
+                open.client
+            )));
+        }
+        sessions.insert(
+            id.clone(),
+            SessionSlot {
+                client: open.client.clone(),
+                handle: Arc::new(tokio::sync::Mutex::new(session)),
+            },
+        );
+        self.inner.metrics.sessions.set(sessions.len() as i64);
+        Ok(SessionOpened {
+            session_id: id,
+            info: self.inner.info.clone(),
+        })
+    }
+
+    fn session(&self, id: &str) -> Result<Arc<tokio::sync::Mutex<Session>>, EngineError> {
+        self.sessions()
+            .get(id)
+            .map(|s| s.handle.clone())
+            .ok_or_else(|| EngineError::unknown_session(id))
+    }
+
+    pub fn has_session(&self, id: &str) -> bool {
+        self.sessions().contains_key(id)
+    }
+
+    /// Ingests an observation. Returns a ticket when a chunk is due at this
+    /// step (or always, with `force`: unary inference).
+    pub async fn observe(
+        &self,
+        obs: Observation,
+        force: bool,
+    ) -> Result<Option<ChunkTicket>, EngineError> {
+        self.check_open()?;
+        let arrived = Instant::now();
+        let handle = self.session(&obs.session_id)?;
+        let guard = handle.clone().lock_owned().await;
+        let ctx = self.inner.ctx.clone();
+        // Decoding, CTE and the like run on the blocking pool, never on a
+        // tokio worker.
+        let (guard, result) = tokio::task::spawn_blocking(move || {
+            let mut g = guard;
+            let r = g.ingest(obs, &ctx, force);
+            (g, r)
+        })
+        .await
+        .map_err(|e| EngineError::Internal(format!("preprocessing task failed: {e}")))?;
+        self.inner.metrics.observations.inc();
+        let Some(req) = result? else { return Ok(None) };
+        let session_id = guard.id.clone();
+        drop(guard);
+        self.enqueue(req, session_id, handle, arrived).map(Some)
+    }
+
+    fn enqueue(
+        &self,
+        req: PreparedRequest,
+        session_id: String,
+        session: Arc<tokio::sync::Mutex<Session>>,
+        arrived: Instant,
+    ) -> Result<ChunkTicket, EngineError> {
+        let (tx, rx) = oneshot::channel();
+        self.submit(Job {
+            row: req.row,
+            cache_tokens: req.cache_tokens.iter().map(|(slot, _, _)| *slot).collect(),
+            enqueued: Instant::now(),
+            span: tracing::Span::current(),
+            reply: tx,
+        })?;
+        Ok(ChunkTicket {
+            rx,
+            engine: self.clone(),
+            session,
+            meta: TicketMeta {
+                session_id,
+                step: req.step,
+                aligned: req.aligned,
+                next_step: req.next_step,
+                execute_steps: req.execute_steps,
+                cache: req.cache,
+                preprocess_ms: req.preprocess_ms,
+                arrived,
+                cache_tokens: req.cache_tokens,
+            },
+        })
+    }
+
+    /// Unary inference: ingest and always answer with a chunk.
+    pub async fn infer(&self, obs: Observation) -> Result<Chunk, EngineError> {
+        match self.observe(obs, true).await? {
+            Some(ticket) => ticket.wait().await,
+            None => Err(EngineError::Internal(
+                "forced inference produced no request".into(),
+            )),
+        }
+    }
+
+    pub async fn reset_session(&self, id: &str) -> Result<(), EngineError> {
+        let handle = self.session(id)?;
+        handle.lock().await.reset();
+        Ok(())
+    }
+
+    pub fn close_session(&self, id: &str) -> Result<(), EngineError> {
+        let mut sessions = self.sessions();
+        sessions
+            .remove(id)
+            .ok_or_else(|| EngineError::unknown_session(id))?;
+        self.inner.metrics.sessions.set(sessions.len() as i64);
+        Ok(())
+    }
+
+    /// Summaries of every session not busy right now (busy ones are skipped
+    /// rather than waited for).
+    pub fn list_sessions(&self) -> Vec<SessionSummary> {
+        let handles: Vec<_> = self.sessions().values().map(|s| s.handle.clone()).collect();
+        let mut out: Vec<SessionSummary> = handles
+            .iter()
+            .filter_map(|h| h.try_lock().ok().map(|s| s.summary(&self.inner.ctx)))
+            .collect();
+        out.sort_by(|a, b| a.session_id.cmp(&b.session_id));
+        out
+    }
+
+    pub async fn session_summary(&self, id: &str) -> Result<SessionSummary, EngineError> {
+        let handle = self.session(id)?;
+        let s = handle.lock().await;
+        Ok(s.summary(&self.inner.ctx))
+    }
+
+    /// The session's last hindsight image for `camera`, as PNG.
+    pub async fn hindsight_png(&self, id: &str, camera: &str) -> Result<Vec<u8>, EngineError> {
+        let slot = self
+            .inner
+            .ctx
+            .cameras
+            .iter()
+            .position(|c| c == camera)
+            .ok_or_else(|| {
+                EngineError::invalid(
+                    "camera",
+                    format!(
+                        "unknown camera {camera:?}; the model's cameras are {:?}",
+                        self.inner.ctx.cameras
+                    ),
+                )
+            })?;
+        let handle = self.session(id)?;
+        let img = handle.lock().await.hindsight(slot);
+        let img = img.ok_or_else(|| EngineError::NotFound(format!("session {id:?} has no hindsight image for camera {camera:?} yet (no request with history so far)")))?;
+        Ok(tokio::task::spawn_blocking(move || encode_png(&img))
+            .await
+            .map_err(|e| EngineError::Internal(e.to_string()))?)
+    }
+
+    /// Stops taking requests; queued work still completes.
+    pub fn begin_shutdown(&self) {
+        self.inner.closing.store(true, Ordering::Relaxed);
+    }
+
+    /// Waits for the model thread to finish its queue and stop.
+    pub fn shutdown(&self) {
+        self.begin_shutdown();
+        self.worker().shutdown();
+    }
+}
+
+fn validate_session_id(id: &str) -> Result<(), EngineError> {
+    let ok = !id.is_empty()
+        && id.len() <= 128
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+    if ok {
+        Ok(())
+    } else {
+        Err(EngineError::invalid(
+            "session_id",
+            format!("{id:?} is not a valid session id (1-128 characters of A-Z a-z 0-9 - _ .)"),
+        ))
+    }
+}
+
+/// Closes idle sessions and samples gauges, once a second, until the engine
+/// is dropped.
+async fn reaper(inner: std::sync::Weak<Inner>) {
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tick.tick().await;
+        let Some(inner) = inner.upgrade() else { return };
+        let ttl = Duration::from_secs_f64(inner.config.session_ttl_s);
+        let mut sessions = inner.sessions.lock().unwrap_or_else(|p| p.into_inner());
+        sessions.retain(|_, s| {
+            s.handle
+                .try_lock()
+                .map_or(true, |s| s.last_active.elapsed() < ttl)
+        });
+        inner.metrics.sessions.set(sessions.len() as i64);
+        drop(sessions);
+        inner.metrics.sample_gauges();
+    }
+}
