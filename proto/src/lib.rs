@@ -3,6 +3,8 @@
 //! The same messages travel over gRPC and, encoded with prost, as Zenoh
 //! payloads, so every transport speaks one contract.
 
+pub mod codec;
+
 pub mod v1 {
     #![allow(clippy::all, missing_docs)]
     tonic::include_proto!("fibvla.v1");

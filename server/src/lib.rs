@@ -5,7 +5,13 @@
 //! `engine` (sessions, caches, scheduling, batching) → `transport` and
 //! `http` (thin adapters) → the `fibvla` binary.
 
+pub mod config;
+pub mod embedded;
 pub mod engine;
+pub mod http;
 pub mod imaging;
 pub mod model;
+pub mod serve;
 pub mod temporal;
+pub mod tls;
+pub mod transport;

@@ -18,6 +18,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Serve the policy over gRPC, Zenoh, the openpi websocket protocol and HTTP.
+    Serve(cli::serve::ServeArgs),
     /// Print a sampling scheme's offsets, coincidence counts and reuse plan.
     Sampling(cli::sampling::SamplingArgs),
     /// Write a random checkpoint in LeRobot's layout (tests, benchmarks).
@@ -29,6 +31,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Serve(a) => cli::serve::run(a),
         Command::Sampling(a) => cli::sampling::run(a),
         Command::MakeCheckpoint(a) => cli::model_tools::make(a),
         Command::Infer(a) => cli::model_tools::infer(a),

@@ -2,3 +2,4 @@
 
 pub mod model_tools;
 pub mod sampling;
+pub mod serve;

@@ -1,0 +1,184 @@
+//! `fibvla serve`: the config file, then flags and environment variables.
+
+use anyhow::{Context, Result};
+use clap::Args;
+use fibvla::config::ServerConfig;
+use fibvla::serve::RunningServer;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// A TOML config (default: the embedded configs/default.toml).
+    #[arg(long, env = "FIBVLA_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// A LeRobot pi0 / FibVLA checkpoint directory.
+    #[arg(long, env = "FIBVLA_CHECKPOINT")]
+    pub checkpoint: Option<String>,
+    /// gRPC HOST:PORT ("" disables).
+    #[arg(long, env = "FIBVLA_GRPC_ADDR")]
+    pub grpc_addr: Option<String>,
+    /// HTTP HOST:PORT: health, metrics, dashboard ("" disables).
+    #[arg(long, env = "FIBVLA_HTTP_ADDR")]
+    pub http_addr: Option<String>,
+    /// openpi websocket HOST:PORT ("" disables).
+    #[arg(long, env = "FIBVLA_OPENPI_ADDR")]
+    pub openpi_addr: Option<String>,
+    /// Zenoh endpoint(s) to listen on, e.g. tcp/127.0.0.1:7447 (comma-separated).
+    #[arg(long, env = "FIBVLA_ZENOH_LISTEN", value_delimiter = ',')]
+    pub zenoh_listen: Option<Vec<String>>,
+    /// Zenoh router(s) or peer(s) to connect to (comma-separated).
+    #[arg(long, env = "FIBVLA_ZENOH_CONNECT", value_delimiter = ',')]
+    pub zenoh_connect: Option<Vec<String>>,
+    /// Zenoh mode: peer or client.
+    #[arg(long, env = "FIBVLA_ZENOH_MODE")]
+    pub zenoh_mode: Option<String>,
+    /// Disable the Zenoh transport.
+    #[arg(long, env = "FIBVLA_NO_ZENOH")]
+    pub no_zenoh: bool,
+    /// L: actions executed per chunk.
+    #[arg(long, env = "FIBVLA_EXECUTE_STEPS")]
+    pub execute_steps: Option<u32>,
+    /// Largest batch per model call.
+    #[arg(long, env = "FIBVLA_MAX_BATCH")]
+    pub max_batch: Option<usize>,
+    /// Turn the history caches off (recompute every frame: for comparisons).
+    #[arg(long, env = "FIBVLA_NO_CACHE")]
+    pub no_cache: bool,
+    /// API key(s) every transport requires (comma-separated).
+    #[arg(
+        long,
+        env = "FIBVLA_API_KEYS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub api_key: Option<Vec<String>>,
+    /// Log format: text or json.
+    #[arg(long, env = "FIBVLA_LOG_FORMAT")]
+    pub log_format: Option<String>,
+    /// Log filter, e.g. info or fibvla=debug.
+    #[arg(long, env = "FIBVLA_LOG")]
+    pub log_level: Option<String>,
+}
+
+impl ServeArgs {
+    /// The config file with every given flag applied.
+    pub fn config(&self) -> Result<ServerConfig> {
+        let mut c = ServerConfig::load(self.config.as_ref()).map_err(anyhow::Error::msg)?;
+        if let Some(v) = &self.checkpoint {
+            c.model.checkpoint = v.clone();
+        }
+        if let Some(v) = &self.grpc_addr {
+            c.grpc.listen = v.clone();
+        }
+        if let Some(v) = &self.http_addr {
+            c.http.listen = v.clone();
+        }
+        if let Some(v) = &self.openpi_addr {
+            c.openpi.listen = v.clone();
+        }
+        if let Some(v) = &self.zenoh_listen {
+            c.zenoh.listen = v.iter().filter(|s| !s.is_empty()).cloned().collect();
+        }
+        if let Some(v) = &self.zenoh_connect {
+            c.zenoh.connect = v.iter().filter(|s| !s.is_empty()).cloned().collect();
+        }
+        if let Some(v) = &self.zenoh_mode {
+            c.zenoh.mode = v.clone();
+        }
+        if self.no_zenoh {
+            c.zenoh.enabled = false;
+        }
+        if let Some(v) = self.execute_steps {
+            c.engine.execute_steps = Some(v);
+        }
+        if let Some(v) = self.max_batch {
+            c.engine.max_batch = v;
+        }
+        if self.no_cache {
+            c.engine.cache = false;
+        }
+        if let Some(v) = &self.api_key {
+            c.auth.api_keys = v.clone();
+        }
+        if let Some(v) = &self.log_format {
+            c.log.format = v.clone();
+        }
+        if let Some(v) = &self.log_level {
+            c.log.level = v.clone();
+        }
+        c.validate().map_err(anyhow::Error::msg)?;
+        Ok(c)
+    }
+}
+
+fn init_logging(format: &str, level: &str) -> Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_new(level)
+        .with_context(|| format!("log level {level:?}"))?;
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false);
+    let result = if format == "json" {
+        builder.json().with_current_span(true).try_init()
+    } else {
+        builder.try_init()
+    };
+    result.map_err(|e| anyhow::anyhow!("cannot initialise logging: {e}"))
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+pub fn run(args: ServeArgs) -> Result<()> {
+    let config = args.config()?;
+    init_logging(&config.log.format, &config.log.level)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("fibvla-io")
+        .build()?;
+    rt.block_on(async move {
+        let server = RunningServer::start(config.clone()).await?;
+        let info = server.engine.info().clone();
+        tracing::info!(
+            checkpoint = %server.checkpoint.display(),
+            model = %info.model,
+            cameras = ?info.cameras,
+            sampling = %info.sampling_scheme,
+            offsets = ?info.offsets,
+            fusion = %info.fusion,
+            execute_steps = info.execute_steps,
+            "model loaded"
+        );
+        let show = |a: Option<std::net::SocketAddr>| a.map_or("off".to_string(), |a| a.to_string());
+        tracing::info!(
+            grpc = %show(server.grpc),
+            http = %show(server.http),
+            openpi = %show(server.openpi),
+            zenoh = ?server.zenoh,
+            auth = !config.auth.api_keys.is_empty(),
+            "listening (gRPC fibvla.v1.Policy, HTTP dashboard and /metrics, openpi websocket, Zenoh prefix {:?})",
+            config.zenoh.prefix
+        );
+        server.run_until(shutdown_signal()).await?;
+        tracing::info!("stopped");
+        Ok::<(), anyhow::Error>(())
+    })
+}

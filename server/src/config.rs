@@ -1,0 +1,316 @@
+//! The server configuration: one TOML file (the embedded
+//! `configs/default.toml` unless `--config` is given), overridden by CLI
+//! flags and environment variables, validated once at start-up into
+//! [`ServerConfig`].
+
+use crate::engine::EngineConfig;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// The embedded default configuration (what `fibvla serve` uses with no
+/// `--config`).
+pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    pub model: ModelConfig,
+    pub engine: EngineConfig,
+    pub grpc: GrpcConfig,
+    pub http: HttpConfig,
+    pub openpi: OpenpiConfig,
+    pub zenoh: ZenohConfig,
+    pub log: LogConfig,
+    pub auth: AuthConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// A LeRobot pi0 / FibVLA checkpoint directory. Empty: the embedded
+    /// model (or, failing that, a deterministic generated one).
+    pub checkpoint: String,
+    /// History preset for the generated checkpoint (when `checkpoint` is
+    /// empty and no model is embedded).
+    pub generated_history: String,
+    pub generated_seed: u64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            checkpoint: String::new(),
+            generated_history: "fibvla".into(),
+            generated_seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct GrpcConfig {
+    /// HOST:PORT; empty disables gRPC.
+    pub listen: String,
+    pub max_message_bytes: usize,
+    /// PEM files; both set enables TLS.
+    pub tls_cert: String,
+    pub tls_key: String,
+}
+
+impl Default for GrpcConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            max_message_bytes: 16 * 1024 * 1024,
+            tls_cert: String::new(),
+            tls_key: String::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct HttpConfig {
+    /// HOST:PORT; empty disables HTTP.
+    pub listen: String,
+    pub tls_cert: String,
+    pub tls_key: String,
+}
+
+impl Default for HttpConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8080".into(),
+            tls_cert: String::new(),
+            tls_key: String::new(),
+        }
+    }
+}
+
+/// Where the openpi observation's fields are.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct OpenpiKeys {
+    pub state: String,
+    pub prompt: String,
+}
+
+impl Default for OpenpiKeys {
+    fn default() -> Self {
+        Self {
+            state: "observation/state".into(),
+            prompt: "prompt".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct OpenpiConfig {
+    /// HOST:PORT; empty disables the openpi websocket server.
+    pub listen: String,
+    /// "libero" or "aloha": fills `cameras` and `keys` when they are empty.
+    pub preset: String,
+    /// Control steps a client executes between requests (openpi clients
+    /// send no step numbers). 0: the session's execute_steps.
+    pub steps_per_request: u32,
+    /// openpi observation key ("a/b" for nested maps) → model camera. A
+    /// preset maps by camera name where the model has it, else by position.
+    pub cameras: BTreeMap<String, String>,
+    pub keys: OpenpiKeys,
+    /// Prompt used when an observation has none.
+    pub default_prompt: String,
+}
+
+impl Default for OpenpiConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8000".into(),
+            preset: "libero".into(),
+            steps_per_request: 0,
+            cameras: BTreeMap::new(),
+            keys: OpenpiKeys::default(),
+            default_prompt: String::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohConfig {
+    /// Zenoh endpoints to listen on (e.g. "tcp/127.0.0.1:7447"); empty
+    /// listens nowhere (useful with `connect`).
+    pub listen: Vec<String>,
+    /// Routers or peers to connect to.
+    pub connect: Vec<String>,
+    /// "peer" (default) or "client" (join a zenohd router).
+    pub mode: String,
+    /// Key-expression prefix: `<prefix>/<session>/obs`, …
+    pub prefix: String,
+    /// Multicast scouting (off by default: nothing leaves the host unless
+    /// configured).
+    pub multicast_scouting: bool,
+    pub enabled: bool,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        Self {
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: Vec::new(),
+            mode: "peer".into(),
+            prefix: "fibvla".into(),
+            multicast_scouting: false,
+            enabled: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LogConfig {
+    /// "text" or "json".
+    pub format: String,
+    /// An EnvFilter directive, e.g. "info" or "fibvla=debug,info".
+    pub level: String,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            format: "text".into(),
+            level: "info".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// Accepted API keys; empty: no authentication. Health endpoints stay
+    /// open either way.
+    pub api_keys: Vec<String>,
+}
+
+fn parse_addr(section: &str, value: &str) -> Result<Option<SocketAddr>, String> {
+    if value.is_empty() {
+        return Ok(None);
+    }
+    value
+        .parse()
+        .map(Some)
+        .map_err(|e| format!("{section}.listen = {value:?} is not HOST:PORT ({e})"))
+}
+
+/// Listen addresses resolved from the config.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Addresses {
+    pub grpc: Option<SocketAddr>,
+    pub http: Option<SocketAddr>,
+    pub openpi: Option<SocketAddr>,
+}
+
+impl ServerConfig {
+    /// Parses TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| format!("invalid configuration: {e}"))
+    }
+
+    /// Reads a config file, or the embedded default.
+    pub fn load(path: Option<&PathBuf>) -> Result<Self, String> {
+        match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| format!("cannot read {}: {e}", p.display()))?;
+                Self::from_toml(&text).map_err(|e| format!("{}: {e}", p.display()))
+            }
+            None => Self::from_toml(DEFAULT_CONFIG),
+        }
+    }
+
+    /// Checks every section; returns the parsed listen addresses.
+    pub fn validate(&self) -> Result<Addresses, String> {
+        self.engine.validate()?;
+        let addrs = Addresses {
+            grpc: parse_addr("grpc", &self.grpc.listen)?,
+            http: parse_addr("http", &self.http.listen)?,
+            openpi: parse_addr("openpi", &self.openpi.listen)?,
+        };
+        if !["text", "json"].contains(&self.log.format.as_str()) {
+            return Err(format!(
+                "log.format = {:?}: use \"text\" or \"json\"",
+                self.log.format
+            ));
+        }
+        if !["peer", "client"].contains(&self.zenoh.mode.as_str()) {
+            return Err(format!(
+                "zenoh.mode = {:?}: use \"peer\" or \"client\"",
+                self.zenoh.mode
+            ));
+        }
+        if self.zenoh.enabled && self.zenoh.prefix.is_empty() {
+            return Err("zenoh.prefix must not be empty".into());
+        }
+        if !["", "libero", "aloha"].contains(&self.openpi.preset.as_str()) {
+            return Err(format!(
+                "openpi.preset = {:?}: use \"libero\", \"aloha\" or \"\"",
+                self.openpi.preset
+            ));
+        }
+        for (name, cert, key) in [
+            ("grpc", &self.grpc.tls_cert, &self.grpc.tls_key),
+            ("http", &self.http.tls_cert, &self.http.tls_key),
+        ] {
+            if cert.is_empty() != key.is_empty() {
+                return Err(format!(
+                    "{name}.tls_cert and {name}.tls_key must be set together"
+                ));
+            }
+        }
+        if self.grpc.max_message_bytes < 1024 {
+            return Err("grpc.max_message_bytes must be at least 1024".into());
+        }
+        if self.auth.api_keys.iter().any(|k| k.is_empty()) {
+            return Err("auth.api_keys must not contain empty keys".into());
+        }
+        Ok(addrs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_default_parses_and_validates() {
+        let c = ServerConfig::load(None).unwrap();
+        let a = c.validate().unwrap();
+        assert!(a.grpc.is_some() && a.http.is_some() && a.openpi.is_some());
+        assert_eq!(c.openpi.preset, "libero");
+    }
+
+    #[test]
+    fn shipped_configs_parse() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        for name in ["default.toml", "libero.toml", "pi0.toml"] {
+            let p = dir.join(name);
+            if p.exists() {
+                let c = ServerConfig::load(Some(&p)).unwrap_or_else(|e| panic!("{name}: {e}"));
+                c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            }
+        }
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = ServerConfig::from_toml("[grpc]\nlisten = 5\n").unwrap_err();
+        assert!(e.contains("listen"), "{e}");
+        let e = ServerConfig::from_toml("[nope]\n").unwrap_err();
+        assert!(e.contains("nope"), "{e}");
+        let mut c = ServerConfig::default();
+        c.http.listen = "localhost".into();
+        assert!(c.validate().unwrap_err().contains("http.listen"));
+    }
+}

@@ -1,0 +1,289 @@
+//! `fibvla serve`: loads the model, starts the engine and every configured
+//! transport, and shuts them down gracefully. A library function so tests
+//! start real servers in-process on port 0.
+
+use crate::config::{Addresses, ServerConfig};
+use crate::engine::{Engine, EngineError};
+use crate::model::make::{make_checkpoint, MakeOptions, Preset};
+use crate::model::{config::HistoryConfig, Kernels, LoadedCheckpoint, ModelError};
+use crate::transport::auth::ApiKeys;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinSet;
+
+#[derive(Debug, Error)]
+pub enum ServeError {
+    #[error("configuration: {0}")]
+    Config(String),
+    #[error("loading the model from {path}: {source}")]
+    Model { path: String, source: ModelError },
+    #[error("starting the engine: {0}")]
+    Engine(#[from] EngineError),
+    #[error("cannot listen on {what} {addr}: {source}")]
+    Bind {
+        what: &'static str,
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("{what}: {message}")]
+    Transport { what: &'static str, message: String },
+}
+
+/// Where the checkpoint comes from: the config, the model shipped with the
+/// binary, or a deterministic generated tiny model.
+pub fn resolve_checkpoint(config: &ServerConfig) -> Result<PathBuf, ServeError> {
+    if !config.model.checkpoint.is_empty() {
+        return Ok(PathBuf::from(&config.model.checkpoint));
+    }
+    if let Some(dir) = crate::embedded::materialize().map_err(ServeError::Config)? {
+        return Ok(dir);
+    }
+    generated_checkpoint(&config.model.generated_history, config.model.generated_seed)
+}
+
+fn cache_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("FIBVLA_CACHE_DIR") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("fibvla");
+    }
+    if let Some(h) = std::env::var_os("HOME") {
+        return PathBuf::from(h).join(".cache/fibvla");
+    }
+    std::env::temp_dir().join("fibvla")
+}
+
+/// A tiny random checkpoint (LIBERO-shaped: cameras `image`, `wrist_image`,
+/// state 8, action 7), generated once per (history, seed) into the cache.
+pub fn generated_checkpoint(history: &str, seed: u64) -> Result<PathBuf, ServeError> {
+    let h = HistoryConfig::preset(history).ok_or_else(|| {
+        ServeError::Config(format!(
+            "model.generated_history = {history:?} is not a preset"
+        ))
+    })?;
+    let dir = cache_dir().join(format!(
+        "generated/tiny-{history}-{seed}-v{}",
+        env!("CARGO_PKG_VERSION")
+    ));
+    if dir.join(crate::model::config::WEIGHTS_FILE).exists() {
+        return Ok(dir);
+    }
+    let mut opts = MakeOptions::new(Preset::Tiny, seed);
+    opts.history = h;
+    let tmp = dir.with_extension(format!("tmp{}", std::process::id()));
+    make_checkpoint(&opts, &tmp).map_err(|source| ServeError::Model {
+        path: tmp.display().to_string(),
+        source,
+    })?;
+    std::fs::rename(&tmp, &dir)
+        .or_else(|e| if dir.exists() { Ok(()) } else { Err(e) })
+        .map_err(|e| ServeError::Config(format!("cannot write {}: {e}", dir.display())))?;
+    Ok(dir)
+}
+
+pub fn load_checkpoint(dir: &Path) -> Result<LoadedCheckpoint, ServeError> {
+    LoadedCheckpoint::load(dir, &candle_core::Device::Cpu, Kernels::Fast).map_err(|source| {
+        ServeError::Model {
+            path: dir.display().to_string(),
+            source,
+        }
+    })
+}
+
+/// A server started in this process.
+pub struct RunningServer {
+    pub engine: Engine,
+    pub grpc: Option<SocketAddr>,
+    pub http: Option<SocketAddr>,
+    pub openpi: Option<SocketAddr>,
+    /// The Zenoh endpoints the server listens on.
+    pub zenoh: Vec<String>,
+    pub checkpoint: PathBuf,
+    stop: watch::Sender<bool>,
+    tasks: JoinSet<Result<(), ServeError>>,
+}
+
+async fn bind(
+    what: &'static str,
+    addr: Option<SocketAddr>,
+) -> Result<Option<TcpListener>, ServeError> {
+    match addr {
+        None => Ok(None),
+        Some(addr) => TcpListener::bind(addr)
+            .await
+            .map(Some)
+            .map_err(|source| ServeError::Bind { what, addr, source }),
+    }
+}
+
+fn stopped(rx: &watch::Receiver<bool>) -> impl std::future::Future<Output = ()> + Send + 'static {
+    let mut rx = rx.clone();
+    async move {
+        let _ = rx.wait_for(|s| *s).await;
+    }
+}
+
+fn tls(
+    what: &'static str,
+    cert: &str,
+    key: &str,
+) -> Result<Option<(Vec<u8>, Vec<u8>)>, ServeError> {
+    if cert.is_empty() {
+        return Ok(None);
+    }
+    let read = |p: &str| {
+        std::fs::read(p).map_err(|e| ServeError::Config(format!("{what} TLS file {p}: {e}")))
+    };
+    Ok(Some((read(cert)?, read(key)?)))
+}
+
+impl RunningServer {
+    /// Loads the model, binds every listener, starts the transports and
+    /// warms the model up in the background (`/readyz` and gRPC health
+    /// report ready when done).
+    pub async fn start(config: ServerConfig) -> Result<Self, ServeError> {
+        let addrs: Addresses = config.validate().map_err(ServeError::Config)?;
+        let checkpoint = resolve_checkpoint(&config)?;
+        let dir = checkpoint.clone();
+        let ckpt = tokio::task::spawn_blocking(move || load_checkpoint(&dir))
+            .await
+            .map_err(|e| ServeError::Config(e.to_string()))??;
+        let engine = Engine::start(ckpt, config.engine.clone())?;
+        let keys = ApiKeys::new(&config.auth.api_keys);
+        let (stop, stop_rx) = watch::channel(false);
+        let mut tasks = JoinSet::new();
+
+        let grpc_listener = bind("gRPC", addrs.grpc).await?;
+        let http_listener = bind("HTTP", addrs.http).await?;
+        let openpi_listener = bind("openpi", addrs.openpi).await?;
+        let grpc = grpc_listener.as_ref().and_then(|l| l.local_addr().ok());
+        let http = http_listener.as_ref().and_then(|l| l.local_addr().ok());
+        let openpi = openpi_listener.as_ref().and_then(|l| l.local_addr().ok());
+
+        if let Some(listener) = grpc_listener {
+            let tls_cfg =
+                tls("gRPC", &config.grpc.tls_cert, &config.grpc.tls_key)?.map(|(c, k)| {
+                    tonic::transport::ServerTlsConfig::new()
+                        .identity(tonic::transport::Identity::from_pem(c, k))
+                });
+            let (e, k, n) = (engine.clone(), keys.clone(), config.grpc.max_message_bytes);
+            let shutdown = stopped(&stop_rx);
+            tasks.spawn(async move {
+                crate::transport::grpc::serve(e, k, n, tls_cfg, listener, shutdown)
+                    .await
+                    .map_err(|e| ServeError::Transport {
+                        what: "gRPC",
+                        message: e.to_string(),
+                    })
+            });
+        }
+        if let Some(listener) = http_listener {
+            let tls_pem = tls("HTTP", &config.http.tls_cert, &config.http.tls_key)?;
+            let (e, k) = (engine.clone(), keys.clone());
+            let shutdown = stopped(&stop_rx);
+            tasks.spawn(async move {
+                crate::http::serve(e, k, tls_pem, listener, shutdown)
+                    .await
+                    .map_err(|message| ServeError::Transport {
+                        what: "HTTP",
+                        message,
+                    })
+            });
+        }
+        if let Some(listener) = openpi_listener {
+            let (e, k, c) = (engine.clone(), keys.clone(), config.openpi.clone());
+            let shutdown = stopped(&stop_rx);
+            tasks.spawn(async move {
+                crate::transport::openpi::serve(e, k, c, listener, shutdown)
+                    .await
+                    .map_err(|message| ServeError::Transport {
+                        what: "openpi",
+                        message,
+                    })
+            });
+        }
+        let mut zenoh = Vec::new();
+        if config.zenoh.enabled {
+            let handle =
+                crate::transport::zenoh::start(engine.clone(), keys.clone(), config.zenoh.clone())
+                    .await
+                    .map_err(|message| ServeError::Transport {
+                        what: "Zenoh",
+                        message,
+                    })?;
+            zenoh = handle.endpoints.clone();
+            let shutdown = stopped(&stop_rx);
+            tasks.spawn(async move {
+                handle
+                    .run(shutdown)
+                    .await
+                    .map_err(|message| ServeError::Transport {
+                        what: "Zenoh",
+                        message,
+                    })
+            });
+        }
+        let warm = engine.clone();
+        tokio::spawn(async move {
+            if let Err(e) = warm.warm_up().await {
+                tracing::error!(error = %e, "model warm-up failed; the server stays not-ready");
+            }
+        });
+        Ok(Self {
+            engine,
+            grpc,
+            http,
+            openpi,
+            zenoh,
+            checkpoint,
+            stop,
+            tasks,
+        })
+    }
+
+    /// Waits until the engine is warmed up (or `timeout`).
+    pub async fn wait_ready(&self, timeout: std::time::Duration) -> bool {
+        let deadline = tokio::time::Instant::now() + timeout;
+        while !self.engine.is_ready() {
+            if tokio::time::Instant::now() > deadline {
+                return false;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+        true
+    }
+
+    /// Runs until `signal` resolves or a transport fails, then shuts down.
+    pub async fn run_until(
+        mut self,
+        signal: impl std::future::Future<Output = ()>,
+    ) -> Result<(), ServeError> {
+        let failed = tokio::select! {
+            _ = signal => None,
+            Some(r) = self.tasks.join_next() => Some(r),
+        };
+        let result = match failed {
+            Some(Ok(Err(e))) => Err(e),
+            Some(Err(e)) => Err(ServeError::Config(format!(
+                "a transport task panicked: {e}"
+            ))),
+            _ => Ok(()),
+        };
+        self.shutdown().await;
+        result
+    }
+
+    /// Graceful shutdown: stop accepting, let in-flight requests finish,
+    /// then stop the model thread.
+    pub async fn shutdown(mut self) {
+        self.engine.begin_shutdown();
+        let _ = self.stop.send(true);
+        while self.tasks.join_next().await.is_some() {}
+        let engine = self.engine.clone();
+        let _ = tokio::task::spawn_blocking(move || engine.shutdown()).await;
+    }
+}

@@ -1,0 +1,344 @@
+//! gRPC (`fibvla.v1.Policy`) over tonic, plus standard `grpc.health.v1`
+//! health and server reflection.
+
+use super::auth::ApiKeys;
+use super::proto;
+use crate::engine::{ChunkTicket, Engine, EngineError, ErrorCode, Transport};
+use fibvla_proto::v1 as pb;
+use fibvla_proto::v1::policy_server::{Policy, PolicyServer};
+use prost::Message;
+use std::net::SocketAddr;
+use std::time::Instant;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+/// Maps an engine error to its gRPC status, message unchanged.
+pub fn status(e: &EngineError) -> Status {
+    let code = match e.code() {
+        ErrorCode::InvalidArgument => Code::InvalidArgument,
+        ErrorCode::NotFound => Code::NotFound,
+        ErrorCode::FailedPrecondition => Code::FailedPrecondition,
+        ErrorCode::ResourceExhausted => Code::ResourceExhausted,
+        ErrorCode::Unavailable => Code::Unavailable,
+        ErrorCode::Internal => Code::Internal,
+    };
+    Status::new(code, e.to_string())
+}
+
+pub struct PolicyService {
+    engine: Engine,
+    keys: ApiKeys,
+    max_message_bytes: usize,
+}
+
+impl PolicyService {
+    pub fn new(engine: Engine, keys: ApiKeys, max_message_bytes: usize) -> Self {
+        Self {
+            engine,
+            keys,
+            max_message_bytes,
+        }
+    }
+
+    /// The tonic service, with explicit message size limits. tonic itself
+    /// refuses messages over twice the limit before reading them
+    /// (OUT_OF_RANGE); between the limit and that, we answer
+    /// RESOURCE_EXHAUSTED naming the limit.
+    pub fn into_server(self) -> PolicyServer<Self> {
+        let n = self.max_message_bytes;
+        PolicyServer::new(self)
+            .max_decoding_message_size(n.saturating_mul(2))
+            .max_encoding_message_size(n.saturating_mul(2))
+    }
+
+    /// The caller's identity for per-client limits: its API key when keys
+    /// are configured, else its IP address.
+    fn client<T>(&self, req: &Request<T>) -> Result<String, Status> {
+        let presented = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .map(ApiKeys::from_authorization)
+            .or_else(|| {
+                req.metadata()
+                    .get("x-api-key")
+                    .and_then(|v| v.to_str().ok())
+            });
+        match self.keys.check(presented) {
+            Ok(Some(id)) => Ok(id),
+            Ok(None) => Ok(req
+                .remote_addr()
+                .map(|a: SocketAddr| a.ip().to_string())
+                .unwrap_or_else(|| "unknown".into())),
+            Err(e) => {
+                self.engine
+                    .metrics()
+                    .record_unauthenticated(Transport::grpc);
+                Err(Status::unauthenticated(e.to_string()))
+            }
+        }
+    }
+
+    fn check_size(&self, m: &impl Message, what: &str) -> Result<(), EngineError> {
+        let len = m.encoded_len();
+        if len > self.max_message_bytes {
+            return Err(EngineError::ResourceExhausted(format!(
+                "{what} is {len} bytes, more than the limit of {} bytes (grpc.max_message_bytes)",
+                self.max_message_bytes
+            )));
+        }
+        Ok(())
+    }
+
+    fn record<T>(&self, started: Instant, r: &Result<T, EngineError>) {
+        let code = r.as_ref().err().map(|e| e.code());
+        self.engine
+            .metrics()
+            .record_request(Transport::grpc, code, Some(started.elapsed()));
+    }
+}
+
+enum StreamItem {
+    Pending(ChunkTicket, Instant),
+    Fail(Status),
+}
+
+#[tonic::async_trait]
+impl Policy for PolicyService {
+    async fn get_info(
+        &self,
+        req: Request<pb::GetInfoRequest>,
+    ) -> Result<Response<pb::PolicyInfo>, Status> {
+        self.client(&req)?;
+        Ok(Response::new(proto::policy_info(self.engine.info())))
+    }
+
+    async fn open_session(
+        &self,
+        req: Request<pb::OpenSessionRequest>,
+    ) -> Result<Response<pb::OpenSessionResponse>, Status> {
+        let started = Instant::now();
+        let client = self.client(&req)?;
+        let r = self
+            .engine
+            .open_session(proto::open_session(req.into_inner(), client, None))
+            .await;
+        self.record(started, &r);
+        let opened = r.map_err(|e| status(&e))?;
+        let info = proto::session_info(
+            &opened.info,
+            self.session_execute_steps(&opened.session_id).await,
+        );
+        Ok(Response::new(pb::OpenSessionResponse {
+            session_id: opened.session_id,
+            info: Some(info),
+        }))
+    }
+
+    async fn infer(
+        &self,
+        req: Request<pb::Observation>,
+    ) -> Result<Response<pb::ActionChunk>, Status> {
+        let started = Instant::now();
+        self.client(&req)?;
+        let obs = req.into_inner();
+        let r = match self
+            .check_size(&obs, "the observation")
+            .and_then(|()| proto::observation(obs))
+        {
+            Ok(o) => self.engine.infer(o).await,
+            Err(e) => Err(e),
+        };
+        self.record(started, &r);
+        r.map(|c| Response::new(proto::chunk(c)))
+            .map_err(|e| status(&e))
+    }
+
+    type StreamStream = ReceiverStream<Result<pb::ActionChunk, Status>>;
+
+    async fn stream(
+        &self,
+        req: Request<Streaming<pb::Observation>>,
+    ) -> Result<Response<Self::StreamStream>, Status> {
+        self.client(&req)?;
+        let mut inbound = req.into_inner();
+        let (tx, rx) = mpsc::channel::<Result<pb::ActionChunk, Status>>(16);
+        let (pending_tx, mut pending_rx) = mpsc::channel::<StreamItem>(64);
+        let engine = self.engine.clone();
+        let limit = self.max_message_bytes;
+        // Chunks go out in step order; an error ends the stream after the
+        // chunks already due.
+        let out = tx.clone();
+        let metrics = engine.metrics().clone();
+        let waiter = tokio::spawn(async move {
+            while let Some(item) = pending_rx.recv().await {
+                let result = match item {
+                    StreamItem::Pending(ticket, arrived) => match ticket.wait().await {
+                        Ok(c) => {
+                            metrics.record_request(Transport::grpc, None, Some(arrived.elapsed()));
+                            Ok(proto::chunk(c))
+                        }
+                        Err(e) => {
+                            metrics.record_request(
+                                Transport::grpc,
+                                Some(e.code()),
+                                Some(arrived.elapsed()),
+                            );
+                            Err(status(&e))
+                        }
+                    },
+                    StreamItem::Fail(s) => Err(s),
+                };
+                let failed = result.is_err();
+                if out.send(result).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        tokio::spawn(async move {
+            loop {
+                let msg = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = tx.closed() => break,
+                };
+                let obs = match msg {
+                    Ok(Some(obs)) => obs,
+                    Ok(None) => break,
+                    Err(s) => {
+                        let s = if s.code() == Code::OutOfRange {
+                            Status::resource_exhausted(format!(
+                                "{} (grpc.max_message_bytes is {limit})",
+                                s.message()
+                            ))
+                        } else {
+                            s
+                        };
+                        let _ = pending_tx.send(StreamItem::Fail(s)).await;
+                        break;
+                    }
+                };
+                let arrived = Instant::now();
+                let len = obs.encoded_len();
+                let r = if len > limit {
+                    Err(EngineError::ResourceExhausted(format!(
+                        "an observation is {len} bytes, more than the limit of {limit} bytes"
+                    )))
+                } else {
+                    match proto::observation(obs) {
+                        Ok(o) => engine.observe(o, false).await,
+                        Err(e) => Err(e),
+                    }
+                };
+                let item = match r {
+                    Ok(Some(ticket)) => StreamItem::Pending(ticket, arrived),
+                    Ok(None) => {
+                        engine.metrics().record_request(Transport::grpc, None, None);
+                        continue;
+                    }
+                    Err(e) => {
+                        engine
+                            .metrics()
+                            .record_request(Transport::grpc, Some(e.code()), None);
+                        StreamItem::Fail(status(&e))
+                    }
+                };
+                let failed = matches!(item, StreamItem::Fail(_));
+                if pending_tx.send(item).await.is_err() || failed {
+                    break;
+                }
+            }
+            drop(pending_tx);
+            let _ = waiter.await;
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn reset_session(
+        &self,
+        req: Request<pb::ResetSessionRequest>,
+    ) -> Result<Response<pb::ResetSessionResponse>, Status> {
+        let started = Instant::now();
+        self.client(&req)?;
+        let r = self
+            .engine
+            .reset_session(&req.into_inner().session_id)
+            .await;
+        self.record(started, &r);
+        r.map(|()| Response::new(pb::ResetSessionResponse {}))
+            .map_err(|e| status(&e))
+    }
+
+    async fn close_session(
+        &self,
+        req: Request<pb::CloseSessionRequest>,
+    ) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        let started = Instant::now();
+        self.client(&req)?;
+        let r = self.engine.close_session(&req.into_inner().session_id);
+        self.record(started, &r);
+        r.map(|()| Response::new(pb::CloseSessionResponse {}))
+            .map_err(|e| status(&e))
+    }
+}
+
+impl PolicyService {
+    async fn session_execute_steps(&self, id: &str) -> u32 {
+        match self.engine.session_summary(id).await {
+            Ok(s) => s.execute_steps,
+            Err(_) => self.engine.info().execute_steps,
+        }
+    }
+}
+
+/// Serves gRPC on `listener` until `shutdown` resolves, then finishes
+/// in-flight calls. Health reports SERVING once the engine is ready.
+pub async fn serve(
+    engine: Engine,
+    keys: ApiKeys,
+    max_message_bytes: usize,
+    tls: Option<tonic::transport::ServerTlsConfig>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), tonic::transport::Error> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fibvla_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid");
+    let reflection_alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fibvla_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("the embedded descriptor set is valid");
+    health
+        .set_not_serving::<PolicyServer<PolicyService>>()
+        .await;
+    let watch_engine = engine.clone();
+    let reporter = health.clone();
+    tokio::spawn(async move {
+        while !watch_engine.is_ready() {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        reporter.set_serving::<PolicyServer<PolicyService>>().await;
+    });
+    let service = PolicyService::new(engine, keys, max_message_bytes).into_server();
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(reflection_alpha)
+        .add_service(service)
+        .serve_with_incoming_shutdown(incoming, async move {
+            shutdown.await;
+            health
+                .set_not_serving::<PolicyServer<PolicyService>>()
+                .await;
+        })
+        .await
+}

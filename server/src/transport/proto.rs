@@ -1,0 +1,121 @@
+//! Conversions between the protobuf contract (gRPC and Zenoh payloads) and
+//! the engine's types.
+
+use crate::engine::{self, EngineError};
+use crate::imaging::ImageFormat;
+use fibvla_proto::v1 as pb;
+
+pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineError> {
+    let images = o
+        .images
+        .into_iter()
+        .enumerate()
+        .map(|(i, img)| {
+            let (format, data) = match img.data {
+                Some(pb::image::Data::Jpeg(b)) => (ImageFormat::Jpeg, b),
+                Some(pb::image::Data::Png(b)) => (ImageFormat::Png, b),
+                Some(pb::image::Data::RawRgb(b)) => (ImageFormat::RawRgb, b),
+                None => {
+                    return Err(EngineError::invalid(
+                        format!("images[{i}].data"),
+                        "no image data: set one of jpeg, png or raw_rgb",
+                    ))
+                }
+            };
+            Ok(engine::ImageInput {
+                camera: img.camera,
+                format,
+                width: img.width,
+                height: img.height,
+                data,
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(engine::Observation {
+        session_id: o.session_id,
+        step: o.step,
+        images,
+        state: o.state,
+        prompt: o.prompt,
+    })
+}
+
+pub fn policy_info(i: &engine::PolicyInfo) -> pb::PolicyInfo {
+    pb::PolicyInfo {
+        cameras: i.cameras.clone(),
+        image_width: i.image_width,
+        image_height: i.image_height,
+        state_dim: i.state_dim,
+        action_dim: i.action_dim,
+        chunk_length: i.chunk_length,
+        execute_steps: i.execute_steps,
+        offsets: i.offsets.clone(),
+        sampling_scheme: i.sampling_scheme.clone(),
+        fusion: i.fusion.clone(),
+        state_history: i.state_history,
+        model: i.model.clone(),
+        version: i.version.clone(),
+        reused_from_previous: i.reused_from_previous,
+        new_frames_per_request: i.new_frames_per_request,
+    }
+}
+
+/// A session's own info: the server's, with the session's L.
+pub fn session_info(i: &engine::PolicyInfo, execute_steps: u32) -> pb::PolicyInfo {
+    pb::PolicyInfo {
+        execute_steps,
+        ..policy_info(i)
+    }
+}
+
+pub fn open_session(
+    r: pb::OpenSessionRequest,
+    client: String,
+    session_id: Option<String>,
+) -> engine::OpenSession {
+    engine::OpenSession {
+        instruction: r.instruction,
+        cameras: r.cameras,
+        execute_steps: r.execute_steps,
+        seed: r.seed,
+        client,
+        session_id,
+    }
+}
+
+pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
+    pb::ActionChunk {
+        session_id: c.session_id,
+        start_step: c.start_step,
+        horizon: c.horizon,
+        action_dim: c.action_dim,
+        execute_steps: c.execute_steps,
+        actions: c.actions,
+        timing: Some(pb::Timing {
+            queue_ms: c.timing.queue_ms,
+            preprocess_ms: c.timing.preprocess_ms,
+            vision_ms: c.timing.vision_ms,
+            prefix_ms: c.timing.prefix_ms,
+            denoise_ms: c.timing.denoise_ms,
+            total_ms: c.timing.total_ms,
+            batch_size: c.timing.batch_size,
+        }),
+        aligned: c.aligned,
+        cache: Some(pb::CacheReport {
+            frames_reused: c.cache.frames_reused,
+            frames_computed: c.cache.frames_computed,
+            pairs_reused: c.cache.pairs_reused,
+            pairs_computed: c.cache.pairs_computed,
+        }),
+        next_step: c.next_step,
+    }
+}
+
+pub fn error_reply(e: &EngineError, session_id: &str, step: u64) -> pb::ErrorReply {
+    pb::ErrorReply {
+        code: e.code().as_str().to_string(),
+        message: e.to_string(),
+        session_id: session_id.to_string(),
+        step,
+    }
+}
