@@ -1,5 +1,14 @@
-//! Thin FibVLA clients: the gRPC client library, the simulator client
-//! (built-in environments, episode recording) and the Agilex Piper bridge.
+//! Thin FibVLA clients: the gRPC client library (connect, sessions,
+//! streaming, an action queue), the simulator client (built-in
+//! environments, episode recording) and the Agilex Piper bridge.
 
+pub mod action_queue;
 pub mod piper;
+pub mod policy;
 pub mod sim;
+pub mod synthetic;
+
+pub use action_queue::{ActionQueue, QueueError};
+pub use policy::{
+    ChunkReceiver, ClientError, ConnectOptions, ObservationSender, PolicyClient, Session,
+};

@@ -1,1 +1,3 @@
-//! One integration-test binary (fast to link).
+//! The integration tests: one binary (fast to link), one module per area.
+
+mod grpc;

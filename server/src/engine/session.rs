@@ -795,6 +795,13 @@ impl Session {
             idle_ms: self.last_active.elapsed().as_millis() as u64,
             last_timing: self.stats.last_timing.clone(),
             has_hindsight: self.last_hindsight.iter().any(|h| h.is_some()),
+            hindsight_cameras: ctx
+                .cameras
+                .iter()
+                .zip(&self.last_hindsight)
+                .filter(|(_, h)| h.is_some())
+                .map(|(c, _)| c.clone())
+                .collect(),
         }
     }
 }

@@ -128,4 +128,6 @@ pub struct SessionSummary {
     pub idle_ms: u64,
     pub last_timing: Option<Timing>,
     pub has_hindsight: bool,
+    /// Cameras that have a hindsight image (from the last request).
+    pub hindsight_cameras: Vec<String>,
 }

@@ -15,7 +15,7 @@
     ['prefix', 'Prefix'], ['denoise', 'Denoise'], ['round_trip', 'Round trip']
   ];
   var BREAKDOWN = ['queue', 'preprocess', 'vision', 'prefix', 'denoise'];
-  var WINDOWS = [60, 300, 900, 3600];
+  var WINDOWS = [60, 300, 900];   // the server clamps ?window= to 10..900 s
 
   function $(id) { return document.getElementById(id); }
   function el(tag, cls, text) {
@@ -76,8 +76,7 @@
     if (!isNum(b)) return '—';
     if (b < 1024) return b + ' B';
     if (b < 1048576) return (b / 1024).toFixed(1) + ' KiB';
-    if (b < 1073741824) return (b / 1048576).toFixed(1) + ' MiB';
-    return (b / 1073741824).toFixed(2) + ' GiB';
+    return (b / 1048576).toFixed(1) + ' MiB';
   }
   function fmtAgo(sec) {
     if (sec <= 0.5) return 'now';
@@ -97,7 +96,7 @@
   }
   // y tick formatter for millisecond axes: unit picked from the axis maximum
   function msAxis(max, step) {
-    var unit = max < 1 ? 'µs' : max >= 2000 ? 's' : 'ms';
+    var unit = max < 1 ? 'µs' : max >= 1000 ? 's' : 'ms';
     var k = unit === 'µs' ? 1000 : unit === 's' ? 0.001 : 1;
     var d = decimalsFor(step * k);
     return function (v) { return v === 0 ? '0' : (v * k).toFixed(d) + ' ' + unit; };
@@ -122,11 +121,7 @@
     this.legendItems = [];
     this.legendKey = '';
     var self = this;
-    if (window.ResizeObserver) {
-      new ResizeObserver(function () { self.draw(); }).observe(canvas.parentNode);
-    } else {
-      window.addEventListener('resize', function () { self.draw(); });
-    }
+    new ResizeObserver(function () { self.draw(); }).observe(canvas.parentNode);
     canvas.addEventListener('mousemove', function (ev) {
       var r = canvas.getBoundingClientRect();
       self.hoverX = ev.clientX - r.left;
@@ -176,10 +171,12 @@
     var series = m.series || [];
     this.buildLegend(series);
     var t = m.t || [];
-    var nowMs = m.nowMs, spanMs = m.windowS * 1000, t0 = nowMs - spanMs;
+    // right edge: now, or the end of a bin still in progress if that is later
+    var lastT = t.length && isNum(t[t.length - 1]) ? t[t.length - 1] : -Infinity;
+    var nowMs = Math.max(m.nowMs, Math.min(lastT, m.nowMs + 60000)), spanMs = m.windowS * 1000, t0 = nowMs - spanMs;
 
     // y range from visible data
-    var max = 0, count = 0;
+    var max = 0;
     for (var si = 0; si < series.length; si++) {
       var vs = series[si].values || [];
       for (var i = 0; i < t.length; i++) {
@@ -241,14 +238,12 @@
       g.fillText(lab, ago === 0 ? L + pw : x, T + ph + 5);
     }
 
-    // reference lines (e.g. latency budget)
-    (m.refs || []).forEach(function (r) {
-      if (!isNum(r.value)) return;
+    // reference lines (e.g. latency budget): line under the data, label on top of it
+    var refs = (m.refs || []).filter(function (r) { return isNum(r.value); });
+    refs.forEach(function (r) {
       var yy = Math.round(Y(r.value)) + 0.5;
-      g.save(); g.setLineDash([2, 4]); g.strokeStyle = r.color || textC; g.lineWidth = 1;
+      g.save(); g.setLineDash([4, 3]); g.strokeStyle = r.color || textC; g.lineWidth = 1.25;
       g.beginPath(); g.moveTo(L, yy); g.lineTo(L + pw, yy); g.stroke(); g.restore();
-      g.fillStyle = r.color || textC; g.textAlign = 'left'; g.textBaseline = 'bottom';
-      g.fillText(r.label, L + 4, yy - 2);
     });
 
     // series
@@ -301,6 +296,14 @@
     }
     g.restore();
     g.setLineDash([]);
+
+    refs.forEach(function (r) {
+      var yy = Math.round(Y(r.value)), tw = g.measureText(r.label).width;
+      g.fillStyle = cssVar('--panel', '#1a1e24');
+      g.fillRect(L + pw - tw - 10, yy - 15, tw + 8, 14);
+      g.fillStyle = r.color || textC; g.textAlign = 'right'; g.textBaseline = 'bottom';
+      g.fillText(r.label, L + pw - 6, yy - 3);
+    });
 
     if (drawn > 0) c.setAttribute('data-points', String(drawn));
     else c.removeAttribute('data-points');
@@ -368,11 +371,18 @@
     error: null,
     selected: null,
     userSelected: false,
-    lastSeen: {},
+    selectedLast: null,
     channel: '',
     inFlight: false,
     timer: null
   };
+
+  // an API key given to the page as /?key=... is passed on to every API request
+  // (the server accepts ?key= because <img> requests cannot carry headers)
+  // (passed on as written: the server compares the raw ?key= text, undecoded)
+  function rawQuery() { return location.search.replace(/^\?/, '').split('&').filter(Boolean); }
+  var rawKey = rawQuery().filter(function (kv) { return kv.indexOf('key=') === 0; })[0];
+  var keyParam = rawKey && rawKey.length > 4 ? '&' + rawKey : '';
 
   function serverNow() {
     if (!state.data) return Date.now();
@@ -383,11 +393,11 @@
   }
 
   function updateUrl() {
-    var p = new URLSearchParams(location.search);
-    if (state.windowS === 300) p.delete('window'); else p.set('window', state.windowS);
-    if (state.stage === 'total') p.delete('stage'); else p.set('stage', state.stage);
-    var q = p.toString();
-    history.replaceState(null, '', location.pathname + (q ? '?' + q : '') + location.hash);
+    // keep every other parameter (the key above all) byte for byte
+    var q = rawQuery().filter(function (kv) { return !/^(window|stage)=/.test(kv); });
+    if (state.windowS !== 300) q.push('window=' + state.windowS);
+    if (state.stage !== 'total') q.push('stage=' + state.stage);
+    history.replaceState(null, '', location.pathname + (q.length ? '?' + q.join('&') : '') + location.hash);
   }
 
   // ---------- charts setup ----------
@@ -417,7 +427,7 @@
     renderCharts();
   }
   function renderTabs() {
-    Array.prototype.forEach.call(tabs.children, function (b) {
+    tabs.querySelectorAll('button').forEach(function (b) {
       b.setAttribute('aria-pressed', String(b.getAttribute('data-stage') === state.stage));
     });
     var name = STAGES.filter(function (s) { return s[0] === state.stage; })[0][1].toLowerCase();
@@ -426,14 +436,14 @@
 
   // window selector
   var seg = $('window-seg');
-  Array.prototype.forEach.call(seg.querySelectorAll('button'), function (b) {
+  seg.querySelectorAll('button').forEach(function (b) {
     b.addEventListener('click', function () {
       state.windowS = +b.getAttribute('data-window');
       updateUrl(); renderWindowSeg(); pollNow();
     });
   });
   function renderWindowSeg() {
-    Array.prototype.forEach.call(seg.querySelectorAll('button'), function (b) {
+    seg.querySelectorAll('button').forEach(function (b) {
       b.setAttribute('aria-pressed', String(+b.getAttribute('data-window') === state.windowS));
     });
   }
@@ -453,13 +463,11 @@
   function pct(stage, p) { return arr(obj(obj(obj(obj(state.data).series).latency_ms)[stage])[p]); }
 
   function setBig(id, num, unit) {
-    var e = $(id);
-    var html = unit ? num + '<span class="unit">' + unit + '</span>' : num;
-    if (e.getAttribute('data-v') !== html) {
-      e.setAttribute('data-v', html);
-      e.textContent = num;
-      if (unit) { var u = el('span', 'unit', unit); e.appendChild(u); }
-    }
+    var e = $(id), key = num + '|' + unit;
+    if (e.getAttribute('data-v') === key) return;
+    e.setAttribute('data-v', key);
+    e.textContent = num;
+    if (unit) e.appendChild(el('span', 'unit', unit));
   }
   function setCardClass(id, cls) {
     var c = $(id);
@@ -467,11 +475,16 @@
     c.classList.toggle('bad', cls === 'bad');
   }
 
+  function errLabel(e, short) {
+    var k = e ? e.kind : '';
+    return k === 'http' ? (short ? 'Error ' + e.status : 'Server error') : k === 'bad' ? 'Bad reply'
+      : k === 'timeout' ? 'No answer' : short ? 'Unreachable' : 'Connection lost';
+  }
   function renderStatus() {
     var d = state.data, st = $('status');
     var mode;
     if (!d) mode = state.error ? 'error' : 'connecting';
-    else if (stale()) mode = state.error && state.error.kind === 'http' ? 'error' : 'stale';
+    else if (stale()) mode = state.error && (state.error.kind === 'http' || state.error.kind === 'bad') ? 'error' : 'stale';
     else mode = d.ready === false ? 'warming' : 'ok';
     if (st.getAttribute('data-state') !== mode) st.setAttribute('data-state', mode);
     document.getElementById('charts').classList.toggle('is-stale', mode === 'stale' || mode === 'error');
@@ -479,10 +492,10 @@
     var since = state.lastOkPerf ? (performance.now() - state.lastOkPerf) : null;
     var label, sub;
     if (mode === 'connecting') { label = 'Connecting'; sub = 'waiting for first update'; }
-    else if (mode === 'ok') { label = 'Ready'; sub = 'up ' + fmtDur((d.uptime_s || 0) * 1000); }
+    else if (mode === 'ok') { label = 'Ready'; sub = isNum(d.uptime_s) ? 'up ' + fmtDur(d.uptime_s * 1000) : 'serving'; }
     else if (mode === 'warming') { label = 'Warming up'; sub = 'loading the model'; }
     else if (mode === 'error') {
-      label = state.error && state.error.status ? 'Error ' + state.error.status : 'Unreachable';
+      label = errLabel(state.error, true);
       sub = since != null ? 'no data for ' + fmtDur(since) : (state.error ? state.error.message : '');
     } else { label = 'Stale'; sub = since != null ? 'no data for ' + fmtDur(since) : 'no data'; }
     setText($('st-state'), label);
@@ -497,8 +510,7 @@
     var toast = $('toast');
     if (state.error && (mode === 'stale' || mode === 'error' || !d)) {
       toast.textContent = '';
-      var b = el('b', null, state.error.kind === 'http' ? 'Server error' : state.error.kind === 'timeout' ? 'No answer' : 'Connection lost');
-      toast.appendChild(b);
+      toast.appendChild(el('b', null, errLabel(state.error, false)));
       toast.appendChild(document.createTextNode(' · ' + state.error.message + (d ? ' · showing data from ' + fmtDur(since) + ' ago · retrying' : ' · retrying')));
       toast.hidden = false;
     } else if (!toast.hidden) toast.hidden = true;
@@ -532,7 +544,7 @@
     var sp = splitMs(p50); setBig('st-p50', sp[0], sp[1]);
     sp = splitMs(p99); setBig('st-p99', sp[0], sp[1]);
     var age = ip50 >= 0 && isNum(t[ip50]) ? (nowMs - t[ip50]) / 1000 : null;
-    var ageTxt = age == null ? 'no requests' : age > 2 * (d.bin_s || 1) + 0.5 ? 'as of ' + fmtDur(age * 1000) + ' ago' : 'latest ' + (d.bin_s || '?') + ' s bin';
+    var ageTxt = age == null ? 'no requests' : age > 2 * (d.bin_s || 1) + 0.5 ? 'as of ' + fmtDur(age * 1000) + ' ago' : (isNum(d.bin_s) ? 'latest ' + d.bin_s + ' s bin' : 'latest bin');
     setText($('st-p50-sub'), ageTxt);
     setText($('st-p99-sub'), state.budgetMs ? 'budget ' + fmtMs(state.budgetMs) : ageTxt);
     setCardClass('card-p99', state.budgetMs && isNum(p99) && p99 > state.budgetMs ? 'warn' : '');
@@ -554,7 +566,7 @@
     setText($('st-err-sub'), fmtInt(totals.errors) + ' total');
     setCardClass('card-err', isNum(err) && err > 0 ? 'bad' : '');
 
-    var sessions = arr(d.sessions);
+    var sessions = arr(d.sessions).filter(function (x) { return x && x.session_id != null; });
     setBig('st-sessions', String(sessions.length), '');
     var active = sessions.filter(function (x) { return isNum(x.idle_ms) && x.idle_ms < IDLE_MS; }).length;
     setText($('st-sessions-sub'), sessions.length ? active + ' active' : 'none connected');
@@ -663,8 +675,9 @@
     if (list.length && placeholder) placeholder.remove();
     list.forEach(function (s, i) {
       var id = String(s.session_id);
+      if (seen.has(id)) return;
       seen.add(id);
-      state.lastSeen[id] = s;
+      if (id === state.selected) state.selectedLast = s;
       var tr = rows.get(id);
       if (!tr) { tr = makeRow(id); rows.set(id, tr); }
       if (tbody.children[i] !== tr) tbody.insertBefore(tr, tbody.children[i] || null);
@@ -699,10 +712,14 @@
     renderDetail(seen);
   }
 
+  function findSession(id) {
+    return arr(obj(state.data).sessions).filter(function (x) { return x && String(x.session_id) === id; })[0];
+  }
   function select(id, byUser) {
     if (byUser) state.userSelected = true;
     if (state.selected !== id) {
       state.selected = id;
+      state.selectedLast = findSession(id) || null;
       hs.figs = {}; $('hs-figs').textContent = '';
     }
     rows.forEach(function (tr, rid) { tr.setAttribute('aria-selected', String(rid === id)); });
@@ -712,12 +729,14 @@
   // hindsight images, one per camera, refreshed while shown
   var hs = { figs: {}, timer: null };
   function hsUrl(id, cam) {
-    return 'api/sessions/' + encodeURIComponent(id) + '/hindsight.png?camera=' + encodeURIComponent(cam) + '&t=' + Date.now();
+    return 'api/sessions/' + encodeURIComponent(id) + '/hindsight.png?camera=' + encodeURIComponent(cam) + keyParam + '&t=' + Date.now();
   }
   function hsDisplaySize(boxEl) {
     var m = obj(obj(state.data).model);
     var w = m.image_width || 224, h = m.image_height || w, box = (boxEl && boxEl.clientWidth - 2) || 168;
-    var k = Math.max(w, h) >= box ? box / Math.max(w, h) : Math.floor(box / Math.max(w, h));
+    // whole-number upscaling keeps model pixels square; below 2x just fit the box
+    var k = Math.floor(box / Math.max(w, h));
+    if (k < 2) k = box / Math.max(w, h);
     return [Math.round(w * k), Math.round(h * k)];
   }
   function ensureFig(cam) {
@@ -732,20 +751,24 @@
   }
   function refreshHindsight(s, force) {
     var cams = arr(s.cameras).length ? arr(s.cameras) : arr(obj(obj(state.data).model).cameras).slice(0, 1);
+    // cameras with an image so far, if the server says (else: all of the session's cameras)
+    var ready = Array.isArray(s.hindsight_cameras) ? s.hindsight_cameras : null;
     var now = performance.now();
     Object.keys(hs.figs).forEach(function (cam) {
       if (cams.indexOf(cam) < 0) { hs.figs[cam].fig.remove(); delete hs.figs[cam]; }
     });
     cams.forEach(function (cam) {
       var f = ensureFig(cam);
-      if (!s.has_hindsight) { setText(f.wait, 'no request yet'); return; }
-      if (f.loading || (!force && now - f.last < HINDSIGHT_MS - 50)) return;
+      if (!s.has_hindsight || (ready && ready.indexOf(cam) < 0)) { if (!f.img) setText(f.wait, 'no request yet'); return; }
+      // after a failed load, retry every 5 s instead of every second
+      var every = f.failed ? 5000 : HINDSIGHT_MS - 50;
+      if (f.loading || ((!force || f.failed) && now - f.last < every)) return;
       f.loading = true; f.last = now;
       var img = new Image(), id = String(s.session_id);
       img.alt = 'hindsight image, camera ' + cam;
       img.decoding = 'async';
       img.onload = function () {
-        f.loading = false;
+        f.loading = false; f.failed = false;
         if (state.selected !== id || hs.figs[cam] !== f) return;
         var sz = hsDisplaySize(f.box);
         var nw = img.naturalWidth, nh = img.naturalHeight;
@@ -758,21 +781,21 @@
         f.img = img;
       };
       img.onerror = function () {
-        f.loading = false;
+        f.loading = false; f.failed = true;
         if (!f.img) setText(f.wait, 'image unavailable');
       };
       img.src = hsUrl(id, cam);
     });
   }
   setInterval(function () {
-    var s = state.selected && arr(obj(state.data).sessions).filter(function (x) { return String(x.session_id) === state.selected; })[0];
+    var s = state.selected != null && findSession(state.selected);
     if (s && !stale() && document.visibilityState !== 'hidden') refreshHindsight(s, false);
   }, 250);
 
-  Array.prototype.forEach.call($('channel-seg').querySelectorAll('button'), function (b) {
+  $('channel-seg').querySelectorAll('button').forEach(function (b) {
     b.addEventListener('click', function () {
       state.channel = b.getAttribute('data-ch');
-      Array.prototype.forEach.call($('channel-seg').querySelectorAll('button'), function (x) {
+      $('channel-seg').querySelectorAll('button').forEach(function (x) {
         x.setAttribute('aria-pressed', String(x === b));
       });
       Object.keys(hs.figs).forEach(function (cam) {
@@ -803,10 +826,9 @@
       setText($('detail-title'), 'Session'); setText($('detail-sub'), '');
       return;
     }
-    var list = arr(obj(state.data).sessions);
-    var s = list.filter(function (x) { return String(x.session_id) === id; })[0];
+    var s = findSession(id);
     var gone = !s;
-    if (!s) s = state.lastSeen[id];
+    if (!s && state.selectedLast && String(state.selectedLast.session_id) === id) s = state.selectedLast;
     if (!s) { body.hidden = true; empty.hidden = false; setText(empty, 'Session ' + id + ' not found.'); return; }
     body.hidden = false; empty.hidden = true;
     body.classList.toggle('gone', gone);
@@ -827,11 +849,12 @@
       ['cache hit/miss', fmtInt(s.cache_hits) + ' / ' + fmtInt(s.cache_misses) + (ht ? ' (' + fmtPct(s.cache_hits / ht) + ')' : '')],
       ['frames held', fmtInt(s.frames_held) + ' · ' + fmtBytes(s.bytes_held)],
       ['cameras', arr(s.cameras).join(', ') || '—'],
-      ['last total', fmtMs(lt.total_ms) + (isNum(lt.batch_size) ? ' (batch ' + lt.batch_size + ')' : '')],
-      ['  vision', fmtMs(lt.vision_ms)],
-      ['  prefix', fmtMs(lt.prefix_ms)],
-      ['  denoise', fmtMs(lt.denoise_ms)],
-      ['  queue · prep', fmtMs(lt.queue_ms) + ' · ' + fmtMs(lt.preprocess_ms)]
+      ['last total', fmtMs(lt.total_ms)],
+      ['batch size', isNum(lt.batch_size) ? String(lt.batch_size) : '—'],
+      ['vision', fmtMs(lt.vision_ms)],
+      ['prefix', fmtMs(lt.prefix_ms)],
+      ['denoise', fmtMs(lt.denoise_ms)],
+      ['queue · prep', fmtMs(lt.queue_ms) + ' · ' + fmtMs(lt.preprocess_ms)]
     ]);
     if (!gone && seen !== undefined) refreshHindsight(s, seen === null);
   }
@@ -848,7 +871,7 @@
     var ctrl = window.AbortController ? new AbortController() : null;
     var to = setTimeout(function () { if (ctrl) ctrl.abort(); }, TIMEOUT_MS);
     var status = 0;
-    fetch('api/dashboard?window=' + state.windowS, {
+    fetch('api/dashboard?window=' + state.windowS + keyParam, {
       cache: 'no-store', headers: { Accept: 'application/json' }, signal: ctrl ? ctrl.signal : undefined
     }).then(function (res) {
       status = res.status;
@@ -857,9 +880,10 @@
         try { body = JSON.parse(text); } catch (e) { body = null; }
         if (!res.ok) {
           var msg = body && body.error ? body.error : (text || res.statusText || '').slice(0, 160);
+          if (status === 401) msg += keyParam ? ' (the key in this page\'s URL was refused)' : ' (open this page as /?key=YOUR_API_KEY)';
           state.error = { kind: 'http', status: status, code: body && body.code, message: (body && body.code ? body.code + ': ' : '') + msg };
         } else if (!body || typeof body !== 'object' || Array.isArray(body)) {
-          state.error = { kind: 'http', status: status, message: 'response is not a JSON object' };
+          state.error = { kind: 'bad', status: status, message: 'the reply is not a JSON object' };
         } else {
           state.data = body;
           state.receivedPerf = performance.now();
@@ -869,7 +893,7 @@
       });
     }).catch(function (e) {
       state.error = e && e.name === 'AbortError'
-        ? { kind: 'timeout', message: 'no answer within ' + TIMEOUT_MS / 1000 + ' s' }
+        ? { kind: 'timeout', message: 'api/dashboard took over ' + TIMEOUT_MS / 1000 + ' s' }
         : { kind: 'network', message: 'server unreachable' };
     }).then(function () {
       clearTimeout(to);

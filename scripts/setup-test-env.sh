@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Installs what the integration tests need besides the Rust toolchain:
+# Debian's Chromium (the dashboard's browser test) and a Python virtualenv
+# (.venv-test) with the independent peers: grpcio, eclipse-zenoh,
+# openpi-client, prometheus_client, Playwright. Idempotent.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+
+say() { printf 'setup-test-env: %s\n' "$*"; }
+
+if ! command -v chromium >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    say "installing chromium (apt)"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    say "WARNING: chromium is missing and cannot be installed here (need root + apt); the browser test will fail"
+  fi
+else
+  say "chromium present: $(chromium --version 2>/dev/null | head -1)"
+fi
+
+py="${FIBVLA_PYTHON:-python3}"
+venv="$root/.venv-test"
+stamp="$venv/.requirements.sha256"
+want="$(sha256sum tests/python/requirements.txt | cut -d' ' -f1)"
+if [ -x "$venv/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+  say ".venv-test up to date"
+else
+  say "creating .venv-test with $($py --version)"
+  "$py" -m venv "$venv"
+  "$venv/bin/pip" install -q --upgrade pip
+  "$venv/bin/pip" install -q -r tests/python/requirements.txt
+  echo "$want" > "$stamp"
+  say "installed: $("$venv/bin/pip" freeze | grep -ciE '^(grpcio|eclipse-zenoh|openpi-client|prometheus.client|playwright)') peer packages"
+fi

@@ -1,0 +1,489 @@
+//! gRPC over real loopback sockets: streamed episodes, unary inference,
+//! independent sessions, every bad input's code and message, health,
+//! reflection, and an independent Python grpcio peer.
+
+use fibvla_client::synthetic::{observation, Encoding};
+use fibvla_client::{ConnectOptions, PolicyClient};
+use fibvla_proto::v1 as pb;
+use fibvla_tests::{repo_root, run_python, TestServer};
+use std::time::Duration;
+use tonic::Code;
+
+async fn client(url: &str) -> PolicyClient {
+    PolicyClient::connect(url, ConnectOptions::default())
+        .await
+        .expect("connect")
+}
+
+async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session {
+    c.open_session(pb::OpenSessionRequest {
+        instruction: instruction.into(),
+        seed: Some(1),
+        ..Default::default()
+    })
+    .await
+    .expect("open session")
+}
+
+fn obs(s: &fibvla_client::Session, step: u64) -> pb::Observation {
+    observation(
+        &s.id,
+        step,
+        &s.info.cameras,
+        s.info.state_dim as usize,
+        (64, 48),
+        Encoding::Jpeg,
+    )
+}
+
+/// Streams `steps` observations and returns every chunk's actions.
+async fn stream_all(c: &mut PolicyClient, s: &fibvla_client::Session, steps: u64) -> Vec<Vec<f32>> {
+    let (tx, mut rx) = c.stream().await.unwrap();
+    let s = s.clone();
+    let send = tokio::spawn(async move {
+        for step in 0..steps {
+            tx.send(obs(&s, step)).await.unwrap();
+        }
+    });
+    let mut out = Vec::new();
+    while let Some(chunk) = rx.next().await.unwrap() {
+        out.push(chunk.actions);
+    }
+    send.await.unwrap();
+    out
+}
+
+fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+    assert_eq!(a.len(), b.len(), "chunk counts differ");
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs()))
+        .fold(0f32, f32::max)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streamed_episode_gets_chunks_exactly_at_aligned_steps() {
+    let server = TestServer::tiny("fibvla").await;
+    let mut c = client(&server.grpc_url).await;
+    let s = open(&mut c, "stack the blocks").await;
+    let l = s.info.execute_steps as u64;
+    assert_eq!(l, 3);
+    assert_eq!(s.info.offsets, vec![1, 2, 3, 5, 8, 13, 21, 34]);
+    let (tx, mut rx) = c.stream().await.unwrap();
+    let sender = tokio::spawn(async move {
+        for step in 0..100 {
+            tx.send(obs(&s, step)).await.unwrap();
+        }
+    });
+    let mut starts = Vec::new();
+    while let Some(chunk) = rx.next().await.unwrap() {
+        assert_eq!(chunk.horizon, 50);
+        assert_eq!(chunk.action_dim, 7);
+        assert_eq!(chunk.actions.len(), 350);
+        assert_eq!(chunk.execute_steps as u64, l);
+        assert!(chunk.aligned);
+        assert_eq!(chunk.next_step, chunk.start_step + l);
+        assert!(chunk.actions.iter().all(|v| v.is_finite()));
+        let t = chunk.timing.unwrap();
+        assert!(t.total_ms > 0.0 && t.batch_size >= 1);
+        starts.push(chunk.start_step);
+    }
+    sender.await.unwrap();
+    let expected: Vec<u64> = (0..100).step_by(l as usize).collect();
+    assert_eq!(starts, expected);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unary_inference_and_session_lifecycle() {
+    let server = TestServer::tiny("fibvla").await;
+    let mut c = client(&server.grpc_url).await;
+    let info = c.info().await.unwrap();
+    assert_eq!(info.cameras, vec!["image", "wrist_image"]);
+    assert_eq!(
+        (info.state_dim, info.action_dim, info.chunk_length),
+        (8, 7, 50)
+    );
+    assert_eq!(info.reused_from_previous, 3);
+    let s = open(&mut c, "open the drawer").await;
+    // Off-schedule steps work too; after skipped aligned steps (3, 6) the
+    // next observation is due and the phase moves to it.
+    for (step, aligned, next) in [
+        (0u64, true, 3u64),
+        (1, false, 3),
+        (2, false, 3),
+        (7, true, 10),
+    ] {
+        let chunk = c.infer(obs(&s, step)).await.unwrap();
+        assert_eq!(chunk.start_step, step);
+        assert_eq!(
+            (chunk.aligned, chunk.next_step),
+            (aligned, next),
+            "step {step}"
+        );
+    }
+    // The same seed and observations give the same chunk after a reset.
+    c.reset(&s.id).await.unwrap();
+    let a = c.infer(obs(&s, 0)).await.unwrap();
+    c.reset(&s.id).await.unwrap();
+    let b = c.infer(obs(&s, 0)).await.unwrap();
+    assert_eq!(a.actions, b.actions);
+    c.close(&s.id).await.unwrap();
+    let e = c.infer(obs(&s, 1)).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::NotFound));
+    let e = c.close(&s.id).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::NotFound));
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_sessions_stay_independent() {
+    let server = TestServer::tiny("fibvla").await;
+    // Reference: session A alone.
+    let mut c = client(&server.grpc_url).await;
+    let a = open(&mut c, "task a").await;
+    let alone = stream_all(&mut c, &a, 30).await;
+    // Same episode for A' while B streams different observations alongside.
+    let a2 = open(&mut c, "task a").await;
+    let b = open(&mut c, "task b").await;
+    let url = server.grpc_url.clone();
+    let other = tokio::spawn(async move {
+        let mut cb = client(&url).await;
+        let (tx, mut rx) = cb.stream().await.unwrap();
+        for step in 0..60 {
+            let mut o = observation(&b.id, step, &b.info.cameras, 8, (80, 60), Encoding::Png);
+            o.state = vec![5.0; 8];
+            tx.send(o).await.unwrap();
+        }
+        drop(tx);
+        let mut n = 0;
+        while rx.next().await.unwrap().is_some() {
+            n += 1;
+        }
+        n
+    });
+    let together = stream_all(&mut c, &a2, 30).await;
+    assert_eq!(other.await.unwrap(), 20);
+    // Batching may change the last bits; the history must not leak.
+    let d = max_diff(&alone, &together);
+    assert!(
+        d < 1e-4,
+        "session A's chunks changed by {d} while B streamed"
+    );
+    server.stop().await;
+}
+
+/// One bad observation: the code and a field named in the message.
+struct Bad {
+    name: &'static str,
+    code: Code,
+    mentions: &'static str,
+    make: fn(&fibvla_client::Session, u64) -> pb::Observation,
+}
+
+fn bad_inputs() -> Vec<Bad> {
+    fn img(o: &mut pb::Observation) -> &mut pb::Image {
+        &mut o.images[0]
+    }
+    vec![
+        Bad {
+            name: "truncated jpeg",
+            code: Code::InvalidArgument,
+            mentions: "images[0]",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                if let Some(pb::image::Data::Jpeg(b)) = &img(&mut o).data {
+                    let cut = b.slice(..b.len() / 2);
+                    img(&mut o).data = Some(pb::image::Data::Jpeg(cut));
+                }
+                o
+            },
+        },
+        Bad {
+            name: "corrupt png",
+            code: Code::InvalidArgument,
+            mentions: "images[0]",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                img(&mut o).data = Some(pb::image::Data::Png(
+                    b"\x89PNG\r\n\x1a\nnot really".to_vec().into(),
+                ));
+                o
+            },
+        },
+        Bad {
+            name: "raw length",
+            code: Code::InvalidArgument,
+            mentions: "raw_rgb",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                let i = img(&mut o);
+                i.width = 4;
+                i.height = 4;
+                i.data = Some(pb::image::Data::RawRgb(vec![0u8; 47].into()));
+                o
+            },
+        },
+        Bad {
+            name: "zero size",
+            code: Code::InvalidArgument,
+            mentions: "width",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                let i = img(&mut o);
+                i.width = 0;
+                i.height = 4;
+                i.data = Some(pb::image::Data::RawRgb(vec![].into()));
+                o
+            },
+        },
+        Bad {
+            name: "absurd size",
+            code: Code::InvalidArgument,
+            mentions: "width",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                let i = img(&mut o);
+                i.width = 1_000_000;
+                i.height = 1_000_000;
+                i.data = Some(pb::image::Data::RawRgb(vec![0; 12].into()));
+                o
+            },
+        },
+        Bad {
+            name: "no image data",
+            code: Code::InvalidArgument,
+            mentions: "images[0].data",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                img(&mut o).data = None;
+                o
+            },
+        },
+        Bad {
+            name: "unknown camera",
+            code: Code::InvalidArgument,
+            mentions: "unknown camera",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                img(&mut o).camera = "thermal".into();
+                o
+            },
+        },
+        Bad {
+            name: "missing camera",
+            code: Code::InvalidArgument,
+            mentions: "missing",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.images.pop();
+                o
+            },
+        },
+        Bad {
+            name: "duplicate camera",
+            code: Code::InvalidArgument,
+            mentions: "twice",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                let first = o.images[0].clone();
+                o.images[1] = first;
+                o
+            },
+        },
+        Bad {
+            name: "short state",
+            code: Code::InvalidArgument,
+            mentions: "state",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.state.pop();
+                o
+            },
+        },
+        Bad {
+            name: "nan state",
+            code: Code::InvalidArgument,
+            mentions: "state[2]",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.state[2] = f32::NAN;
+                o
+            },
+        },
+        Bad {
+            name: "inf state",
+            code: Code::InvalidArgument,
+            mentions: "state[0]",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.state[0] = f32::INFINITY;
+                o
+            },
+        },
+        Bad {
+            name: "repeated step",
+            code: Code::FailedPrecondition,
+            mentions: "repeats",
+            make: |s, t| obs(s, t - 1),
+        },
+        Bad {
+            name: "step far in the future",
+            code: Code::InvalidArgument,
+            mentions: "largest gap",
+            make: |s, t| obs(s, t + 1_000_000),
+        },
+        Bad {
+            name: "unknown session",
+            code: Code::NotFound,
+            mentions: "no open session",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.session_id = "does-not-exist".into();
+                o
+            },
+        },
+        Bad {
+            name: "oversize prompt",
+            code: Code::InvalidArgument,
+            mentions: "prompt",
+            make: |s, t| {
+                let mut o = obs(s, t);
+                o.prompt = Some("x".repeat(10_000));
+                o
+            },
+        },
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_input_has_its_code_and_another_session_keeps_streaming() {
+    let server = TestServer::tiny("fibvla").await;
+    let mut c = client(&server.grpc_url).await;
+    // A healthy session streams throughout; its chunks must equal a clean run.
+    let healthy = open(&mut c, "healthy").await;
+    let url = server.grpc_url.clone();
+    let h = healthy.clone();
+    let streamer = tokio::spawn(async move {
+        let mut c = client(&url).await;
+        stream_all(&mut c, &h, 60).await
+    });
+    let victim = open(&mut c, "victim").await;
+    let mut step = 0u64;
+    c.infer(obs(&victim, step)).await.unwrap();
+    for bad in bad_inputs() {
+        step += 1;
+        let e = c.infer((bad.make)(&victim, step)).await.unwrap_err();
+        let msg = e.to_string();
+        assert_eq!(e.code(), Some(bad.code), "{}: {msg}", bad.name);
+        assert!(
+            msg.contains(bad.mentions),
+            "{}: message {msg:?} does not mention {:?}",
+            bad.name,
+            bad.mentions
+        );
+        // The session is intact: the next good step works.
+        c.infer(obs(&victim, step))
+            .await
+            .unwrap_or_else(|e| panic!("after {}: {e}", bad.name));
+    }
+    // Oversize message (over grpc.max_message_bytes = 16 MiB).
+    let mut big = obs(&victim, step + 1);
+    big.images[0].data = Some(pb::image::Data::RawRgb(vec![0u8; 4096 * 4096 + 12].into()));
+    big.images[0].width = 4096;
+    big.images[0].height = 4097;
+    let e = c.infer(big).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::ResourceExhausted), "{e}");
+    // Bad session options.
+    let e = c
+        .open_session(pb::OpenSessionRequest {
+            cameras: vec!["nope".into()],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+    let e = c
+        .open_session(pb::OpenSessionRequest {
+            execute_steps: Some(0),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+    // A bad observation ends a stream with its status.
+    let (tx, mut rx) = c.stream().await.unwrap();
+    let mut o = obs(&victim, step + 10);
+    o.state[0] = f32::NAN;
+    tx.send(o).await.unwrap();
+    let e = rx.next().await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+
+    let during = streamer.await.unwrap();
+    // The clean run: same session seed, same observations, nothing else.
+    let s2 = open(&mut c, "healthy").await;
+    let clean = stream_all(&mut c, &s2, 60).await;
+    let d = max_diff(&during, &clean);
+    assert!(d < 1e-4, "the healthy session's chunks changed by {d}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_reflection_and_python_grpcio_peer() {
+    let server = TestServer::tiny("fibvla").await;
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc_url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    // SERVING follows readiness within the reporter's polling interval.
+    let mut status = None;
+    for _ in 0..100 {
+        let r = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "fibvla.v1.Policy".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        status = Some(r.status());
+        if status == Some(tonic_health::pb::health_check_response::ServingStatus::Serving) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        status,
+        Some(tonic_health::pb::health_check_response::ServingStatus::Serving)
+    );
+    // Python grpcio: health, reflection (lists fibvla.v1.Policy), and a
+    // streamed episode with stubs generated from our .proto.
+    let script = repo_root().join("tests/python/grpc_peer.py");
+    let addr = server.grpc_url.trim_start_matches("http://").to_string();
+    let out = tokio::task::spawn_blocking(move || {
+        run_python(
+            &script,
+            &["--server", &addr, "--steps", "30"],
+            Duration::from_secs(120),
+        )
+    })
+    .await
+    .unwrap();
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(v["health"], "SERVING");
+    assert!(
+        v["services"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s == "fibvla.v1.Policy"),
+        "{v}"
+    );
+    assert_eq!(
+        v["chunk_steps"],
+        serde_json::json!([0, 3, 6, 9, 12, 15, 18, 21, 24, 27])
+    );
+    assert_eq!(v["bad_code"], "INVALID_ARGUMENT");
+    server.stop().await;
+}
