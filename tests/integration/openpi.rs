@@ -1,0 +1,1 @@
+//! openpi websocket protocol tests (see transport/openpi).

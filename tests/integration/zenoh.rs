@@ -1,0 +1,1 @@
+//! Zenoh transport tests (see transport/zenoh).
