@@ -10,7 +10,7 @@ pub mod types;
 pub mod worker;
 
 #[cfg(test)]
-mod cache_tests;
+pub(crate) mod cache_tests;
 
 pub use error::{EngineError, ErrorCode};
 pub use metrics::{Metrics, Transport};

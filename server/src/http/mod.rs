@@ -292,3 +292,6 @@ pub async fn serve(
         Some((cert, key)) => crate::tls::serve_https(app, listener, &cert, &key, shutdown).await,
     }
 }
+
+#[cfg(test)]
+mod tests;
