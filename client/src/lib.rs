@@ -3,8 +3,10 @@
 //! environments, episode recording) and the Agilex Piper bridge.
 
 pub mod action_queue;
+pub mod link;
 pub mod piper;
 pub mod policy;
+pub mod runner;
 pub mod sim;
 pub mod synthetic;
 

@@ -1,1 +1,286 @@
-fn main() {}
+//! `fibvla-sim`: run simulated episodes closed-loop through a FibVLA server,
+//! record expert demonstrations, or evaluate a checkpoint end to end.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use fibvla_client::link::Link;
+use fibvla_client::runner::{run_episodes, RunOptions, RunReport};
+use fibvla_client::sim::{env_names, make_env, record_episodes_with, EnvOptions, RecordOptions};
+use fibvla_proto::v1 as pb;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "fibvla-sim", version, about = "Simulated episodes through a FibVLA server")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Run episodes against a running server.
+    Run(RunArgs),
+    /// Start `fibvla serve` on a checkpoint and run episodes against it.
+    Eval(EvalArgs),
+    /// Record scripted expert demonstrations (the training data format).
+    Record(RecordArgs),
+    /// List the built-in environments.
+    Envs,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum TransportArg {
+    Grpc,
+    Zenoh,
+}
+
+#[derive(Debug, Args, Clone)]
+struct EpisodeArgs {
+    /// The environment (see `fibvla-sim envs`).
+    #[arg(long, default_value = "shell-game")]
+    env: String,
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Episode i uses seed + i (evaluations use seeds unseen in training).
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    #[arg(long)]
+    max_steps: Option<usize>,
+    /// Image side rendered by the environment.
+    #[arg(long)]
+    image_size: Option<u32>,
+    /// Seconds to wait for a due chunk.
+    #[arg(long, default_value_t = 30.0)]
+    chunk_timeout: f64,
+    /// Print one JSON object (the report) instead of text.
+    #[arg(long)]
+    json: bool,
+    /// A progress bar on stderr.
+    #[arg(long)]
+    progress: bool,
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    /// gRPC URL (http://HOST:PORT) or, with --transport zenoh, a Zenoh endpoint (tcp/HOST:PORT).
+    #[arg(long, env = "FIBVLA_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    #[arg(long, value_enum, default_value = "grpc")]
+    transport: TransportArg,
+    #[arg(long, default_value = "fibvla")]
+    zenoh_prefix: String,
+    #[arg(long, env = "FIBVLA_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// The checkpoint to serve.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Use this running server instead of starting one.
+    #[arg(long)]
+    server: Option<String>,
+    /// The `fibvla` binary (default: next to this one, else on PATH).
+    #[arg(long)]
+    fibvla: Option<PathBuf>,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+#[derive(Debug, Args)]
+struct RecordArgs {
+    #[arg(long, default_value = "shell-game")]
+    env: String,
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+    /// Std of the noise injected into executed actions (recorded actions
+    /// stay the expert's).
+    #[arg(long, default_value_t = 0.0)]
+    noise_std: f32,
+    #[arg(long)]
+    image_size: Option<u32>,
+    #[arg(long)]
+    overwrite: bool,
+}
+
+fn env_options(size: Option<u32>) -> EnvOptions {
+    EnvOptions {
+        width: size,
+        height: size,
+        ..EnvOptions::default()
+    }
+}
+
+fn bar(n: usize, show: bool) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(n as u64);
+    b.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({eta} left)")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    b
+}
+
+async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
+    let mut env = make_env(&args.env, &env_options(args.image_size))?;
+    let opts = RunOptions {
+        episodes: args.episodes,
+        seed: args.seed,
+        max_steps: args.max_steps,
+        chunk_timeout: Duration::from_secs_f64(args.chunk_timeout),
+    };
+    let pb = bar(args.episodes, args.progress);
+    pb.set_prefix(args.env.clone());
+    let (mut done, mut ok) = (0usize, 0usize);
+    let report = run_episodes(link, env.as_mut(), &opts, |e| {
+        done += 1;
+        ok += e.success as usize;
+        pb.set_message(format!("success {ok}/{done}"));
+        pb.inc(1);
+    })
+    .await?;
+    pb.finish_and_clear();
+    Ok(report)
+}
+
+fn print(report: &RunReport, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        println!(
+            "{}: {}/{} successes ({:.1} %, 95 % CI {:.1}–{:.1} %), {} steps, {} chunks, latency p50 {:.1} ms p99 {:.1} ms, {:.1} steps/s",
+            report.env,
+            report.successes,
+            report.episodes,
+            report.success_rate * 100.0,
+            report.success_ci95[0] * 100.0,
+            report.success_ci95[1] * 100.0,
+            report.steps,
+            report.chunks,
+            report.latency_ms.p50,
+            report.latency_ms.p99,
+            report.control_loop_hz
+        );
+    }
+    Ok(())
+}
+
+async fn open_link(server: &str, transport: TransportArg, prefix: &str, api_key: Option<String>, instruction: String) -> Result<Link> {
+    let open = pb::OpenSessionRequest {
+        instruction,
+        seed: Some(0),
+        ..Default::default()
+    };
+    let (link, _info) = match transport {
+        TransportArg::Grpc => Link::grpc(server, api_key, open).await?,
+        TransportArg::Zenoh => Link::zenoh(server, prefix, api_key, open).await?,
+    };
+    Ok(link)
+}
+
+fn fibvla_binary(explicit: Option<PathBuf>) -> PathBuf {
+    if let Some(p) = explicit {
+        return p;
+    }
+    if let Ok(me) = std::env::current_exe() {
+        let sibling = me.with_file_name("fibvla");
+        if sibling.exists() {
+            return sibling;
+        }
+    }
+    PathBuf::from("fibvla")
+}
+
+/// A `fibvla serve` child process, killed on drop.
+struct Served(Child);
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(bin: &std::path::Path, checkpoint: &std::path::Path) -> Result<(Served, String)> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let child = Command::new(bin)
+        .args(["serve", "--checkpoint"])
+        .arg(checkpoint)
+        .args(["--grpc-addr", &format!("127.0.0.1:{port}"), "--http-addr", "", "--openpi-addr", "", "--no-zenoh", "--log-level", "warn"])
+        .stdout(Stdio::null())
+        .spawn()
+        .with_context(|| format!("starting {} (build it, or pass --fibvla)", bin.display()))?;
+    Ok((Served(child), format!("http://127.0.0.1:{port}")))
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Cmd::Envs => {
+            for name in env_names() {
+                let env = make_env(name, &EnvOptions::default())?;
+                let s = env.spec();
+                println!("{name}: {:?} — state {}, action {}, {} steps max: {}", s.cameras.iter().map(|c| &c.name).collect::<Vec<_>>(), s.state_dim, s.action_dim, s.max_steps, s.instruction);
+            }
+        }
+        Cmd::Run(a) => {
+            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?.spec().instruction;
+            let mut link = open_link(&a.server, a.transport, &a.zenoh_prefix, a.api_key.clone(), instruction).await?;
+            let report = run_against(&mut link, &a.episodes).await;
+            link.close().await;
+            print(&report?, a.episodes.json)?;
+        }
+        Cmd::Eval(a) => {
+            if !a.checkpoint.join("config.json").exists() {
+                bail!("{} is not a checkpoint directory (no config.json)", a.checkpoint.display());
+            }
+            let (_served, url) = match &a.server {
+                Some(url) => (None, url.clone()),
+                None => {
+                    let (s, url) = serve(&fibvla_binary(a.fibvla.clone()), &a.checkpoint)?;
+                    (Some(s), url)
+                }
+            };
+            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?.spec().instruction;
+            let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
+            let report = run_against(&mut link, &a.episodes).await;
+            link.close().await;
+            print(&report?, a.episodes.json)?;
+        }
+        Cmd::Record(a) => {
+            let opts = RecordOptions {
+                env: env_options(a.image_size),
+                noise_std: a.noise_std,
+                overwrite: a.overwrite,
+            };
+            let pb = bar(a.episodes, true);
+            pb.set_prefix(a.env.clone());
+            let mut env = make_env(&a.env, &opts.env)?;
+            let summary = record_episodes_with(env.as_mut(), a.episodes, a.seed, &a.out, &opts, &mut |_, _| pb.inc(1))?;
+            pb.finish_and_clear();
+            println!(
+                "recorded {} {} episodes ({} frames, expert success {:.1} %) to {}",
+                summary.episodes,
+                a.env,
+                summary.frames,
+                summary.success_rate() * 100.0,
+                a.out.display()
+            );
+        }
+    }
+    Ok(())
+}
