@@ -36,6 +36,8 @@ pub struct ModelConfig {
     /// empty and no model is embedded).
     pub generated_history: String,
     pub generated_seed: u64,
+    /// `cpu`, `cuda` or `cuda:N` (CUDA needs a build with `--features cuda`).
+    pub device: String,
 }
 
 impl Default for ModelConfig {
@@ -44,7 +46,25 @@ impl Default for ModelConfig {
             checkpoint: String::new(),
             generated_history: "fibvla".into(),
             generated_seed: 0,
+            device: "cpu".into(),
         }
+    }
+}
+
+impl ModelConfig {
+    /// The candle device `device` names.
+    pub fn device(&self) -> Result<candle_core::Device, String> {
+        let d = self.device.trim();
+        let ordinal = match d {
+            "" | "cpu" => return Ok(candle_core::Device::Cpu),
+            "cuda" => 0,
+            _ => d
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse::<usize>().ok())
+                .ok_or_else(|| format!("model.device = {d:?}: use \"cpu\", \"cuda\" or \"cuda:N\""))?,
+        };
+        candle_core::Device::new_cuda(ordinal)
+            .map_err(|e| format!("model.device = {d:?}: {e} (build with `--features cuda`)"))
     }
 }
 

@@ -14,4 +14,5 @@ pub mod model;
 pub mod serve;
 pub mod temporal;
 pub mod tls;
+pub mod train;
 pub mod transport;

@@ -24,17 +24,37 @@ enum Command {
     Sampling(cli::sampling::SamplingArgs),
     /// Write a random checkpoint in LeRobot's layout (tests, benchmarks).
     MakeCheckpoint(cli::model_tools::MakeArgs),
+    /// Benchmarks (measurements printed as JSON, never assertions).
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
     /// One inference on a LeRobot-style batch (parity checks).
     Infer(cli::model_tools::InferArgs),
+    /// Train a checkpoint on recorded episodes (flow matching, AdamW).
+    Train(cli::train::TrainArgs),
+}
+
+/// candle asks for the thread count before every matmul, and without
+/// `RAYON_NUM_THREADS` that means parsing /proc/cpuinfo each time (a third
+/// of a tiny model's inference time). Resolve it once, before any thread
+/// exists.
+fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = candle_core::utils::get_num_threads().max(1);
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
 }
 
 fn main() -> ExitCode {
+    pin_thread_count();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Serve(a) => cli::serve::run(a),
         Command::Sampling(a) => cli::sampling::run(a),
         Command::MakeCheckpoint(a) => cli::model_tools::make(a),
         Command::Infer(a) => cli::model_tools::infer(a),
+        Command::Train(a) => cli::train::run(a),
+        Command::Bench(cli::bench::BenchCommand::Model(a)) => cli::bench::model(a),
+        Command::Bench(cli::bench::BenchCommand::History(a)) => cli::bench::history(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

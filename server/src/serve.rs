@@ -38,7 +38,7 @@ pub fn resolve_checkpoint(config: &ServerConfig) -> Result<PathBuf, ServeError> 
     if !config.model.checkpoint.is_empty() {
         return Ok(PathBuf::from(&config.model.checkpoint));
     }
-    if let Some(dir) = crate::embedded::materialize().map_err(ServeError::Config)? {
+    if let Some(dir) = crate::embedded::materialize(&cache_dir()).map_err(ServeError::Config)? {
         return Ok(dir);
     }
     generated_checkpoint(&config.model.generated_history, config.model.generated_seed)
@@ -85,8 +85,11 @@ pub fn generated_checkpoint(history: &str, seed: u64) -> Result<PathBuf, ServeEr
     Ok(dir)
 }
 
-pub fn load_checkpoint(dir: &Path) -> Result<LoadedCheckpoint, ServeError> {
-    LoadedCheckpoint::load(dir, &candle_core::Device::Cpu, Kernels::Fast).map_err(|source| {
+pub fn load_checkpoint(
+    dir: &Path,
+    device: &candle_core::Device,
+) -> Result<LoadedCheckpoint, ServeError> {
+    LoadedCheckpoint::load(dir, device, Kernels::Fast).map_err(|source| {
         ServeError::Model {
             path: dir.display().to_string(),
             source,
@@ -149,7 +152,8 @@ impl RunningServer {
         let addrs: Addresses = config.validate().map_err(ServeError::Config)?;
         let checkpoint = resolve_checkpoint(&config)?;
         let dir = checkpoint.clone();
-        let ckpt = tokio::task::spawn_blocking(move || load_checkpoint(&dir))
+        let device = config.model.device().map_err(ServeError::Config)?;
+        let ckpt = tokio::task::spawn_blocking(move || load_checkpoint(&dir, &device))
             .await
             .map_err(|e| ServeError::Config(e.to_string()))??;
         let engine = Engine::start(ckpt, config.engine.clone())?;

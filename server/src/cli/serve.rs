@@ -14,6 +14,9 @@ pub struct ServeArgs {
     /// A LeRobot pi0 / FibVLA checkpoint directory.
     #[arg(long, env = "FIBVLA_CHECKPOINT")]
     pub checkpoint: Option<String>,
+    /// Inference device: cpu, cuda or cuda:N (CUDA builds only).
+    #[arg(long, env = "FIBVLA_DEVICE")]
+    pub device: Option<String>,
     /// gRPC HOST:PORT ("" disables).
     #[arg(long, env = "FIBVLA_GRPC_ADDR")]
     pub grpc_addr: Option<String>,
@@ -66,6 +69,9 @@ impl ServeArgs {
         let mut c = ServerConfig::load(self.config.as_ref()).map_err(anyhow::Error::msg)?;
         if let Some(v) = &self.checkpoint {
             c.model.checkpoint = v.clone();
+        }
+        if let Some(v) = &self.device {
+            c.model.device = v.clone();
         }
         if let Some(v) = &self.grpc_addr {
             c.grpc.listen = v.clone();

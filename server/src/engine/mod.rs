@@ -233,24 +233,14 @@ impl Engine {
             new_frames_per_request: schedule.new_frames_per_request() as u32,
             max_batch: config.max_batch as u32,
         };
-        let ctx = SessionContext {
-            cameras: spec.cameras.clone(),
-            image_size: spec.image_size,
-            state_dim: spec.state_dim,
-            chunk: spec.chunk,
-            action_pad: spec.action_pad,
-            state_tokens: spec.state_tokens,
-            fusion: history.fusion,
-            set,
-            cte: history.cte.clone(),
-            default_execute_steps: execute_steps,
-            tokenizer: ckpt.tokenizer.map(Arc::new),
-            normalizer: ckpt.normalizer.clone(),
-            cache: config.cache,
-            max_step_gap: config.max_step_gap,
-            max_prompt_bytes: config.max_prompt_bytes,
-            vocab_size: spec.config.dims.vocab_size,
-        };
+        let ctx = SessionContext::new(
+            &spec,
+            ckpt.tokenizer.map(Arc::new),
+            ckpt.normalizer.clone(),
+            execute_steps,
+            &config,
+        )
+        .map_err(|e| EngineError::Internal(e.to_string()))?;
         let metrics = Arc::new(Metrics::new());
         let policy = BatchPolicy {
             max_batch: config.max_batch,

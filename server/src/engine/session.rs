@@ -43,6 +43,38 @@ pub struct SessionContext {
     pub vocab_size: usize,
 }
 
+impl SessionContext {
+    /// The context of a model's sessions: the engine's, and the trainer's,
+    /// which replays recorded episodes through the same code.
+    pub fn new(
+        spec: &crate::model::ModelSpec,
+        tokenizer: Option<Arc<PromptTokenizer>>,
+        normalizer: Normalizer,
+        execute_steps: u32,
+        limits: &super::EngineConfig,
+    ) -> Result<Self, crate::model::config::ConfigError> {
+        let history = &spec.config.history;
+        Ok(Self {
+            cameras: spec.cameras.clone(),
+            image_size: spec.image_size,
+            state_dim: spec.state_dim,
+            chunk: spec.chunk,
+            action_pad: spec.action_pad,
+            state_tokens: spec.state_tokens,
+            fusion: history.fusion,
+            set: history.sampling_set()?,
+            cte: history.cte.clone(),
+            default_execute_steps: execute_steps,
+            tokenizer,
+            normalizer,
+            cache: limits.cache,
+            max_step_gap: limits.max_step_gap,
+            max_prompt_bytes: limits.max_prompt_bytes,
+            vocab_size: spec.config.dims.vocab_size,
+        })
+    }
+}
+
 /// A client frame as received: decoded only when needed.
 #[derive(Clone)]
 struct RawFrame {

@@ -259,7 +259,11 @@ pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> 
     if !(opts.standard_dims && opts.dims == ModelDims::pi0()) {
         write_json(&dir.join(DIMS_FILE), &opts.dims)?;
     }
-    if !opts.history.is_plain_pi0() {
+    // Plain pi0 needs no fibvla.json, unless its execute horizon differs
+    // from the default (the file is where L lives).
+    if !opts.history.is_plain_pi0()
+        || opts.history.execute_steps != HistoryConfig::default().execute_steps
+    {
         write_json(&dir.join(HISTORY_FILE), &opts.history)?;
     }
     let tok = dir.join(TOKENIZER_FILE);
