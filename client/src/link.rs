@@ -46,7 +46,11 @@ pub struct ZenohLink {
 
 impl Link {
     /// Connects over gRPC (`http://HOST:PORT`) and opens a session.
-    pub async fn grpc(url: &str, api_key: Option<String>, open: pb::OpenSessionRequest) -> Result<(Self, pb::PolicyInfo), LinkError> {
+    pub async fn grpc(
+        url: &str,
+        api_key: Option<String>,
+        open: pb::OpenSessionRequest,
+    ) -> Result<(Self, pb::PolicyInfo), LinkError> {
         let mut client = PolicyClient::connect(
             url,
             ConnectOptions {
@@ -68,17 +72,31 @@ impl Link {
 
     /// Joins a Zenoh network through `endpoint` (client mode, scouting off)
     /// and opens a session under `prefix`.
-    pub async fn zenoh(endpoint: &str, prefix: &str, api_key: Option<String>, open: pb::OpenSessionRequest) -> Result<(Self, pb::PolicyInfo), LinkError> {
+    pub async fn zenoh(
+        endpoint: &str,
+        prefix: &str,
+        api_key: Option<String>,
+        open: pb::OpenSessionRequest,
+    ) -> Result<(Self, pb::PolicyInfo), LinkError> {
         let z = |e: zenoh::Error| LinkError::Zenoh(e.to_string());
         let mut cfg = zenoh::Config::default();
-        let set = |cfg: &mut zenoh::Config, k: &str, v: String| cfg.insert_json5(k, &v).map_err(|e| LinkError::Zenoh(e.to_string()));
+        let set = |cfg: &mut zenoh::Config, k: &str, v: String| {
+            cfg.insert_json5(k, &v)
+                .map_err(|e| LinkError::Zenoh(e.to_string()))
+        };
         set(&mut cfg, "mode", "\"client\"".into())?;
         set(&mut cfg, "scouting/multicast/enabled", "false".into())?;
         set(&mut cfg, "connect/endpoints", format!("[\"{endpoint}\"]"))?;
         let session = zenoh::open(cfg).await.map_err(z)?;
         let id = format!("sim-{:016x}", rand::random::<u64>());
-        let chunks = session.declare_subscriber(format!("{prefix}/{id}/actions")).await.map_err(z)?;
-        let errors = session.declare_subscriber(format!("{prefix}/{id}/error")).await.map_err(z)?;
+        let chunks = session
+            .declare_subscriber(format!("{prefix}/{id}/actions"))
+            .await
+            .map_err(z)?;
+        let errors = session
+            .declare_subscriber(format!("{prefix}/{id}/error"))
+            .await
+            .map_err(z)?;
         let link = ZenohLink {
             session,
             prefix: prefix.to_string(),
@@ -88,7 +106,8 @@ impl Link {
             errors,
         };
         let reply = link.query("open", open.encode_to_vec()).await?;
-        let r = pb::OpenSessionResponse::decode(reply.as_slice()).map_err(|e| LinkError::Decode(e.to_string()))?;
+        let r = pb::OpenSessionResponse::decode(reply.as_slice())
+            .map_err(|e| LinkError::Decode(e.to_string()))?;
         Ok((Self::Zenoh(link), r.info.unwrap_or_default()))
     }
 
@@ -144,7 +163,9 @@ impl Link {
                 }
             }
         };
-        tokio::time::timeout(timeout, wait).await.map_err(|_| LinkError::Timeout(timeout))?
+        tokio::time::timeout(timeout, wait)
+            .await
+            .map_err(|_| LinkError::Timeout(timeout))?
     }
 
     /// A new episode: history cleared on the server.
@@ -186,15 +207,20 @@ impl Link {
 impl ZenohLink {
     async fn query(&self, verb: &str, payload: Vec<u8>) -> Result<Vec<u8>, LinkError> {
         let key = format!("{}/{}/{verb}", self.prefix, self.id);
-        let mut get = self.session.get(&key).payload(payload).timeout(Duration::from_secs(30));
+        let mut get = self
+            .session
+            .get(&key)
+            .payload(payload)
+            .timeout(Duration::from_secs(30));
         if let Some(k) = &self.api_key {
             get = get.attachment(format!("Bearer {k}"));
         }
         let replies = get.await.map_err(|e| LinkError::Zenoh(e.to_string()))?;
-        let reply = replies
-            .recv_async()
-            .await
-            .map_err(|_| LinkError::Zenoh(format!("no reply from {key} (is a FibVLA server on this Zenoh network?)")))?;
+        let reply = replies.recv_async().await.map_err(|_| {
+            LinkError::Zenoh(format!(
+                "no reply from {key} (is a FibVLA server on this Zenoh network?)"
+            ))
+        })?;
         match reply.result() {
             Ok(s) => Ok(s.payload().to_bytes().to_vec()),
             Err(e) => {

@@ -225,12 +225,18 @@ mod tests {
     #[test]
     fn wilson_interval() {
         let [lo, hi] = wilson95(50, 100);
-        assert!((lo - 0.4038).abs() < 1e-3 && (hi - 0.5962).abs() < 1e-3, "{lo} {hi}");
+        assert!(
+            (lo - 0.4038).abs() < 1e-3 && (hi - 0.5962).abs() < 1e-3,
+            "{lo} {hi}"
+        );
         let [lo, hi] = wilson95(0, 10);
         assert_eq!(lo, 0.0);
         assert!((hi - 0.2775).abs() < 1e-3);
         let [lo, hi] = wilson95(10, 10);
-        assert!((lo - 0.7225).abs() < 1e-3 && hi == 1.0);
+        assert!(
+            (lo - 0.7225).abs() < 1e-3 && (hi - 1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
     }
 
     #[test]

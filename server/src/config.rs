@@ -61,7 +61,9 @@ impl ModelConfig {
             _ => d
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse::<usize>().ok())
-                .ok_or_else(|| format!("model.device = {d:?}: use \"cpu\", \"cuda\" or \"cuda:N\""))?,
+                .ok_or_else(|| {
+                    format!("model.device = {d:?}: use \"cpu\", \"cuda\" or \"cuda:N\"")
+                })?,
         };
         candle_core::Device::new_cuda(ordinal)
             .map_err(|e| format!("model.device = {d:?}: {e} (build with `--features cuda`)"))

@@ -89,11 +89,9 @@ pub fn load_checkpoint(
     dir: &Path,
     device: &candle_core::Device,
 ) -> Result<LoadedCheckpoint, ServeError> {
-    LoadedCheckpoint::load(dir, device, Kernels::Fast).map_err(|source| {
-        ServeError::Model {
-            path: dir.display().to_string(),
-            source,
-        }
+    LoadedCheckpoint::load(dir, device, Kernels::Fast).map_err(|source| ServeError::Model {
+        path: dir.display().to_string(),
+        source,
     })
 }
 

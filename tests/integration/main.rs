@@ -3,4 +3,5 @@
 mod grpc;
 mod http;
 mod openpi;
+mod piper;
 mod zenoh;

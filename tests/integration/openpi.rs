@@ -1,1 +1,449 @@
-//! openpi websocket protocol tests (see transport/openpi).
+//! The openpi websocket transport over real loopback sockets: the
+//! unmodified `openpi_client.WebsocketClientPolicy` from Python gets the
+//! engine's own actions, bad input gets openpi's error behaviour (a text
+//! frame, then close 1011), `/healthz`, API keys, and independent sessions
+//! for concurrent connections.
+
+use fibvla::engine::{Engine, ImageInput, Observation, OpenSession};
+use fibvla::imaging::ImageFormat;
+use fibvla::transport::openpi::ERROR_REASON;
+use fibvla_tests::{checkpoint, repo_root, run_python, scratch, test_config, CkptSpec, TestServer};
+use serde_json::Value;
+use std::path::Path;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+const SIDE: u32 = 224;
+const CAMERAS: [&str; 2] = ["image", "wrist_image"];
+
+/// Runs a `tests/python/openpi_*.py` script; returns its JSON line.
+async fn python(script: &str, args: Vec<String>) -> Value {
+    let script = repo_root().join("tests/python").join(script);
+    let out = tokio::task::spawn_blocking(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        run_python(&script, &args, Duration::from_secs(180))
+    })
+    .await
+    .expect("python task");
+    let line = out.lines().last().expect("a JSON line on stdout");
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"))
+}
+
+fn f32s(v: &Value) -> Vec<f32> {
+    fn walk(v: &Value, out: &mut Vec<f32>) {
+        match v {
+            Value::Array(items) => items.iter().for_each(|x| walk(x, out)),
+            // Python printed each float32 as the f64 of the same value.
+            Value::Number(n) => out.push(n.as_f64().expect("a number") as f32),
+            other => panic!("not a number: {other}"),
+        }
+    }
+    let mut out = Vec::new();
+    walk(v, &mut out);
+    out
+}
+
+/// The engine's answer for the observations the Python peer sent (read
+/// back from its dump), in a fresh session with the same settings as an
+/// openpi connection: no seed, the same step numbers.
+async fn reference_actions(
+    engine: &Engine,
+    dump: &Path,
+    prompt: &str,
+    requests: usize,
+    steps_per_request: u64,
+) -> Vec<Vec<f32>> {
+    let opened = engine
+        .open_session(OpenSession {
+            instruction: prompt.into(),
+            cameras: CAMERAS.iter().map(|c| c.to_string()).collect(),
+            execute_steps: Some(steps_per_request as u32),
+            client: "reference".into(),
+            ..Default::default()
+        })
+        .await
+        .expect("reference session");
+    let mut out = Vec::new();
+    for i in 0..requests {
+        let images = CAMERAS
+            .iter()
+            .enumerate()
+            .map(|(c, cam)| ImageInput {
+                camera: cam.to_string(),
+                format: ImageFormat::RawRgb,
+                width: SIDE,
+                height: SIDE,
+                data: std::fs::read(dump.join(format!("{i}_{c}.rgb")))
+                    .expect("dumped image")
+                    .into(),
+            })
+            .collect();
+        let state: Value = serde_json::from_slice(
+            &std::fs::read(dump.join(format!("{i}_state.json"))).expect("dumped state"),
+        )
+        .expect("state JSON");
+        let chunk = engine
+            .infer(Observation {
+                session_id: opened.session_id.clone(),
+                step: i as u64 * steps_per_request,
+                images,
+                state: f32s(&state),
+                prompt: Some(prompt.into()),
+            })
+            .await
+            .expect("reference inference");
+        out.push(chunk.actions);
+    }
+    engine
+        .close_session(&opened.session_id)
+        .expect("close reference");
+    out
+}
+
+/// Waits until the engine holds no openpi session (connections close
+/// theirs when the socket ends, a moment after the client returns).
+async fn no_openpi_sessions_left(engine: &Engine) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let left: Vec<String> = engine
+            .list_sessions()
+            .into_iter()
+            .map(|s| s.session_id)
+            .filter(|id| id.starts_with("openpi-"))
+            .collect();
+        if left.is_empty() {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "openpi sessions outlived their connections: {left:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn host_port(ws_url: &str) -> String {
+    ws_url.trim_start_matches("ws://").to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_client_gets_the_engines_actions() {
+    let mut config = test_config(&checkpoint(&CkptSpec::tiny("fibvla")));
+    // LIBERO's client executes replan_steps = 5 actions per request.
+    config.openpi.steps_per_request = 5;
+    let server = TestServer::start(config).await;
+    let dump = scratch().join("openpi-episode");
+    let prompt = "put the bowl on the plate";
+    let requests = 6;
+    let v = python(
+        "openpi_peer.py",
+        vec![
+            "episode".into(),
+            "--url".into(),
+            server.openpi_url.clone(),
+            "--steps".into(),
+            requests.to_string(),
+            "--prompt".into(),
+            prompt.into(),
+            "--dump".into(),
+            dump.display().to_string(),
+        ],
+    )
+    .await;
+    let meta = &v["metadata"];
+    assert_eq!(meta["steps_per_request"], 5, "{meta}");
+    assert_eq!(meta["action_horizon"], 50);
+    assert_eq!(meta["action_dim"], 7);
+    assert_eq!(meta["state_dim"], 8);
+    assert_eq!(meta["cameras"], serde_json::json!(CAMERAS));
+    assert_eq!(meta["openpi"]["preset"], "libero");
+    assert_eq!(
+        meta["openpi"]["cameras"],
+        serde_json::json!({"observation/image": "image", "observation/wrist_image": "wrist_image"})
+    );
+    let got: Vec<Vec<f32>> = v["actions"]
+        .as_array()
+        .expect("actions")
+        .iter()
+        .map(f32s)
+        .collect();
+    assert_eq!(got.len(), requests);
+    assert!(got.iter().all(|a| a.len() == 50 * 7));
+    // The requests differ (moving images, new noise per step).
+    assert_ne!(got[0], got[1]);
+    let timings = v["server_timing"].as_array().expect("server_timing");
+    assert!(timings[0].get("prev_total_ms").is_none(), "{}", timings[0]);
+    assert!(timings[1..]
+        .iter()
+        .all(|t| t["prev_total_ms"].as_f64().is_some_and(|ms| ms > 0.0)));
+    let mut infer_ms: Vec<f64> = timings
+        .iter()
+        .filter_map(|t| t["infer_ms"].as_f64())
+        .collect();
+    infer_ms.sort_by(f64::total_cmp);
+    eprintln!(
+        "openpi round trip (python client): {}; server infer_ms median {:.2}",
+        v["round_trip"],
+        infer_ms[infer_ms.len() / 2]
+    );
+    no_openpi_sessions_left(server.engine()).await;
+
+    // The same inputs at steps 0, 5, 10, … in an engine session give the
+    // same actions: images, state, prompt and step numbering all arrived
+    // intact (the noise is seeded by the step).
+    let want = reference_actions(server.engine(), &dump, prompt, requests, 5).await;
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        let d = g
+            .iter()
+            .zip(w)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            d <= 1e-6,
+            "request {i}: actions differ from the engine's by {d}"
+        );
+    }
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_bad_input_gets_a_text_frame_then_close_1011() {
+    let server = TestServer::tiny("fibvla").await;
+    let v = python(
+        "openpi_errors.py",
+        vec!["--url".into(), server.openpi_url.clone()],
+    )
+    .await;
+    // case → what the error text must contain.
+    let expected = [
+        (
+            "malformed_msgpack",
+            "the observation is not valid msgpack: byte 0: 0xc1",
+        ),
+        (
+            "truncated_msgpack",
+            "the observation is not valid msgpack: truncated",
+        ),
+        (
+            "not_a_map",
+            "the observation must be a msgpack map (a dict), got array",
+        ),
+        (
+            "text_frame",
+            "expected a binary msgpack frame, got a text frame",
+        ),
+        (
+            "image_2d",
+            "observation/image: image of shape [224, 224] and dtype \"|u1\"",
+        ),
+        (
+            "image_int64",
+            "observation/image: image of shape [224, 224, 3] and dtype \"<i8\"",
+        ),
+        (
+            "image_not_array",
+            "observation/image: expected an image ndarray",
+        ),
+        (
+            "no_images",
+            "observation: no camera image: expected [\"observation/image\"",
+        ),
+        (
+            "missing_state",
+            "observation/state: missing (the model takes 8 state values)",
+        ),
+        (
+            "state_length",
+            "observation/state: 5 values, the model takes 8",
+        ),
+        (
+            "state_nan",
+            "observation/state[2]: NaN is not a finite number",
+        ),
+        (
+            "prompt_not_str",
+            "prompt: expected a string, got msgpack int",
+        ),
+        (
+            "camera_dropped",
+            "observation/wrist_image: missing; this connection's first",
+        ),
+        (
+            "camera_added",
+            "observation/wrist_image: not in this connection's first observation",
+        ),
+    ];
+    for (case, mentions) in expected {
+        let r = &v[case];
+        let text = r["text"].as_str().unwrap_or_else(|| panic!("{case}: {r}"));
+        assert!(
+            text.starts_with("invalid_argument: ") && text.contains(mentions),
+            "{case}: {text:?} should mention {mentions:?}"
+        );
+        assert_eq!(r["close_code"], 1011, "{case}: {r}");
+        assert_eq!(r["close_reason"], ERROR_REASON, "{case}");
+    }
+    assert_eq!(
+        v["pipelined"]["shapes"],
+        serde_json::json!([[50, 7], [50, 7]])
+    );
+    assert_eq!(
+        v["after_errors"],
+        serde_json::json!({"shape": [50, 7], "dtype": "float32"})
+    );
+    // Failed connections leave no session behind.
+    no_openpi_sessions_left(server.engine()).await;
+    // Every failure and every answer is counted once.
+    let metrics = server.engine().metrics().render();
+    assert_eq!(
+        openpi_requests(&metrics, "invalid_argument"),
+        expected.len() as u64
+    );
+    // pipelined 2, after_errors 1, one good first observation per camera case.
+    assert_eq!(openpi_requests(&metrics, "ok"), 5);
+    server.stop().await;
+}
+
+/// `fibvla_requests_total{transport="openpi",code=…}` from /metrics text.
+fn openpi_requests(metrics: &str, code: &str) -> u64 {
+    metrics
+        .lines()
+        .filter(|l| l.starts_with("fibvla_requests_total{"))
+        .filter(|l| l.contains("transport=\"openpi\"") && l.contains(&format!("code=\"{code}\"")))
+        .filter_map(|l| l.rsplit(" ").next()?.parse::<u64>().ok())
+        .sum()
+}
+
+/// Sends a websocket upgrade request (RFC 6455 §4.1) with `extra` header
+/// lines; returns the response's status code and body.
+async fn upgrade_status(addr: &str, extra: &str) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let req = format!(
+        "GET / HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
+    );
+    s.write_all(req.as_bytes()).await.expect("write");
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    let read = async {
+        loop {
+            let n = s.read(&mut chunk).await.expect("read");
+            buf.extend_from_slice(&chunk[..n]);
+            let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") else {
+                assert!(n > 0, "connection closed before the response head");
+                continue;
+            };
+            let head = String::from_utf8_lossy(&buf[..end]).to_string();
+            let len: usize = head
+                .lines()
+                .find_map(|l| {
+                    l.to_ascii_lowercase()
+                        .strip_prefix("content-length:")
+                        .map(|v| v.trim().to_string())
+                })
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0);
+            if buf.len() >= end + 4 + len || n == 0 {
+                let status = head.split_whitespace().nth(1).and_then(|c| c.parse().ok());
+                let body = String::from_utf8_lossy(&buf[end + 4..]).to_string();
+                return (status.expect("status code"), body);
+            }
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(10), read)
+        .await
+        .expect("an answer to the upgrade request")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_healthz_and_plain_http() {
+    let server = TestServer::tiny("fibvla").await;
+    let http = server.openpi_url.replace("ws://", "http://");
+    let (status, ctype, body) = fibvla_tests::http_get(&format!("{http}/healthz")).await;
+    assert_eq!((status, body.as_slice()), (200, &b"OK\n"[..]));
+    assert!(ctype.starts_with("text/plain"), "{ctype}");
+    // A GET without the upgrade is refused, not served or hung.
+    let (status, _, _) = fibvla_tests::http_get(&format!("{http}/")).await;
+    assert!((400..500).contains(&status), "plain GET / got {status}");
+    // An upgrade on any path is accepted, as openpi's server does.
+    let (status, _) = upgrade_status(&host_port(&server.openpi_url), "").await;
+    assert_eq!(status, 101);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_api_key_is_required_when_configured() {
+    let key = "s3cret-openpi-key";
+    let mut config = test_config(&checkpoint(&CkptSpec::tiny("fibvla")));
+    config.auth.api_keys = vec![key.into()];
+    let server = TestServer::start(config).await;
+    let addr = host_port(&server.openpi_url);
+    let (status, body) = upgrade_status(&addr, "").await;
+    assert_eq!(status, 401);
+    assert!(body.contains("missing API key"), "{body:?}");
+    let (status, body) = upgrade_status(&addr, "Authorization: Api-Key wrong\r\n").await;
+    assert_eq!((status, body.trim()), (401, "invalid API key"));
+    // openpi-client's header form, and the other accepted forms.
+    for header in [
+        format!("Authorization: Api-Key {key}\r\n"),
+        format!("Authorization: Bearer {key}\r\n"),
+        format!("x-api-key: {key}\r\n"),
+    ] {
+        let (status, _) = upgrade_status(&addr, &header).await;
+        assert_eq!(status, 101, "{header:?}");
+    }
+    // Health stays open without a key.
+    let http = server.openpi_url.replace("ws://", "http://");
+    let (status, _, _) = fibvla_tests::http_get(&format!("{http}/healthz")).await;
+    assert_eq!(status, 200);
+    // And from openpi-client itself (`WebsocketClientPolicy(api_key=…)`).
+    let v = python(
+        "openpi_peer.py",
+        vec![
+            "auth".into(),
+            "--url".into(),
+            server.openpi_url.clone(),
+            "--api-key".into(),
+            key.into(),
+        ],
+    )
+    .await;
+    assert_eq!(
+        v,
+        serde_json::json!({"no_key": 401, "wrong_key": 401, "with_key_actions_shape": [50, 7]})
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_concurrent_connections_are_independent_sessions() {
+    let server = TestServer::tiny("fibvla").await;
+    let v = python(
+        "openpi_peer.py",
+        vec![
+            "concurrent".into(),
+            "--url".into(),
+            server.openpi_url.clone(),
+            "--steps".into(),
+            "8".into(),
+        ],
+    )
+    .await;
+    let ids: Vec<&str> = v["session_ids"]
+        .as_array()
+        .expect("ids")
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(ids.len(), 3);
+    assert!(ids.iter().all(|id| id.starts_with("openpi-")), "{ids:?}");
+    // steps_per_request = 0: the session's own execute_steps (3 here).
+    assert_eq!(v["steps_per_request"], 3);
+    let same = v["a_alone_vs_together"].as_f64().expect("diff");
+    let other = v["a_vs_b"].as_f64().expect("diff");
+    assert!(same < 1e-4, "A changed by {same} while B ran");
+    assert!(other > 1e-3, "B's inputs gave A's actions ({other})");
+    eprintln!("openpi concurrent round trip: {}", v["round_trip"]);
+    no_openpi_sessions_left(server.engine()).await;
+    server.stop().await;
+}

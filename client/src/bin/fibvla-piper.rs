@@ -1,18 +1,26 @@
 //! fibvla-piper: Agilex Piper CAN tooling — encode SDK calls to frames,
-//! decode frames, talk to a bus, run the simulated arm. See docs/piper.md.
+//! decode frames, talk to a bus, run the simulated arm, and bridge the arm
+//! to a FibVLA policy server. See docs/piper.md.
 
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
+use fibvla_client::piper::bridge::{check_policy, open_request};
+use fibvla_client::piper::camera::open_cameras;
 use fibvla_client::piper::config::BusConfig;
-use fibvla_client::piper::group::{connect, open_bus};
+use fibvla_client::piper::group::{connect, open_bus, Connected};
 use fibvla_client::piper::sim::SimConfig;
-use fibvla_client::piper::{decode_any, sdk, CanFrame, PiperConfig};
+use fibvla_client::piper::{
+    decode_any, sdk, Bridge, BridgeError, CanFrame, EndReason, GrpcLink, Pacing, PiperConfig,
+};
+use fibvla_client::ConnectOptions;
 
 #[derive(Parser)]
 #[command(
@@ -72,14 +80,33 @@ enum Cmd {
         #[arg(long, default_value_t = 10.0)]
         print_hz: f64,
     },
-    /// Stream camera + state to the policy server and execute its actions
-    /// (wired by the gRPC client; `--sim` swaps every arm for a simulated one).
-    Bridge {
-        #[arg(long, default_value = "configs/piper.toml")]
-        config: PathBuf,
-        #[arg(long)]
-        sim: bool,
-    },
+    /// Stream camera + state to the policy server over gRPC and execute its
+    /// action chunks on the arm(s); Ctrl-C / SIGTERM holds the pose and
+    /// disables. `--sim` swaps every arm for a simulated one.
+    Bridge(BridgeArgs),
+}
+
+#[derive(clap::Args)]
+struct BridgeArgs {
+    #[arg(long, default_value = "configs/piper.toml")]
+    config: PathBuf,
+    /// The policy server's gRPC URL.
+    #[arg(long, env = "FIBVLA_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+    #[arg(long, env = "FIBVLA_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Simulated arm(s) on in-process buses instead of the configured ones.
+    #[arg(long)]
+    sim: bool,
+    /// Stop after this many observation steps (overrides [bridge] max_steps).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// The task instruction (overrides [bridge] instruction).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Print the run's report as one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 fn frames_help() -> String {
@@ -209,6 +236,105 @@ fn sim(config: Option<PathBuf>, seconds: f64, print_hz: f64) -> Result<()> {
     Ok(())
 }
 
+fn bridge(args: BridgeArgs) -> Result<()> {
+    let mut cfg = PiperConfig::load(&args.config)?;
+    if let Some(n) = args.steps {
+        cfg.bridge.max_steps = Some(n);
+    }
+    if let Some(i) = args.instruction.clone() {
+        cfg.bridge.instruction = i;
+    }
+    cfg.validate()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(run_bridge(cfg, args))
+}
+
+/// The gRPC side runs on the runtime; the control loop on a blocking thread
+/// of its own, so network hiccups never delay a command.
+async fn run_bridge(cfg: PiperConfig, args: BridgeArgs) -> Result<()> {
+    // Buses first: a missing adapter should not cost a server session.
+    let Connected { arms, sims } = connect(&cfg, args.sim)?;
+    let cameras = open_cameras(&cfg.cameras)?;
+    let opts = ConnectOptions {
+        api_key: args.api_key.clone(),
+        ..ConnectOptions::default()
+    };
+    let (link, session) = GrpcLink::open(&args.server, opts, open_request(&cfg))
+        .await
+        .with_context(|| format!("policy server {}", args.server))?;
+    check_policy(session.info(), &cfg)?;
+    tracing::info!(session = session.session_id(), "session open");
+    let stop = Arc::new(AtomicBool::new(false));
+    let signals = tokio::spawn(stop_on_signal(stop.clone()));
+    let control = tokio::task::spawn_blocking(move || {
+        let mut b = Bridge::new(&cfg, arms, cameras, link, Pacing::RealTime, stop)?;
+        let result = b.run();
+        let report = b.report();
+        // Dropping the bridge drops the link, which ends the observation
+        // stream; the simulators stop only after the arms were disabled.
+        drop(b);
+        drop(sims);
+        Ok::<_, BridgeError>((report, result))
+    });
+    let joined = control.await;
+    signals.abort();
+    session.close().await;
+    let (report, result) = joined.context("the control thread panicked")??;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        eprintln!(
+            "fibvla-piper: {} steps, {} chunks ({} refused, {} late), {} cycles ({} holding, {} overruns), latency p50 {:.1} ms p99 {:.1} ms",
+            report.steps,
+            report.chunks_received,
+            report.chunks_rejected,
+            report.chunks_late,
+            report.ticks,
+            report.hold_ticks,
+            report.overruns,
+            report.latency_ms.p50,
+            report.latency_ms.p99
+        );
+    }
+    match result? {
+        EndReason::Finished | EndReason::Stopped => Ok(()),
+        EndReason::WatchdogDisabled => {
+            bail!("no fresh action for the watchdog's disable_after_ms: the arm(s) were disabled")
+        }
+    }
+}
+
+/// Raises `stop` on Ctrl-C or SIGTERM; the bridge then holds and disables.
+async fn stop_on_signal(stop: Arc<AtomicBool>) {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+    eprintln!("fibvla-piper: stopping: holding the pose, then disabling");
+    stop.store(true, Ordering::Relaxed);
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Frames { command, values } => print_frames(&sdk::frames(&command, &values)?),
@@ -228,14 +354,7 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             print_hz,
         } => sim(config, seconds, print_hz),
-        Cmd::Bridge { config, sim } => {
-            let cfg = PiperConfig::load(&config)?;
-            bail!(
-                "bridge is not wired to the policy server yet ({} arm(s), {}-d state, sim = {sim})",
-                cfg.arms.len(),
-                cfg.state_dim()
-            )
-        }
+        Cmd::Bridge(args) => bridge(args),
     }
 }
 

@@ -13,7 +13,11 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
-#[command(name = "fibvla-sim", version, about = "Simulated episodes through a FibVLA server")]
+#[command(
+    name = "fibvla-sim",
+    version,
+    about = "Simulated episodes through a FibVLA server"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -127,9 +131,11 @@ fn bar(n: usize, show: bool) -> ProgressBar {
     }
     let b = ProgressBar::new(n as u64);
     b.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({eta} left)")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {msg} ({eta} left)",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     b
 }
@@ -178,7 +184,13 @@ fn print(report: &RunReport, json: bool) -> Result<()> {
     Ok(())
 }
 
-async fn open_link(server: &str, transport: TransportArg, prefix: &str, api_key: Option<String>, instruction: String) -> Result<Link> {
+async fn open_link(
+    server: &str,
+    transport: TransportArg,
+    prefix: &str,
+    api_key: Option<String>,
+    instruction: String,
+) -> Result<Link> {
     let open = pb::OpenSessionRequest {
         instruction,
         seed: Some(0),
@@ -215,11 +227,23 @@ impl Drop for Served {
 }
 
 fn serve(bin: &std::path::Path, checkpoint: &std::path::Path) -> Result<(Served, String)> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
     let child = Command::new(bin)
         .args(["serve", "--checkpoint"])
         .arg(checkpoint)
-        .args(["--grpc-addr", &format!("127.0.0.1:{port}"), "--http-addr", "", "--openpi-addr", "", "--no-zenoh", "--log-level", "warn"])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{port}"),
+            "--http-addr",
+            "",
+            "--openpi-addr",
+            "",
+            "--no-zenoh",
+            "--log-level",
+            "warn",
+        ])
         .stdout(Stdio::null())
         .spawn()
         .with_context(|| format!("starting {} (build it, or pass --fibvla)", bin.display()))?;
@@ -234,19 +258,38 @@ async fn main() -> Result<()> {
             for name in env_names() {
                 let env = make_env(name, &EnvOptions::default())?;
                 let s = env.spec();
-                println!("{name}: {:?} — state {}, action {}, {} steps max: {}", s.cameras.iter().map(|c| &c.name).collect::<Vec<_>>(), s.state_dim, s.action_dim, s.max_steps, s.instruction);
+                println!(
+                    "{name}: {:?} — state {}, action {}, {} steps max: {}",
+                    s.cameras.iter().map(|c| &c.name).collect::<Vec<_>>(),
+                    s.state_dim,
+                    s.action_dim,
+                    s.max_steps,
+                    s.instruction
+                );
             }
         }
         Cmd::Run(a) => {
-            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?.spec().instruction;
-            let mut link = open_link(&a.server, a.transport, &a.zenoh_prefix, a.api_key.clone(), instruction).await?;
+            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?
+                .spec()
+                .instruction;
+            let mut link = open_link(
+                &a.server,
+                a.transport,
+                &a.zenoh_prefix,
+                a.api_key.clone(),
+                instruction,
+            )
+            .await?;
             let report = run_against(&mut link, &a.episodes).await;
             link.close().await;
             print(&report?, a.episodes.json)?;
         }
         Cmd::Eval(a) => {
             if !a.checkpoint.join("config.json").exists() {
-                bail!("{} is not a checkpoint directory (no config.json)", a.checkpoint.display());
+                bail!(
+                    "{} is not a checkpoint directory (no config.json)",
+                    a.checkpoint.display()
+                );
             }
             let (_served, url) = match &a.server {
                 Some(url) => (None, url.clone()),
@@ -255,7 +298,9 @@ async fn main() -> Result<()> {
                     (Some(s), url)
                 }
             };
-            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?.spec().instruction;
+            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?
+                .spec()
+                .instruction;
             let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
             let report = run_against(&mut link, &a.episodes).await;
             link.close().await;
@@ -270,7 +315,14 @@ async fn main() -> Result<()> {
             let pb = bar(a.episodes, true);
             pb.set_prefix(a.env.clone());
             let mut env = make_env(&a.env, &opts.env)?;
-            let summary = record_episodes_with(env.as_mut(), a.episodes, a.seed, &a.out, &opts, &mut |_, _| pb.inc(1))?;
+            let summary = record_episodes_with(
+                env.as_mut(),
+                a.episodes,
+                a.seed,
+                &a.out,
+                &opts,
+                &mut |_, _| pb.inc(1),
+            )?;
             pb.finish_and_clear();
             println!(
                 "recorded {} {} episodes ({} frames, expert success {:.1} %) to {}",

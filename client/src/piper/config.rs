@@ -6,6 +6,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::bridge::BridgeConfig;
+use super::camera::CameraConfig;
 use super::safety::SafetyConfig;
 use super::sim::SimConfig;
 
@@ -51,6 +53,12 @@ pub struct PiperConfig {
     pub watchdog: WatchdogConfig,
     #[serde(default)]
     pub sim: SimConfig,
+    /// The policy bridge: observation rate, session, timeouts.
+    #[serde(default)]
+    pub bridge: BridgeConfig,
+    /// Cameras the bridge sends, in this order (names as the policy knows them).
+    #[serde(default, rename = "camera")]
+    pub cameras: Vec<CameraConfig>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -183,6 +191,8 @@ impl PiperConfig {
             safety: SafetyConfig::default(),
             watchdog: WatchdogConfig::default(),
             sim: SimConfig::default(),
+            bridge: BridgeConfig::default(),
+            cameras: vec![CameraConfig::test_pattern("cam_high", 224, 224)],
         }
     }
 
@@ -249,6 +259,16 @@ impl PiperConfig {
             return bad("watchdog: need 0 < hold_after_ms < disable_after_ms".into());
         }
         self.sim.validate().map_err(ConfigError::Invalid)?;
+        self.bridge
+            .validate(self.control_hz)
+            .map_err(ConfigError::Invalid)?;
+        let mut cams = HashSet::new();
+        for c in &self.cameras {
+            c.validate().map_err(ConfigError::Invalid)?;
+            if !cams.insert(c.name.as_str()) {
+                return bad(format!("two cameras are named {:?}", c.name));
+            }
+        }
         Ok(())
     }
 }
@@ -266,6 +286,13 @@ mod tests {
         let two = PiperConfig::load(&Path::new(ROOT).join("piper-dual.toml")).unwrap();
         assert_eq!(two.state_dim(), 14);
         assert_ne!(two.arms[0].bus, two.arms[1].bus, "two arms need two buses");
+        let names = |c: &PiperConfig| c.cameras.iter().map(|c| c.name.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&one), ["cam_high", "cam_wrist"]);
+        assert_eq!(
+            names(&two),
+            ["cam_high", "cam_left_wrist", "cam_right_wrist"]
+        );
+        assert_eq!(one.bridge.observation_hz, 30.0);
     }
 
     #[test]
@@ -303,6 +330,8 @@ mod tests {
             "[watchdog]\nhold_after_ms = 500\ndisable_after_ms = 100\n",
             "[safety]\nmax_joint_step_deg = 0.0\n",
             "[safety]\njoint_max_deg = [200.0, 180.0, 0.0, 100.0, 70.0, 120.0]\n",
+            "[bridge]\nobservation_hz = 500.0\n",
+            "[bridge]\nmax_steps = 0\n",
             "unknown_key = 1\n",
         ] {
             let text = format!("{bad}{base}");
@@ -312,6 +341,12 @@ mod tests {
             );
         }
         assert!(PiperConfig::from_toml("", "t").is_err(), "no arm");
+        let cam = "\n[[camera]]\nname = \"c\"\n";
+        assert!(PiperConfig::from_toml(&format!("{base}{cam}"), "t").is_ok());
+        assert!(
+            PiperConfig::from_toml(&format!("{base}{cam}{cam}"), "t").is_err(),
+            "duplicate camera names"
+        );
         let dup = format!("{base}{base}");
         assert!(
             PiperConfig::from_toml(&dup, "t").is_err(),

@@ -32,19 +32,27 @@ pub use feedback::Feedback;
 pub use frame::{CanFrame, FrameError};
 
 pub mod arm;
+pub mod audit;
+pub mod bridge;
 pub mod bus;
+pub mod camera;
 pub mod clock;
 pub mod config;
 pub mod group;
+pub mod policy_link;
 pub mod safety;
 pub mod sim;
 
 #[cfg(test)]
 mod arm_tests;
+#[cfg(test)]
+mod bridge_tests;
 
 pub use arm::{Arm, ArmError};
+pub use bridge::{Bridge, BridgeConfig, BridgeError, BridgeReport, EndReason, Pacing};
 pub use bus::{BusError, CanBus};
 pub use clock::{Clock, SystemClock};
 pub use config::PiperConfig;
 pub use group::{connect, ArmGroup};
+pub use policy_link::{GrpcLink, GrpcSession, PolicyLink};
 pub use safety::{SafetyFilter, Watchdog, WatchdogState};

@@ -53,7 +53,12 @@ pub fn stats(samples: &[f64]) -> serde_json::Value {
 }
 
 /// A generated checkpoint for (preset, history), made once.
-pub fn bench_checkpoint(dir: &std::path::Path, preset: Preset, history: &str, cameras: &[&str]) -> Result<PathBuf> {
+pub fn bench_checkpoint(
+    dir: &std::path::Path,
+    preset: Preset,
+    history: &str,
+    cameras: &[&str],
+) -> Result<PathBuf> {
     let path = dir.join(format!("{preset:?}-{history}-{}", cameras.join("+")).to_lowercase());
     if !path.join("model.safetensors").exists() {
         let mut opts = MakeOptions::new(preset, 0);
@@ -73,15 +78,24 @@ pub fn synthetic_row(ckpt: &LoadedCheckpoint, seed: u64) -> PreparedRow {
         channels: 3,
         height: s,
         width: s,
-        data: noise.iter().map(|v| (v * 0.2 + 0.5).clamp(0.0, 1.0)).collect(),
+        data: noise
+            .iter()
+            .map(|v| (v * 0.2 + 0.5).clamp(0.0, 1.0))
+            .collect(),
     });
     let hindsight = Arc::new(PlanarImage {
         channels: 3,
         height: s,
         width: s,
-        data: noise.iter().map(|v| if *v > 1.0 { 1.0 } else { 0.0 }).collect(),
+        data: noise
+            .iter()
+            .map(|v| if *v > 1.0 { 1.0 } else { 0.0 })
+            .collect(),
     });
-    let tokens = ckpt.tokenizer.as_ref().and_then(|t| t.encode("pick up the red block and put it in the bowl").ok());
+    let tokens = ckpt.tokenizer.as_ref().and_then(|t| {
+        t.encode("pick up the red block and put it in the bowl")
+            .ok()
+    });
     PreparedRow {
         slots: (0..spec.slot_count())
             .map(|_| SlotInput::Image {
@@ -98,10 +112,17 @@ pub fn synthetic_row(ckpt: &LoadedCheckpoint, seed: u64) -> PreparedRow {
 pub fn model(args: ModelArgs) -> Result<()> {
     let dir = match &args.checkpoint {
         Some(d) => d.clone(),
-        None => bench_checkpoint(&args.dir, args.preset, &args.history, &["image", "wrist_image"])?,
+        None => bench_checkpoint(
+            &args.dir,
+            args.preset,
+            &args.history,
+            &["image", "wrist_image"],
+        )?,
     };
     let ckpt = LoadedCheckpoint::load(&dir, &candle_core::Device::Cpu, Kernels::Fast)?;
-    let rows: Vec<PreparedRow> = (0..args.batch).map(|i| synthetic_row(&ckpt, i as u64)).collect();
+    let rows: Vec<PreparedRow> = (0..args.batch)
+        .map(|i| synthetic_row(&ckpt, i as u64))
+        .collect();
     let (mut vision, mut prefix, mut denoise, mut total) = (vec![], vec![], vec![], vec![]);
     for i in 0..args.warmup + args.iters {
         let t = Instant::now();
@@ -170,8 +191,9 @@ fn config_history(name: &str) -> Result<fibvla::model::HistoryConfig> {
         "fibonacci" => "fibvla",
         other => other,
     };
-    let mut h = HistoryConfig::preset(preset)
-        .ok_or_else(|| anyhow::anyhow!("--configs: {name:?} is not a configuration or history preset"))?;
+    let mut h = HistoryConfig::preset(preset).ok_or_else(|| {
+        anyhow::anyhow!("--configs: {name:?} is not a configuration or history preset")
+    })?;
     if matches!(name, "fibonacci" | "logarithmic" | "long-short") {
         h.state_history = false;
     }
@@ -309,11 +331,14 @@ pub fn history(args: HistoryArgs) -> Result<()> {
     let mut subjects = Vec::new();
     for name in &args.configs {
         let history = config_history(name)?;
-        let dir = args.dir.join(format!("{:?}-bench-{name}", args.preset).to_lowercase());
+        let dir = args
+            .dir
+            .join(format!("{:?}-bench-{name}", args.preset).to_lowercase());
         if !dir.join("model.safetensors").exists() {
             let mut opts = MakeOptions::new(args.preset, 0);
             opts.history = history;
-            make_checkpoint(&opts, &dir).with_context(|| format!("generating {}", dir.display()))?;
+            make_checkpoint(&opts, &dir)
+                .with_context(|| format!("generating {}", dir.display()))?;
         }
         for cache in [true, false] {
             subjects.push(rt.block_on(subject(&dir, name, cache))?);

@@ -89,8 +89,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let log_lines = !a.quiet && !interactive;
     let started = std::time::Instant::now();
     bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut ema: Option<f64> = None;
     let report = train(&opts, &command, &mut |step, loss, lr| {

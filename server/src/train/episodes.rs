@@ -81,7 +81,10 @@ pub fn read_meta(dir: &Path) -> Result<DatasetMeta, TrainError> {
     if meta.format_version != 1 {
         return Err(bad(
             &path,
-            format!("format_version {} (this reader knows 1)", meta.format_version),
+            format!(
+                "format_version {} (this reader knows 1)",
+                meta.format_version
+            ),
         ));
     }
     if meta.episodes.is_empty() {
@@ -90,7 +93,13 @@ pub fn read_meta(dir: &Path) -> Result<DatasetMeta, TrainError> {
     Ok(meta)
 }
 
-fn f32_rows(st: &SafeTensors, name: &str, t: usize, width: usize, path: &Path) -> Result<Vec<Vec<f32>>, TrainError> {
+fn f32_rows(
+    st: &SafeTensors,
+    name: &str,
+    t: usize,
+    width: usize,
+    path: &Path,
+) -> Result<Vec<Vec<f32>>, TrainError> {
     let view = st
         .tensor(name)
         .map_err(|_| bad(path, format!("missing tensor {name}")))?;
@@ -113,7 +122,11 @@ fn f32_rows(st: &SafeTensors, name: &str, t: usize, width: usize, path: &Path) -
 }
 
 /// Reads episode `e` of a dataset, checking it against `meta`.
-pub fn read_episode(dir: &Path, meta: &DatasetMeta, e: &EpisodeMeta) -> Result<Episode, TrainError> {
+pub fn read_episode(
+    dir: &Path,
+    meta: &DatasetMeta,
+    e: &EpisodeMeta,
+) -> Result<Episode, TrainError> {
     let path = dir.join(&e.file);
     let bytes = std::fs::read(&path).map_err(|err| bad(&path, err.to_string()))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|err| bad(&path, err.to_string()))?;
@@ -140,7 +153,12 @@ pub fn read_episode(dir: &Path, meta: &DatasetMeta, e: &EpisodeMeta) -> Result<E
                 ),
             ));
         }
-        cameras.push((cam.name.clone(), cam.width, cam.height, view.data().to_vec()));
+        cameras.push((
+            cam.name.clone(),
+            cam.width,
+            cam.height,
+            view.data().to_vec(),
+        ));
     }
     Ok(Episode {
         instruction: e.instruction.clone(),

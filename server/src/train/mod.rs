@@ -117,11 +117,18 @@ impl TrainOptions {
 pub type Progress<'a> = &'a mut dyn FnMut(usize, f64, f64);
 
 /// Trains and writes the checkpoint to `opts.out`.
-pub fn train(opts: &TrainOptions, command: &str, progress: Progress) -> Result<TrainReport, TrainError> {
+pub fn train(
+    opts: &TrainOptions,
+    command: &str,
+    progress: Progress,
+) -> Result<TrainReport, TrainError> {
     opts.validate()?;
     let started = Instant::now();
     let meta = episodes::read_meta(&opts.data)?;
-    let take = opts.episodes.unwrap_or(meta.episodes.len()).min(meta.episodes.len());
+    let take = opts
+        .episodes
+        .unwrap_or(meta.episodes.len())
+        .min(meta.episodes.len());
     let eps: Vec<_> = meta.episodes[..take]
         .iter()
         .map(|e| episodes::read_episode(&opts.data, &meta, e))

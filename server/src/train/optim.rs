@@ -48,7 +48,10 @@ mod tests {
         assert!((lr(0) - 1e-4).abs() < 1e-12);
         assert!((lr(9) - 1e-3).abs() < 1e-12);
         assert!((lr(10) - 1e-3).abs() < 1e-12, "cosine starts at the peak");
-        assert!((lr(60) - (1e-5 + 0.5 * (1e-3 - 1e-5))).abs() < 1e-9, "half way");
+        assert!(
+            (lr(60) - (1e-5 + 0.5 * (1e-3 - 1e-5))).abs() < 1e-9,
+            "half way"
+        );
         assert!((lr(110) - 1e-5).abs() < 1e-12 && (lr(500) - 1e-5).abs() < 1e-12);
         for s in 10..110 {
             assert!(lr(s + 1) <= lr(s), "monotone decay at {s}");
@@ -61,7 +64,12 @@ mod tests {
         let a = Var::from_tensor(&Tensor::new(&[1f32, 2.0], &dev).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::new(&[3f32], &dev).unwrap()).unwrap();
         // loss = 3·a0 + 4·a1 + 12·b0: gradient (3, 4, 12), norm 13.
-        let loss = (a.as_tensor().mul(&Tensor::new(&[3f32, 4.0], &dev).unwrap()).unwrap().sum_all().unwrap()
+        let loss = (a
+            .as_tensor()
+            .mul(&Tensor::new(&[3f32, 4.0], &dev).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
             + (b.as_tensor() * 12.0).unwrap().sum_all().unwrap())
         .unwrap();
         let mut grads = loss.backward().unwrap();

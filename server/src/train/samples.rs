@@ -218,7 +218,9 @@ mod tests {
         // Identity stats: step 1's chunk is [2, 2, 2, ...] held to the end.
         for j in 0..ctx.chunk {
             assert_eq!(&s[1].actions[j * pad..j * pad + 7], &[2.0; 7]);
-            assert!(s[1].actions[j * pad + 7..(j + 1) * pad].iter().all(|&v| v == 0.0));
+            assert!(s[1].actions[j * pad + 7..(j + 1) * pad]
+                .iter()
+                .all(|&v| v == 0.0));
         }
         assert_eq!(&s[0].actions[..7], &[1.0; 7]);
         assert_eq!(&s[0].actions[pad..pad + 7], &[2.0; 7]);

@@ -1,0 +1,608 @@
+//! The policy bridge: enables the arms, streams camera + state observations
+//! to the policy server at `observation_hz`, executes the chunks' actions
+//! through the action queue at that rate while re-sending the current target
+//! at the arm rate (`control_hz`), and stops cleanly.
+//!
+//! Every target goes through `Arm::command` (limits, per-command step, NaN
+//! held) and every cycle through `Arm::tick` (the silence watchdog); a chunk
+//! with a non-finite value is refused whole by the action queue. Time comes
+//! from the arms' `Clock` and the server from a [`PolicyLink`], so the tests
+//! run this loop in lock-step with the simulated arm.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use fibvla_proto::v1 as pb;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::arm::{ArmError, ArmStats};
+use super::bus::CanBus;
+use super::camera::{grab_image, CameraError, CameraSource, ImageEncoding};
+use super::clock::Clock;
+use super::config::PiperConfig;
+use super::group::ArmGroup;
+use super::policy_link::PolicyLink;
+use super::safety::{SafetyStats, WatchdogState};
+use crate::action_queue::ActionQueue;
+use crate::policy::ClientError;
+use crate::runner::Percentiles;
+
+/// `[bridge]` in the Piper config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BridgeConfig {
+    /// Observation (policy step) rate: one observation per step, and chunk
+    /// actions are executed at this rate. The arm is commanded at `control_hz`.
+    pub observation_hz: f64,
+    /// The task instruction sent when the session opens.
+    pub instruction: String,
+    /// Override of the server's L (actions executed per chunk).
+    pub execute_steps: Option<u32>,
+    /// Seed of the server's flow-matching noise (reproducible chunks).
+    pub seed: Option<u64>,
+    /// How long the first chunk may take (the server's first inference can be
+    /// slow); the enabled pose is held meanwhile.
+    pub first_chunk_timeout_ms: u64,
+    /// Lock-step runs only: how long to wait for each due chunk.
+    pub chunk_timeout_ms: u64,
+    /// Stop after this many observation steps (`None`: until stopped).
+    pub max_steps: Option<u64>,
+    /// On stop: command the measured pose this long before disabling.
+    pub stop_settle_ms: u64,
+    /// Feedback older than this stops the bridge (cable, adapter, power).
+    pub max_feedback_age_ms: u64,
+    pub image_encoding: ImageEncoding,
+}
+
+impl Default for BridgeConfig {
+    fn default() -> Self {
+        Self {
+            observation_hz: 30.0,
+            instruction: String::new(),
+            execute_steps: None,
+            seed: None,
+            first_chunk_timeout_ms: 30_000,
+            chunk_timeout_ms: 30_000,
+            max_steps: None,
+            stop_settle_ms: 200,
+            max_feedback_age_ms: 100,
+            image_encoding: ImageEncoding::Jpeg,
+        }
+    }
+}
+
+impl BridgeConfig {
+    pub fn validate(&self, control_hz: f64) -> Result<(), String> {
+        let hz = self.observation_hz;
+        if !(hz.is_finite() && hz > 0.0 && hz <= control_hz) {
+            return Err(format!(
+                "bridge: observation_hz = {hz} must be in (0, control_hz = {control_hz}]"
+            ));
+        }
+        for (k, v) in [
+            ("first_chunk_timeout_ms", self.first_chunk_timeout_ms),
+            ("chunk_timeout_ms", self.chunk_timeout_ms),
+            ("max_feedback_age_ms", self.max_feedback_age_ms),
+        ] {
+            if v == 0 {
+                return Err(format!("bridge: {k} must be > 0"));
+            }
+        }
+        if self.max_steps == Some(0) || self.execute_steps == Some(0) {
+            return Err("bridge: max_steps and execute_steps must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Whether the loop may wait for the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pacing {
+    /// Never wait: a late chunk is joined at the current step (the action
+    /// queue picks the right index) and silence is the watchdog's business.
+    /// The only mode for a real arm.
+    RealTime,
+    /// Wait for every due chunk before executing its step. Only meaningful on
+    /// a simulated clock, where the simulated arm does not move while the
+    /// loop waits: deterministic end-to-end tests and evaluations.
+    Lockstep,
+}
+
+/// Why a run ended without an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndReason {
+    /// `max_steps` observation steps were executed.
+    Finished,
+    /// The stop flag was raised (Ctrl-C / SIGTERM).
+    Stopped,
+    /// No fresh action for `disable_after_ms`: the watchdog disabled the arms.
+    WatchdogDisabled,
+}
+
+#[derive(Debug, Error)]
+pub enum BridgeError {
+    #[error(transparent)]
+    Arm(#[from] ArmError),
+    #[error("policy server")]
+    Policy(#[source] ClientError),
+    #[error(transparent)]
+    Camera(#[from] CameraError),
+    #[error("no first chunk from the policy server within {0:?}")]
+    FirstChunkTimeout(Duration),
+    #[error("no chunk for due step {step} within {after:?}")]
+    ChunkTimeout { step: u64, after: Duration },
+    #[error("arm {arm}: feedback is {age:?} old (cable, adapter or power?)")]
+    StaleFeedback { arm: String, age: Duration },
+    #[error("the served policy does not fit this robot: {0}")]
+    Mismatch(String),
+    #[error("invalid bridge config: {0}")]
+    Config(String),
+}
+
+/// The session to open for a config: its instruction, cameras, L and seed.
+pub fn open_request(cfg: &PiperConfig) -> pb::OpenSessionRequest {
+    pb::OpenSessionRequest {
+        instruction: cfg.bridge.instruction.clone(),
+        cameras: cfg.cameras.iter().map(|c| c.name.clone()).collect(),
+        execute_steps: cfg.bridge.execute_steps,
+        seed: cfg.bridge.seed,
+    }
+}
+
+/// Refuses a policy whose state, action or cameras do not match the robot.
+pub fn check_policy(info: &pb::PolicyInfo, cfg: &PiperConfig) -> Result<(), BridgeError> {
+    let dim = cfg.state_dim();
+    let arms = cfg.arms.len();
+    for (what, got) in [("state", info.state_dim), ("action", info.action_dim)] {
+        if got as usize != dim {
+            return Err(BridgeError::Mismatch(format!(
+                "the policy's {what} is {got}-d, {arms} arm(s) make it {dim}-d"
+            )));
+        }
+    }
+    for c in &cfg.cameras {
+        if !info.cameras.contains(&c.name) {
+            return Err(BridgeError::Mismatch(format!(
+                "camera {:?} is not one of the policy's cameras {:?}",
+                c.name, info.cameras
+            )));
+        }
+    }
+    Ok(())
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ArmReport {
+    pub name: String,
+    pub commands_sent: u64,
+    pub holds_sent: u64,
+    pub frames_in: u64,
+    pub safety: SafetyReport,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SafetyReport {
+    pub accepted: u64,
+    pub nonfinite_held: u64,
+    pub clamped: u64,
+    pub rate_limited: u64,
+}
+
+impl ArmReport {
+    fn new(name: &str, stats: ArmStats, safety: SafetyStats) -> Self {
+        Self {
+            name: name.to_string(),
+            commands_sent: stats.commands_sent,
+            holds_sent: stats.holds_sent,
+            frames_in: stats.frames_in,
+            safety: SafetyReport {
+                accepted: safety.accepted,
+                nonfinite_held: safety.nonfinite_held,
+                clamped: safety.clamped,
+                rate_limited: safety.rate_limited,
+            },
+        }
+    }
+}
+
+/// What a run did; also available after an error.
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeReport {
+    pub end: Option<EndReason>,
+    /// Observation steps reached (the last executed step + 1).
+    pub steps: u64,
+    pub observations_sent: u64,
+    /// Observations the transport had no room for.
+    pub observations_dropped: u64,
+    /// Steps the loop fell behind and skipped.
+    pub steps_skipped: u64,
+    pub chunks_received: u64,
+    /// Chunks the action queue refused (non-finite, wrong shape): never executed.
+    pub chunks_rejected: u64,
+    /// Chunks that arrived after their start step (joined mid-chunk).
+    pub chunks_late: u64,
+    /// Control cycles; with a chunk action; in watchdog hold.
+    pub ticks: u64,
+    pub action_ticks: u64,
+    pub hold_ticks: u64,
+    /// Cycles that started more than one period late.
+    pub overruns: u64,
+    /// Wall time from the first observation to the first chunk.
+    pub first_chunk_ms: Option<f64>,
+    /// Wall time from an observation to its chunk.
+    pub latency_ms: Percentiles,
+    /// Clock time from enabling to the end of the shutdown.
+    pub duration_s: f64,
+    pub arms: Vec<ArmReport>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Counters {
+    steps: u64,
+    observations_sent: u64,
+    observations_dropped: u64,
+    steps_skipped: u64,
+    chunks_received: u64,
+    chunks_rejected: u64,
+    chunks_late: u64,
+    ticks: u64,
+    action_ticks: u64,
+    hold_ticks: u64,
+    overruns: u64,
+}
+
+/// Send times kept to measure chunk latency (steps; older ones are dropped).
+const LATENCY_WINDOW: usize = 256;
+
+pub struct Bridge<B: CanBus, C: Clock + Clone, L: PolicyLink> {
+    cfg: BridgeConfig,
+    control_period: Duration,
+    arms: ArmGroup<B, C>,
+    clock: C,
+    cameras: Vec<Box<dyn CameraSource>>,
+    link: L,
+    pacing: Pacing,
+    stop: Arc<AtomicBool>,
+    queue: ActionQueue,
+    /// The step being executed.
+    step: u64,
+    /// The step at which the server sends its next chunk (0: none received yet).
+    next_due: u64,
+    sent_at: VecDeque<(u64, Instant)>,
+    latencies_ms: Vec<f64>,
+    first_chunk_ms: Option<f64>,
+    end: Option<EndReason>,
+    duration: Duration,
+    n: Counters,
+}
+
+fn ms(v: u64) -> Duration {
+    Duration::from_millis(v)
+}
+
+/// Observation steps that have begun `elapsed` after step 0.
+fn steps_elapsed(elapsed: Duration, hz: f64) -> u64 {
+    // The epsilon keeps exact multiples (simulated time) from rounding down.
+    (elapsed.as_secs_f64() * hz + 1e-9).floor() as u64
+}
+
+impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
+    /// `stop` ends the run cleanly when raised (signal handlers set it).
+    pub fn new(
+        cfg: &PiperConfig,
+        arms: ArmGroup<B, C>,
+        cameras: Vec<Box<dyn CameraSource>>,
+        link: L,
+        pacing: Pacing,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, BridgeError> {
+        cfg.bridge
+            .validate(cfg.control_hz)
+            .map_err(BridgeError::Config)?;
+        let clock = match arms.arms().first() {
+            Some(a) => a.clock().clone(),
+            None => return Err(BridgeError::Config("no arm".into())),
+        };
+        if arms.state_dim() != cfg.state_dim() {
+            return Err(BridgeError::Config(format!(
+                "{} arm(s) given, the config has {}",
+                arms.arms().len(),
+                cfg.arms.len()
+            )));
+        }
+        if cameras.is_empty() {
+            return Err(BridgeError::Config(
+                "the bridge needs at least one [[camera]]".into(),
+            ));
+        }
+        Ok(Self {
+            cfg: cfg.bridge.clone(),
+            control_period: Duration::from_secs_f64(1.0 / cfg.control_hz),
+            queue: ActionQueue::new(arms.state_dim()),
+            arms,
+            clock,
+            cameras,
+            link,
+            pacing,
+            stop,
+            step: 0,
+            next_due: 0,
+            sent_at: VecDeque::new(),
+            latencies_ms: Vec::new(),
+            first_chunk_ms: None,
+            end: None,
+            duration: Duration::ZERO,
+            n: Counters::default(),
+        })
+    }
+
+    pub fn arms(&self) -> &ArmGroup<B, C> {
+        &self.arms
+    }
+
+    pub fn link(&self) -> &L {
+        &self.link
+    }
+
+    /// Gives the link back (to close its transport).
+    pub fn into_link(self) -> L {
+        self.link
+    }
+
+    pub fn report(&self) -> BridgeReport {
+        let n = self.n;
+        BridgeReport {
+            end: self.end,
+            steps: n.steps,
+            observations_sent: n.observations_sent,
+            observations_dropped: n.observations_dropped,
+            steps_skipped: n.steps_skipped,
+            chunks_received: n.chunks_received,
+            chunks_rejected: n.chunks_rejected,
+            chunks_late: n.chunks_late,
+            ticks: n.ticks,
+            action_ticks: n.action_ticks,
+            hold_ticks: n.hold_ticks,
+            overruns: n.overruns,
+            first_chunk_ms: self.first_chunk_ms,
+            latency_ms: Percentiles::of(&self.latencies_ms),
+            duration_s: self.duration.as_secs_f64(),
+            arms: self
+                .arms
+                .arms()
+                .iter()
+                .map(|a| ArmReport::new(a.name(), a.stats(), a.safety_stats()))
+                .collect(),
+        }
+    }
+
+    /// Enables, runs until finished, stopped, silenced or failed, and then
+    /// always stops motion and disables the arms.
+    pub fn run(&mut self) -> Result<EndReason, BridgeError> {
+        // A failed enable has already disabled the arms it had enabled.
+        self.arms.enable()?;
+        let started = self.clock.now();
+        let result = self.drive();
+        let shut = self.arms.shutdown(ms(self.cfg.stop_settle_ms));
+        self.duration = self.clock.now().saturating_sub(started);
+        match (result, shut) {
+            (Ok(end), Ok(())) => {
+                self.end = Some(end);
+                tracing::info!(?end, "bridge stopped; arms disabled");
+                Ok(end)
+            }
+            (Ok(_), Err(e)) => Err(e.into()),
+            (Err(e), Ok(())) => Err(e),
+            (Err(e), Err(s)) => {
+                tracing::error!(error = %s, "disabling after a failure failed too");
+                Err(e)
+            }
+        }
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    fn drive(&mut self) -> Result<EndReason, BridgeError> {
+        let enabled_pose = self.arms.state()?;
+        self.observe(0)?;
+        if !self.wait_first_chunk(&enabled_pose)? {
+            return Ok(EndReason::Stopped);
+        }
+        let t0 = self.clock.now();
+        let mut next_obs = 1u64;
+        let mut next_tick = t0;
+        self.n.steps = 1;
+        loop {
+            if self.stopped() {
+                return Ok(EndReason::Stopped);
+            }
+            let due = steps_elapsed(self.clock.now().saturating_sub(t0), self.cfg.observation_hz);
+            if due >= next_obs {
+                if self.cfg.max_steps.is_some_and(|m| due >= m) {
+                    return Ok(EndReason::Finished);
+                }
+                self.n.steps_skipped += due - next_obs;
+                next_obs = due + 1;
+                self.step = due;
+                self.n.steps = due + 1;
+                self.observe(due)?;
+                if self.pacing == Pacing::Lockstep && due >= self.next_due {
+                    self.wait_chunk(due, ms(self.cfg.chunk_timeout_ms))?;
+                }
+            }
+            self.drain()?;
+            self.queue.prune(self.step);
+            if let Some(a) = self.queue.action_at(self.step) {
+                let a = a.to_vec();
+                self.arms.command(&a)?;
+                self.n.action_ticks += 1;
+            }
+            let states = self.arms.tick()?;
+            self.n.ticks += 1;
+            if states.contains(&WatchdogState::Disable) {
+                return Ok(EndReason::WatchdogDisabled);
+            }
+            if states.contains(&WatchdogState::Hold) {
+                self.n.hold_ticks += 1;
+            }
+            self.check_feedback()?;
+            self.sleep_to_next_tick(&mut next_tick);
+        }
+    }
+
+    /// Until the chunk for step 0 arrives, holds the pose the arms were
+    /// enabled at (a deliberate, fed command: the watchdog must not disable
+    /// while the server's first inference runs). `Ok(false)`: stopped.
+    fn wait_first_chunk(&mut self, pose: &[f32]) -> Result<bool, BridgeError> {
+        let timeout = ms(self.cfg.first_chunk_timeout_ms);
+        let wall = Instant::now();
+        match self.pacing {
+            Pacing::Lockstep => self.wait_chunk(0, timeout)?,
+            Pacing::RealTime => {
+                let start = self.clock.now();
+                let mut next_tick = start;
+                loop {
+                    if self.stopped() {
+                        return Ok(false);
+                    }
+                    self.drain()?;
+                    if self.next_due > 0 {
+                        break;
+                    }
+                    if self.clock.now().saturating_sub(start) >= timeout {
+                        return Err(BridgeError::FirstChunkTimeout(timeout));
+                    }
+                    self.arms.command(pose)?;
+                    self.arms.tick()?;
+                    self.n.ticks += 1;
+                    self.check_feedback()?;
+                    self.sleep_to_next_tick(&mut next_tick);
+                }
+            }
+        }
+        self.first_chunk_ms = Some(wall.elapsed().as_secs_f64() * 1e3);
+        Ok(true)
+    }
+
+    /// Lock-step: blocks (wall time; the simulated clock stands still) until
+    /// the chunk for `step` has arrived.
+    fn wait_chunk(&mut self, step: u64, timeout: Duration) -> Result<(), BridgeError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(if step == 0 {
+                    BridgeError::FirstChunkTimeout(timeout)
+                } else {
+                    BridgeError::ChunkTimeout {
+                        step,
+                        after: timeout,
+                    }
+                });
+            }
+            if let Some(c) = self.link.recv_timeout(left).map_err(BridgeError::Policy)? {
+                let start = c.start_step;
+                self.accept(c);
+                if start >= step {
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    /// Takes every chunk that has arrived.
+    fn drain(&mut self) -> Result<(), BridgeError> {
+        while let Some(c) = self.link.try_recv().map_err(BridgeError::Policy)? {
+            self.accept(c);
+        }
+        Ok(())
+    }
+
+    fn accept(&mut self, c: pb::ActionChunk) {
+        // The schedule advances even for a refused chunk, so a lock-step run
+        // does not wait for a chunk the server will never send.
+        self.next_due = self.next_due.max(c.next_step.max(c.start_step + 1));
+        if let Err(e) = self.queue.push(&c) {
+            self.n.chunks_rejected += 1;
+            tracing::warn!(error = %e, "chunk refused: none of its actions is executed");
+            return;
+        }
+        self.n.chunks_received += 1;
+        if c.start_step < self.step {
+            self.n.chunks_late += 1;
+        }
+        while let Some(&(s, t)) = self.sent_at.front() {
+            if s > c.start_step {
+                break;
+            }
+            self.sent_at.pop_front();
+            if s == c.start_step {
+                self.latencies_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+
+    /// Sends the observation of `step`: every arm's state and every camera.
+    fn observe(&mut self, step: u64) -> Result<(), BridgeError> {
+        let state = self.arms.state()?;
+        let enc = self.cfg.image_encoding;
+        let images = self
+            .cameras
+            .iter_mut()
+            .map(|c| grab_image(c.as_mut(), step, enc))
+            .collect::<Result<Vec<_>, _>>()?;
+        let obs = pb::Observation {
+            session_id: String::new(),
+            step,
+            images,
+            state,
+            prompt: None,
+        };
+        if self.link.send(obs).map_err(BridgeError::Policy)? {
+            self.n.observations_sent += 1;
+            self.sent_at.push_back((step, Instant::now()));
+            if self.sent_at.len() > LATENCY_WINDOW {
+                self.sent_at.pop_front();
+            }
+        } else {
+            self.n.observations_dropped += 1;
+            tracing::warn!(step, "transport busy: observation dropped");
+        }
+        Ok(())
+    }
+
+    fn check_feedback(&self) -> Result<(), BridgeError> {
+        let limit = ms(self.cfg.max_feedback_age_ms);
+        for a in self.arms.arms() {
+            // Enabling needed feedback, so `None` cannot happen here.
+            if let Some(age) = a.feedback_age().filter(|age| *age > limit) {
+                return Err(BridgeError::StaleFeedback {
+                    arm: a.name().to_string(),
+                    age,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits for the next cycle; after an overrun of more than a period the
+    /// schedule restarts from now instead of bursting to catch up.
+    fn sleep_to_next_tick(&mut self, next_tick: &mut Duration) {
+        *next_tick += self.control_period;
+        let now = self.clock.now();
+        if now > *next_tick + self.control_period {
+            self.n.overruns += 1;
+            *next_tick = now;
+        }
+        let wait = next_tick.saturating_sub(now);
+        if !wait.is_zero() {
+            self.clock.sleep(wait);
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! Errors of the Zenoh transport: start-up failures, and per-request
+//! failures that become an `ErrorReply` (on `/error` or as `reply_err`).
+
+use super::super::auth::AuthError;
+use super::super::proto;
+use crate::engine::{EngineError, ErrorCode};
+use fibvla_proto::v1 as pb;
+use thiserror::Error;
+
+/// Why the transport could not start or stop.
+#[derive(Debug, Error)]
+pub enum ZenohError {
+    #[error("zenoh configuration: {0}")]
+    Config(String),
+    #[error("cannot open the zenoh session: {0}")]
+    Open(String),
+    #[error("cannot declare the {what} on {key}: {message}")]
+    Declare {
+        what: &'static str,
+        key: String,
+        message: String,
+    },
+}
+
+/// Why one observation or query was refused.
+#[derive(Debug, Error)]
+pub enum RequestError {
+    #[error("{0} (Zenoh: send the key as the attachment, `Bearer <key>` or the raw key)")]
+    Unauthenticated(AuthError),
+    #[error("key {key}: {reason}")]
+    BadKey { key: String, reason: String },
+    #[error("payload: {0}")]
+    Payload(String),
+    #[error(
+        "session_id: the observation names session {body:?} but was sent on the key of session {key:?}"
+    )]
+    SessionMismatch { key: String, body: String },
+    #[error("the session's observation queue is full ({capacity} waiting): the server cannot keep up; this observation was dropped")]
+    QueueFull { capacity: usize },
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+}
+
+impl RequestError {
+    /// The engine code for metrics; None for refused credentials (counted
+    /// separately).
+    pub fn code(&self) -> Option<ErrorCode> {
+        match self {
+            Self::Unauthenticated(_) => None,
+            Self::BadKey { .. } | Self::Payload(_) | Self::SessionMismatch { .. } => {
+                Some(ErrorCode::InvalidArgument)
+            }
+            Self::QueueFull { .. } => Some(ErrorCode::ResourceExhausted),
+            Self::Engine(e) => Some(e.code()),
+        }
+    }
+
+    pub fn reply(&self, session_id: &str, step: u64) -> pb::ErrorReply {
+        if let Self::Engine(e) = self {
+            return proto::error_reply(e, session_id, step);
+        }
+        pb::ErrorReply {
+            code: self
+                .code()
+                .map_or("unauthenticated", ErrorCode::as_str)
+                .to_string(),
+            message: self.to_string(),
+            session_id: session_id.to_string(),
+            step,
+        }
+    }
+}

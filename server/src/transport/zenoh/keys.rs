@@ -1,0 +1,124 @@
+//! The key-expression layout (see docs/zenoh.md):
+//! `<prefix>/info` and `<prefix>/<session>/{obs,actions,error,open,infer,reset,close}`.
+
+use super::error::RequestError;
+
+/// What a key under `<prefix>/<session>/` is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Op {
+    Obs,
+    Actions,
+    Error,
+    Open,
+    Infer,
+    Reset,
+    Close,
+}
+
+impl Op {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Obs => "obs",
+            Self::Actions => "actions",
+            Self::Error => "error",
+            Self::Open => "open",
+            Self::Infer => "infer",
+            Self::Reset => "reset",
+            Self::Close => "close",
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Layout {
+    prefix: String,
+}
+
+impl Layout {
+    /// `prefix` without leading or trailing slashes.
+    pub fn new(prefix: &str) -> Self {
+        Self {
+            prefix: prefix.trim_matches('/').to_string(),
+        }
+    }
+
+    pub fn info(&self) -> String {
+        format!("{}/info", self.prefix)
+    }
+
+    /// The wildcard declaration for one operation: `<prefix>/*/<op>`.
+    pub fn any_session(&self, op: Op) -> String {
+        format!("{}/*/{}", self.prefix, op.as_str())
+    }
+
+    pub fn key(&self, session: &str, op: Op) -> String {
+        format!("{}/{session}/{}", self.prefix, op.as_str())
+    }
+
+    /// The unchecked `<session>` chunk of `<prefix>/<session>/<op>`.
+    pub fn raw_session<'k>(&self, key: &'k str, op: Op) -> Option<&'k str> {
+        key.strip_prefix(self.prefix.as_str())
+            .and_then(|rest| rest.strip_prefix('/'))
+            .and_then(|rest| rest.strip_suffix(op.as_str()))
+            .and_then(|rest| rest.strip_suffix('/'))
+    }
+
+    /// The session named by a concrete key `<prefix>/<session>/<op>`. The
+    /// name must be a valid engine session id; wildcards (a query on
+    /// `<prefix>/*/infer`) are refused rather than fanned out.
+    pub fn session<'k>(&self, key: &'k str, op: Op) -> Result<&'k str, RequestError> {
+        let bad = |reason: &str| RequestError::BadKey {
+            key: key.to_string(),
+            reason: reason.to_string(),
+        };
+        let name = self
+            .raw_session(key, op)
+            .ok_or_else(|| bad(&format!("expected {}", self.key("<session>", op))))?;
+        if valid_session_name(name) {
+            Ok(name)
+        } else {
+            Err(bad(
+                "the session name must be 1-128 characters of A-Z a-z 0-9 - _ . (no wildcards)",
+            ))
+        }
+    }
+}
+
+/// The engine's session-id rule, checked here so that a bad name is
+/// reported against the key (and never used to build a reply key).
+pub fn valid_session_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 128
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_session_names() {
+        let l = Layout::new("/robots/fibvla/");
+        assert_eq!(l.any_session(Op::Obs), "robots/fibvla/*/obs");
+        assert_eq!(l.key("s1", Op::Actions), "robots/fibvla/s1/actions");
+        assert_eq!(
+            l.session("robots/fibvla/arm-0.a_b/obs", Op::Obs).unwrap(),
+            "arm-0.a_b"
+        );
+        for bad in [
+            "robots/fibvla/*/obs",
+            "robots/fibvla/**/obs",
+            "robots/fibvla//obs",
+            "robots/fibvla/a b/obs",
+            "robots/fibvla/a/b/obs",
+            "robots/fibvla/s1/infer",
+            "other/s1/obs",
+        ] {
+            let e = l.session(bad, Op::Obs).unwrap_err();
+            assert!(e.to_string().contains(bad), "{e}");
+        }
+        assert!(!valid_session_name(&"x".repeat(129)));
+    }
+}

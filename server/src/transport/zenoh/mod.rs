@@ -1,0 +1,148 @@
+//! Zenoh transport: protobuf `fibvla.v1` messages on a key layout under a
+//! prefix (default `fibvla`), for robots that already speak Zenoh (see
+//! docs/zenoh.md).
+//!
+//! * `<prefix>/<session>/obs` (subscribed): observations, every control
+//!   step; a session opens implicitly on its first one.
+//! * `<prefix>/<session>/actions`, `<prefix>/<session>/error` (published):
+//!   chunks when due, in step order; errors for refused observations.
+//! * Queryables `<prefix>/info` and `<prefix>/<session>/{open,infer,reset,close}`.
+//!
+//! With API keys configured, every sample and query must carry the key as
+//! its attachment.
+
+mod codec;
+mod config;
+mod error;
+mod keys;
+mod queries;
+mod shared;
+mod stream;
+
+/// The zenoh crate this server links, for embedders and tests that need a
+/// peer of the exact same version.
+pub use ::zenoh as api;
+pub use error::ZenohError;
+pub use keys::Layout;
+pub use stream::QUEUE_CAPACITY;
+
+use super::auth::ApiKeys;
+use crate::config::ZenohConfig;
+use crate::engine::Engine;
+use keys::Op;
+use queries::Kind;
+use shared::Shared;
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinSet;
+
+/// How long shutdown waits for chunks already being computed to go out.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// A started transport: everything is declared and already serving.
+pub struct ZenohHandle {
+    /// The endpoints the server listens on (e.g. `tcp/127.0.0.1:7447`,
+    /// with port 0 replaced by the port picked); empty in client mode.
+    pub endpoints: Vec<String>,
+    session: ::zenoh::Session,
+    shared: Arc<Shared>,
+    /// Closed when the last task holding `Shared` is gone.
+    drained: mpsc::Receiver<()>,
+    stop: watch::Sender<bool>,
+    tasks: JoinSet<Result<(), String>>,
+}
+
+/// Opens the zenoh session and declares the subscriber and queryables.
+pub async fn start(
+    engine: Engine,
+    keys: ApiKeys,
+    config: ZenohConfig,
+) -> Result<ZenohHandle, String> {
+    open(engine, keys, &config).await.map_err(|e| e.to_string())
+}
+
+async fn open(engine: Engine, keys: ApiKeys, c: &ZenohConfig) -> Result<ZenohHandle, ZenohError> {
+    let (zconfig, endpoints) = config::zenoh_config(c)?;
+    let session = ::zenoh::open(zconfig)
+        .await
+        .map_err(|e| ZenohError::Open(e.to_string()))?;
+    let (alive, drained) = mpsc::channel(1);
+    let shared = Arc::new(Shared {
+        engine,
+        keys,
+        layout: Layout::new(&c.prefix),
+        session: session.clone(),
+        workers: stream::Workers::default(),
+        _alive: alive,
+    });
+    let (stop, stop_rx) = watch::channel(false);
+    let mut tasks = JoinSet::new();
+
+    let obs_key = shared.layout.any_session(Op::Obs);
+    let sub = session
+        .declare_subscriber(obs_key.clone())
+        .await
+        .map_err(|e| declare_error("subscriber", obs_key, e))?;
+    tasks.spawn(stream::dispatch(shared.clone(), sub, stop_rx.clone()));
+
+    let mut queryables = vec![(Kind::Info, shared.layout.info())];
+    for op in [Op::Open, Op::Infer, Op::Reset, Op::Close] {
+        queryables.push((Kind::Session(op), shared.layout.any_session(op)));
+    }
+    for (kind, key) in queryables {
+        let q = session
+            .declare_queryable(key.clone())
+            .await
+            .map_err(|e| declare_error("queryable", key, e))?;
+        tasks.spawn(queries::serve(shared.clone(), kind, q, stop_rx.clone()));
+    }
+    Ok(ZenohHandle {
+        endpoints,
+        session,
+        shared,
+        drained,
+        stop,
+        tasks,
+    })
+}
+
+fn declare_error(what: &'static str, key: String, e: impl std::fmt::Display) -> ZenohError {
+    ZenohError::Declare {
+        what,
+        key,
+        message: e.to_string(),
+    }
+}
+
+impl ZenohHandle {
+    /// Serves until `shutdown` (or until a declaration dies), then stops
+    /// taking observations and queries, lets chunks being computed go out,
+    /// and closes the session.
+    pub async fn run(
+        mut self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), String> {
+        let failed = tokio::select! {
+            _ = shutdown => None,
+            Some(r) = self.tasks.join_next() => Some(r),
+        };
+        let _ = self.stop.send(true);
+        while self.tasks.join_next().await.is_some() {}
+        self.shared.workers.clear();
+        drop(self.shared);
+        if tokio::time::timeout(DRAIN_TIMEOUT, self.drained.recv())
+            .await
+            .is_err()
+        {
+            tracing::warn!("zenoh: chunks still pending after {DRAIN_TIMEOUT:?}; closing anyway");
+        }
+        let closed = self.session.close().await.map_err(|e| e.to_string());
+        match failed {
+            Some(Ok(Err(e))) => Err(e),
+            Some(Err(e)) => Err(format!("a zenoh task panicked: {e}")),
+            _ => closed,
+        }
+    }
+}

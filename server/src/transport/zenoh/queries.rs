@@ -1,0 +1,186 @@
+//! Queryables: `<prefix>/info` and `<prefix>/*/{open,infer,reset,close}`.
+//! Each query is answered by its own task, so a slow `/infer` never
+//! delays another session's query.
+
+use super::super::proto;
+use super::codec;
+use super::error::RequestError;
+use super::keys::Op;
+use super::shared::Shared;
+use fibvla_proto::v1 as pb;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::watch;
+use zenoh::bytes::Encoding;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::{Query, Queryable};
+
+/// What a queryable answers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Info,
+    Session(Op),
+}
+
+pub type QueryQueue = Queryable<FifoChannelHandler<Query>>;
+
+/// A successful reply: protobuf bytes and their encoding.
+struct Answer(Vec<u8>, Encoding);
+
+impl Answer {
+    fn of(m: &impl prost::Message, name: &'static str) -> Self {
+        Self(codec::encode(m), codec::encoding(name))
+    }
+
+    /// Reset and close answer the empty message (zero bytes).
+    fn empty(name: &'static str) -> Self {
+        Self(Vec::new(), codec::encoding(name))
+    }
+}
+
+/// A refusal, with what the `ErrorReply` names.
+struct Refusal {
+    error: RequestError,
+    session: String,
+    step: u64,
+}
+
+impl From<(RequestError, &str)> for Refusal {
+    fn from((error, session): (RequestError, &str)) -> Self {
+        Self {
+            error,
+            session: session.to_string(),
+            step: 0,
+        }
+    }
+}
+
+/// Answers queries on one queryable until `stop`.
+pub async fn serve(
+    shared: Arc<Shared>,
+    kind: Kind,
+    queryable: QueryQueue,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), String> {
+    let key = queryable.key_expr().to_string();
+    let result = loop {
+        let query = tokio::select! {
+            _ = stop.wait_for(|s| *s) => break Ok(()),
+            q = queryable.recv_async() => q,
+        };
+        match query {
+            Ok(query) => {
+                tokio::spawn(handle(shared.clone(), kind, query));
+            }
+            Err(e) => break Err(format!("the queryable on {key} stopped: {e}")),
+        }
+    };
+    if let Err(e) = queryable.undeclare().await {
+        tracing::debug!(%key, error = %e, "zenoh: undeclaring a queryable");
+    }
+    result
+}
+
+async fn handle(shared: Arc<Shared>, kind: Kind, query: Query) {
+    let started = Instant::now();
+    let (sent, error) = match answer(&shared, kind, &query).await {
+        Ok(Answer(bytes, encoding)) => {
+            // Info answers on its concrete key even for a wildcard query
+            // (`fibvla/**`); session keys were checked to be concrete.
+            let key = match kind {
+                Kind::Info => shared.layout.info(),
+                Kind::Session(_) => query.key_expr().to_string(),
+            };
+            let sent = query.reply(key, bytes).encoding(encoding).await;
+            (sent, None)
+        }
+        Err(r) => {
+            let reply = r.error.reply(&r.session, r.step);
+            let sent = query
+                .reply_err(codec::encode(&reply))
+                .encoding(codec::encoding("fibvla.v1.ErrorReply"))
+                .await;
+            (sent, Some(r.error))
+        }
+    };
+    if let Err(e) = sent {
+        tracing::debug!(key = %query.key_expr(), error = %e, "zenoh: cannot reply");
+    }
+    // Like gRPC GetInfo, info queries are not counted as requests.
+    if kind != Kind::Info {
+        shared.record(error.as_ref(), Some(started.elapsed()));
+    }
+}
+
+async fn answer(shared: &Shared, kind: Kind, query: &Query) -> Result<Answer, Refusal> {
+    let op = match kind {
+        Kind::Info => {
+            shared
+                .authenticate(query.attachment())
+                .map_err(|e| (e, ""))?;
+            let info = proto::policy_info(shared.engine.info());
+            return Ok(Answer::of(&info, "fibvla.v1.PolicyInfo"));
+        }
+        Kind::Session(op) => op,
+    };
+    let key = query.key_expr().as_str();
+    let raw = shared.layout.raw_session(key, op).unwrap_or_default();
+    let session = shared.layout.session(key, op).map_err(|e| (e, raw))?;
+    let client = shared
+        .authenticate(query.attachment())
+        .map_err(|e| (e, session))?;
+    let engine = &shared.engine;
+    let failed = |e: crate::engine::EngineError| Refusal::from((e.into(), session));
+    match op {
+        Op::Open => {
+            let req: pb::OpenSessionRequest = codec::decode(
+                query.payload(),
+                query.encoding(),
+                "fibvla.v1.OpenSessionRequest",
+            )
+            .map_err(|e| (e, session))?;
+            let open = proto::open_session(req, client, Some(session.to_string()));
+            let opened = engine.open_session(open).await.map_err(failed)?;
+            let execute_steps = match engine.session_summary(&opened.session_id).await {
+                Ok(s) => s.execute_steps,
+                Err(_) => opened.info.execute_steps,
+            };
+            let resp = pb::OpenSessionResponse {
+                info: Some(proto::session_info(&opened.info, execute_steps)),
+                session_id: opened.session_id,
+            };
+            Ok(Answer::of(&resp, "fibvla.v1.OpenSessionResponse"))
+        }
+        Op::Infer => {
+            let obs = codec::observation(session, query.payload(), query.encoding()).map_err(
+                |(error, step)| Refusal {
+                    error,
+                    session: session.to_string(),
+                    step,
+                },
+            )?;
+            let step = obs.step;
+            let chunk = engine
+                .infer(obs)
+                .await
+                .map_err(|e| Refusal { step, ..failed(e) })?;
+            Ok(Answer::of(&proto::chunk(chunk), "fibvla.v1.ActionChunk"))
+        }
+        Op::Reset => {
+            engine.reset_session(session).await.map_err(failed)?;
+            Ok(Answer::empty("fibvla.v1.ResetSessionResponse"))
+        }
+        Op::Close => {
+            engine.close_session(session).map_err(failed)?;
+            shared.workers.remove(session);
+            Ok(Answer::empty("fibvla.v1.CloseSessionResponse"))
+        }
+        Op::Obs | Op::Actions | Op::Error => Err(Refusal::from((
+            RequestError::BadKey {
+                key: key.to_string(),
+                reason: "not a queryable".into(),
+            },
+            session,
+        ))),
+    }
+}
