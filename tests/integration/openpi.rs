@@ -314,45 +314,170 @@ fn openpi_requests(metrics: &str, code: &str) -> u64 {
         .sum()
 }
 
-/// Sends a websocket upgrade request (RFC 6455 §4.1) with `extra` header
-/// lines; returns the response's status code and body.
-async fn upgrade_status(addr: &str, extra: &str) -> (u16, String) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    let req = format!(
-        "GET / HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
-         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
-    );
-    s.write_all(req.as_bytes()).await.expect("write");
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; 4096];
-    let read = async {
-        loop {
-            let n = s.read(&mut chunk).await.expect("read");
-            buf.extend_from_slice(&chunk[..n]);
-            let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") else {
-                assert!(n > 0, "connection closed before the response head");
-                continue;
-            };
-            let head = String::from_utf8_lossy(&buf[..end]).to_string();
-            let len: usize = head
-                .lines()
-                .find_map(|l| {
-                    l.to_ascii_lowercase()
-                        .strip_prefix("content-length:")
-                        .map(|v| v.trim().to_string())
-                })
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0);
-            if buf.len() >= end + 4 + len || n == 0 {
-                let status = head.split_whitespace().nth(1).and_then(|c| c.parse().ok());
-                let body = String::from_utf8_lossy(&buf[end + 4..]).to_string();
-                return (status.expect("status code"), body);
+/// A bare RFC 6455 client on a TCP stream, enough to see the server's
+/// answers byte for byte (status line, opcodes, FIN bits, close codes)
+/// without a websocket library in this crate.
+struct RawWs {
+    stream: tokio::net::TcpStream,
+    /// Bytes read but not consumed yet.
+    buf: Vec<u8>,
+}
+
+const FIN: u8 = 0x80;
+const OP_TEXT: u8 = 0x1;
+const OP_BINARY: u8 = 0x2;
+const OP_CLOSE: u8 = 0x8;
+const IO_TIMEOUT: Duration = Duration::from_secs(10);
+
+impl RawWs {
+    /// Sends an upgrade request with `extra` header lines; returns the
+    /// status code, the body (for refusals) and the connection.
+    async fn connect(addr: &str, extra: &str) -> (u16, String, Self) {
+        let stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
+        let mut ws = Self {
+            stream,
+            buf: Vec::new(),
+        };
+        let req = format!(
+            "GET / HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+             Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
+        );
+        ws.stream.write_all(req.as_bytes()).await.expect("write");
+        let end = loop {
+            if let Some(end) = ws.buf.windows(4).position(|w| w == b"\r\n\r\n") {
+                break end;
             }
+            ws.read_more().await;
+        };
+        let head = String::from_utf8_lossy(&ws.buf[..end]).to_string();
+        ws.buf.drain(..end + 4);
+        let status: u16 = head
+            .split_whitespace()
+            .nth(1)
+            .and_then(|c| c.parse().ok())
+            .expect("status code");
+        let body_len: usize = head
+            .lines()
+            .find_map(|l| {
+                let l = l.to_ascii_lowercase();
+                l.strip_prefix("content-length:")?.trim().parse().ok()
+            })
+            .unwrap_or(0);
+        // After a 101 the bytes that follow are frames, not a body.
+        let body = if status == 101 {
+            String::new()
+        } else {
+            ws.fill(body_len).await;
+            String::from_utf8_lossy(&ws.buf.drain(..body_len).collect::<Vec<_>>()).to_string()
+        };
+        (status, body, ws)
+    }
+
+    async fn read_more(&mut self) {
+        let mut chunk = [0u8; 65536];
+        let n = tokio::time::timeout(IO_TIMEOUT, self.stream.read(&mut chunk))
+            .await
+            .expect("the server answers in time")
+            .expect("read");
+        assert!(n > 0, "connection closed; unread: {:?}", self.buf);
+        self.buf.extend_from_slice(&chunk[..n]);
+    }
+
+    async fn fill(&mut self, n: usize) {
+        while self.buf.len() < n {
+            self.read_more().await;
         }
-    };
-    tokio::time::timeout(Duration::from_secs(10), read)
+    }
+
+    async fn take(&mut self, n: usize) -> Vec<u8> {
+        self.fill(n).await;
+        self.buf.drain(..n).collect()
+    }
+
+    /// The next frame: (first header byte = FIN/RSV/opcode, payload).
+    async fn frame(&mut self) -> (u8, Vec<u8>) {
+        let h = self.take(2).await;
+        assert_eq!(h[1] & 0x80, 0, "server frames must not be masked");
+        let len = match h[1] & 0x7f {
+            126 => u16::from_be_bytes(self.take(2).await.try_into().unwrap()) as usize,
+            127 => u64::from_be_bytes(self.take(8).await.try_into().unwrap()) as usize,
+            n => n as usize,
+        };
+        (h[0], self.take(len).await)
+    }
+
+    /// Sends one masked frame with FIN set (short payloads only).
+    async fn send(&mut self, opcode: u8, payload: &[u8]) {
+        assert!(payload.len() < 126);
+        let mask = [0x37u8, 0xfa, 0x21, 0x3d];
+        let mut f = vec![FIN | opcode, 0x80 | payload.len() as u8];
+        f.extend_from_slice(&mask);
+        f.extend(payload.iter().enumerate().map(|(i, b)| b ^ mask[i % 4]));
+        self.stream.write_all(&f).await.expect("send frame");
+    }
+
+    /// The close frame's (code, reason); answers it, as RFC 6455 asks.
+    async fn expect_close(&mut self) -> (u16, String) {
+        let (h, payload) = self.frame().await;
+        assert_eq!(h, FIN | OP_CLOSE, "expected a close frame, got {payload:?}");
+        self.send(OP_CLOSE, &payload[..2]).await;
+        let code = u16::from_be_bytes([payload[0], payload[1]]);
+        (code, String::from_utf8_lossy(&payload[2..]).to_string())
+    }
+
+    /// The metadata frame the server sends first: one binary frame holding
+    /// a msgpack map.
+    async fn expect_metadata(&mut self) -> Vec<u8> {
+        let (h, payload) = self.frame().await;
+        assert_eq!(h, FIN | OP_BINARY, "metadata must be one binary frame");
+        assert!(
+            (payload[0] & 0xf0) == 0x80 || payload[0] == 0xde,
+            "metadata is not a msgpack map: {:02x}",
+            payload[0]
+        );
+        payload
+    }
+}
+
+async fn upgrade_status(addr: &str, extra: &str) -> (u16, String) {
+    let (status, body, _) = RawWs::connect(addr, extra).await;
+    (status, body)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_raw_frames_error_then_1011_and_shutdown_1001() {
+    let server = TestServer::tiny("fibvla").await;
+    let addr = host_port(&server.openpi_url);
+    // A text frame: one text frame naming the problem, then close 1011.
+    let (status, _, mut ws) = RawWs::connect(&addr, "").await;
+    assert_eq!(status, 101);
+    let meta = ws.expect_metadata().await;
+    let text = String::from_utf8_lossy(&meta).to_string();
+    assert!(
+        text.contains("session_id") && text.contains("openpi-"),
+        "{text}"
+    );
+    ws.send(OP_TEXT, b"{\"observation/state\": [0]}").await;
+    let (h, payload) = ws.frame().await;
+    assert_eq!(h, FIN | OP_TEXT);
+    assert_eq!(
+        String::from_utf8_lossy(&payload),
+        "invalid_argument: expected a binary msgpack frame, got a text frame"
+    );
+    assert_eq!(ws.expect_close().await, (1011, ERROR_REASON.to_string()));
+    // Shutdown with a connection open (and idle) closes it with 1001 and
+    // does not wait for the client to go.
+    let (_, _, mut idle) = RawWs::connect(&addr, "").await;
+    idle.expect_metadata().await;
+    let stop = tokio::spawn(server.stop());
+    assert_eq!(
+        idle.expect_close().await,
+        (1001, "server shutting down".to_string())
+    );
+    tokio::time::timeout(Duration::from_secs(20), stop)
         .await
-        .expect("an answer to the upgrade request")
+        .expect("shutdown finishes")
+        .expect("shutdown task");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

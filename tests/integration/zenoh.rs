@@ -872,11 +872,13 @@ async fn two_sessions_stay_independent() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "known bug: under a burst some chunks never reach the subscriber (seen: steps 51..75 missing); under investigation, see the closing note"]
 async fn bursts_of_chunks_are_never_dropped() {
-    // Four sessions on one peer replay 120 steps each at once: chunks
-    // leave the server in bursts over one link, and every one must arrive.
+    // Three sessions on one peer replay 60 steps each at once: chunks leave
+    // the server in bursts (batches of up to engine.max_batch) over one
+    // link, and every one must arrive. (60 requests in all stay within the
+    // engine's queue_capacity of 64, so none is refused as overloaded.)
     let server = TestServer::tiny("fibvla").await;
     let z = peer(&server.zenoh_endpoint).await;
-    let names: Vec<String> = (0..4).map(|i| format!("burst-{i}")).collect();
+    let names: Vec<String> = (0..3).map(|i| format!("burst-{i}")).collect();
     let mut subs = Vec::new();
     for s in &names {
         subs.push((
@@ -892,20 +894,26 @@ async fn bursts_of_chunks_are_never_dropped() {
             .congestion_control(CongestionControl::Block);
         publishers.push(p.await.unwrap());
     }
-    for step in 0..120 {
+    for step in 0..60 {
         for (s, p) in names.iter().zip(&publishers) {
             p.put(obs(s, step).encode_to_vec()).await.unwrap();
         }
     }
     for (s, (actions, errors)) in names.iter().zip(&subs) {
         let mut starts = Vec::new();
-        while starts.len() < 40 {
+        while starts.len() < 20 {
             match next::<pb::ActionChunk>(actions, WAIT).await {
                 Some((c, _)) => starts.push(c.start_step),
-                None => panic!("{s}: chunks {starts:?}, then none within {WAIT:?}"),
+                None => {
+                    let e = errors
+                        .try_recv()
+                        .unwrap()
+                        .map(|e| pb::ErrorReply::decode(&*e.payload().to_bytes()));
+                    panic!("{s}: chunks {starts:?}, then none within {WAIT:?} (error: {e:?})")
+                }
             }
         }
-        assert_eq!(starts, (0..120).step_by(3).collect::<Vec<u64>>(), "{s}");
+        assert_eq!(starts, (0..60).step_by(3).collect::<Vec<u64>>(), "{s}");
         assert!(errors.try_recv().unwrap().is_none(), "{s}: an error");
     }
     z.close().await.unwrap();

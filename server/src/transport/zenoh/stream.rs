@@ -240,11 +240,7 @@ async fn declare(shared: &Shared, key: String) -> Result<Publisher<'static>, Str
     shared
         .session
         .declare_publisher(key.clone())
-        .congestion_control(if std::env::var("ZMUT").unwrap_or_default() == "drop" {
-            CongestionControl::Drop
-        } else {
-            CongestionControl::Block
-        })
+        .congestion_control(CongestionControl::Block)
         .priority(Priority::InteractiveHigh)
         .express(true)
         .await
