@@ -1,8 +1,14 @@
-//! The openpi websocket transport over real loopback sockets: the
-//! unmodified `openpi_client.WebsocketClientPolicy` from Python gets the
-//! engine's own actions, bad input gets openpi's error behaviour (a text
-//! frame, then close 1011), `/healthz`, API keys, and independent sessions
-//! for concurrent connections.
+//! The openpi websocket transport over real loopback sockets:
+//! - the unmodified `openpi_client.WebsocketClientPolicy` from Python
+//!   (tests/python/openpi_peer.py) gets exactly the engine's actions for
+//!   the same inputs, LIBERO layout and ALOHA layout (nested CHW images,
+//!   default prompt), with openpi's metadata and timing keys;
+//! - bad input gets openpi's error behaviour, one text frame then close
+//!   1011 (tests/python/openpi_errors.py, plain `websockets`), and a bare
+//!   RFC 6455 client here checks the frames byte for byte, plus close 1001
+//!   on shutdown;
+//! - `/healthz`, API keys, and concurrent connections as independent
+//!   sessions.
 
 use fibvla::engine::{Engine, ImageInput, Observation, OpenSession};
 use fibvla::imaging::ImageFormat;
@@ -43,29 +49,82 @@ fn f32s(v: &Value) -> Vec<f32> {
     out
 }
 
-/// The engine's answer for the observations the Python peer sent (read
-/// back from its dump), in a fresh session with the same settings as an
-/// openpi connection: no seed, the same step numbers.
-async fn reference_actions(
-    engine: &Engine,
-    dump: &Path,
-    prompt: &str,
+/// One episode the Python peer runs, and what the engine must see of it.
+struct Episode<'a> {
+    /// `openpi_peer.py --layout`.
+    layout: &'a str,
+    /// The model cameras the peer's images go to, in the peer's order.
+    cameras: &'a [&'a str],
+    /// The prompt sent with every observation ("" sends none).
+    prompt: &'a str,
+    /// The session instruction the server should use.
+    instruction: &'a str,
     requests: usize,
     steps_per_request: u64,
-) -> Vec<Vec<f32>> {
-    let opened = engine
-        .open_session(OpenSession {
-            instruction: prompt.into(),
-            cameras: CAMERAS.iter().map(|c| c.to_string()).collect(),
-            execute_steps: Some(steps_per_request as u32),
-            client: "reference".into(),
-            ..Default::default()
-        })
-        .await
-        .expect("reference session");
-    let mut out = Vec::new();
-    for i in 0..requests {
-        let images = CAMERAS
+}
+
+impl Episode<'_> {
+    /// Runs the episode through `WebsocketClientPolicy`; returns the
+    /// peer's JSON and the directory with the observations it sent.
+    async fn run(&self, server: &TestServer, name: &str) -> (Value, std::path::PathBuf) {
+        let dump = scratch().join(name);
+        let v = python(
+            "openpi_peer.py",
+            vec![
+                "episode".into(),
+                "--url".into(),
+                server.openpi_url.clone(),
+                "--layout".into(),
+                self.layout.into(),
+                "--steps".into(),
+                self.requests.to_string(),
+                "--prompt".into(),
+                self.prompt.into(),
+                "--dump".into(),
+                dump.display().to_string(),
+            ],
+        )
+        .await;
+        (v, dump)
+    }
+
+    /// The engine's answer for the observations the peer sent (read back
+    /// from its dump, images as HWC whatever the wire layout), in a fresh
+    /// session with the settings of an openpi connection: no seed, the
+    /// same step numbers.
+    async fn reference(&self, engine: &Engine, dump: &Path) -> Vec<Vec<f32>> {
+        let opened = engine
+            .open_session(OpenSession {
+                instruction: self.instruction.into(),
+                cameras: self.cameras.iter().map(|c| c.to_string()).collect(),
+                execute_steps: Some(self.steps_per_request as u32),
+                client: "reference".into(),
+                ..Default::default()
+            })
+            .await
+            .expect("reference session");
+        let mut out = Vec::new();
+        for i in 0..self.requests {
+            let chunk = engine
+                .infer(Observation {
+                    session_id: opened.session_id.clone(),
+                    step: i as u64 * self.steps_per_request,
+                    images: self.dumped_images(dump, i),
+                    state: f32s(&read_json(&dump.join(format!("{i}_state.json")))),
+                    prompt: Some(self.prompt).filter(|p| !p.is_empty()).map(Into::into),
+                })
+                .await
+                .expect("reference inference");
+            out.push(chunk.actions);
+        }
+        engine
+            .close_session(&opened.session_id)
+            .expect("close reference");
+        out
+    }
+
+    fn dumped_images(&self, dump: &Path, request: usize) -> Vec<ImageInput> {
+        self.cameras
             .iter()
             .enumerate()
             .map(|(c, cam)| ImageInput {
@@ -73,31 +132,42 @@ async fn reference_actions(
                 format: ImageFormat::RawRgb,
                 width: SIDE,
                 height: SIDE,
-                data: std::fs::read(dump.join(format!("{i}_{c}.rgb")))
+                data: std::fs::read(dump.join(format!("{request}_{c}.rgb")))
                     .expect("dumped image")
                     .into(),
             })
-            .collect();
-        let state: Value = serde_json::from_slice(
-            &std::fs::read(dump.join(format!("{i}_state.json"))).expect("dumped state"),
-        )
-        .expect("state JSON");
-        let chunk = engine
-            .infer(Observation {
-                session_id: opened.session_id.clone(),
-                step: i as u64 * steps_per_request,
-                images,
-                state: f32s(&state),
-                prompt: Some(prompt.into()),
-            })
-            .await
-            .expect("reference inference");
-        out.push(chunk.actions);
+            .collect()
     }
-    engine
-        .close_session(&opened.session_id)
-        .expect("close reference");
-    out
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).expect("dumped file")).expect("JSON")
+}
+
+fn actions_of(v: &Value) -> Vec<Vec<f32>> {
+    v["actions"]
+        .as_array()
+        .expect("actions")
+        .iter()
+        .map(f32s)
+        .collect()
+}
+
+/// Asserts the peer's actions equal the engine's for the same inputs.
+fn assert_same_actions(got: &[Vec<f32>], want: &[Vec<f32>]) {
+    assert_eq!(got.len(), want.len());
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert_eq!(g.len(), w.len(), "request {i}");
+        let d = g
+            .iter()
+            .zip(w)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            d <= 1e-6,
+            "request {i}: actions differ from the engine's by {d}"
+        );
+    }
 }
 
 /// Waits until the engine holds no openpi session (connections close
@@ -132,24 +202,15 @@ async fn openpi_client_gets_the_engines_actions() {
     // LIBERO's client executes replan_steps = 5 actions per request.
     config.openpi.steps_per_request = 5;
     let server = TestServer::start(config).await;
-    let dump = scratch().join("openpi-episode");
-    let prompt = "put the bowl on the plate";
-    let requests = 6;
-    let v = python(
-        "openpi_peer.py",
-        vec![
-            "episode".into(),
-            "--url".into(),
-            server.openpi_url.clone(),
-            "--steps".into(),
-            requests.to_string(),
-            "--prompt".into(),
-            prompt.into(),
-            "--dump".into(),
-            dump.display().to_string(),
-        ],
-    )
-    .await;
+    let episode = Episode {
+        layout: "libero",
+        cameras: &CAMERAS,
+        prompt: "put the bowl on the plate",
+        instruction: "put the bowl on the plate",
+        requests: 6,
+        steps_per_request: 5,
+    };
+    let (v, dump) = episode.run(&server, "openpi-libero").await;
     let meta = &v["metadata"];
     assert_eq!(meta["steps_per_request"], 5, "{meta}");
     assert_eq!(meta["action_horizon"], 50);
@@ -161,13 +222,8 @@ async fn openpi_client_gets_the_engines_actions() {
         meta["openpi"]["cameras"],
         serde_json::json!({"observation/image": "image", "observation/wrist_image": "wrist_image"})
     );
-    let got: Vec<Vec<f32>> = v["actions"]
-        .as_array()
-        .expect("actions")
-        .iter()
-        .map(f32s)
-        .collect();
-    assert_eq!(got.len(), requests);
+    let got = actions_of(&v);
+    assert_eq!(got.len(), episode.requests);
     assert!(got.iter().all(|a| a.len() == 50 * 7));
     // The requests differ (moving images, new noise per step).
     assert_ne!(got[0], got[1]);
@@ -187,22 +243,55 @@ async fn openpi_client_gets_the_engines_actions() {
         infer_ms[infer_ms.len() / 2]
     );
     no_openpi_sessions_left(server.engine()).await;
-
     // The same inputs at steps 0, 5, 10, … in an engine session give the
     // same actions: images, state, prompt and step numbering all arrived
     // intact (the noise is seeded by the step).
-    let want = reference_actions(server.engine(), &dump, prompt, requests, 5).await;
-    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-        let d = g
-            .iter()
-            .zip(w)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        assert!(
-            d <= 1e-6,
-            "request {i}: actions differ from the engine's by {d}"
-        );
-    }
+    let want = episode.reference(server.engine(), &dump).await;
+    assert_same_actions(&got, &want);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpi_aloha_preset_nested_chw_images_and_default_prompt() {
+    let cameras = ["cam_high", "cam_left_wrist"];
+    let spec = CkptSpec {
+        history: "fibvla".into(),
+        cameras: cameras.iter().map(|c| c.to_string()).collect(),
+        state_dim: 14,
+        action_dim: 14,
+        chunk: 50,
+    };
+    let mut config = test_config(&checkpoint(&spec));
+    config.openpi.preset = "aloha".into();
+    config.openpi.steps_per_request = 10;
+    config.openpi.default_prompt = "fold the towel".into();
+    let server = TestServer::start(config).await;
+    // ALOHA sends {"images": {"cam_high": (3, 224, 224) uint8, ...},
+    // "state": (14,)} and no prompt.
+    let episode = Episode {
+        layout: "aloha",
+        cameras: &cameras,
+        prompt: "",
+        instruction: "fold the towel",
+        requests: 3,
+        steps_per_request: 10,
+    };
+    let (v, dump) = episode.run(&server, "openpi-aloha").await;
+    let meta = &v["metadata"];
+    assert_eq!(meta["openpi"]["preset"], "aloha");
+    assert_eq!(meta["openpi"]["state"], "state");
+    // cam_low and cam_right_wrist have no camera in this model.
+    assert_eq!(
+        meta["openpi"]["cameras"],
+        serde_json::json!({"images/cam_high": "cam_high", "images/cam_left_wrist": "cam_left_wrist"})
+    );
+    let got = actions_of(&v);
+    assert!(got.iter().all(|a| a.len() == 50 * 14));
+    no_openpi_sessions_left(server.engine()).await;
+    // Equal to the engine's answer for the HWC images: the CHW transpose,
+    // the nested lookup and the default prompt all happened.
+    let want = episode.reference(server.engine(), &dump).await;
+    assert_same_actions(&got, &want);
     server.stop().await;
 }
 
@@ -276,6 +365,7 @@ async fn openpi_bad_input_gets_a_text_frame_then_close_1011() {
     for (case, mentions) in expected {
         let r = &v[case];
         let text = r["text"].as_str().unwrap_or_else(|| panic!("{case}: {r}"));
+        eprintln!("{case}: {text}");
         assert!(
             text.starts_with("invalid_argument: ") && text.contains(mentions),
             "{case}: {text:?} should mention {mentions:?}"

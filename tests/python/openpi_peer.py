@@ -5,7 +5,8 @@ talking to `fibvla serve`.
 Modes (each prints ONE JSON line on stdout for the Rust test to check):
 
 * `episode`: one connection, LIBERO-style observations (uint8 HWC images,
-  float64 state, prompt) for `--steps` requests. Asserts what openpi's own
+  float64 state, prompt; or with `--layout aloha` ALOHA-style: nested
+  uint8 CHW images, no prompt) for `--steps` requests. Asserts what openpi's own
   clients rely on (metadata dict, `actions` float ndarray [H, D], timings)
   and prints the actions, timings and round trips. With `--dump DIR` it
   also writes every observation's raw image bytes and state there, so the
@@ -36,7 +37,12 @@ import websockets.exceptions  # noqa: E402
 from openpi_client import websocket_client_policy as wcp  # noqa: E402
 
 H = W = 224
-CAMERAS = ("observation/image", "observation/wrist_image")
+# What openpi's example clients send: LIBERO (flat keys, HWC images, a
+# prompt) and ALOHA (nested "images" of CHW images, "state", no prompt).
+LAYOUTS = {
+    "libero": {"cameras": ["observation/image", "observation/wrist_image"], "state": "observation/state", "state_dim": 8},
+    "aloha": {"cameras": ["images/cam_high", "images/cam_left_wrist"], "state": "state", "state_dim": 14},
+}
 METADATA_KEYS = ("server", "session_id", "cameras", "state_dim", "action_dim", "action_horizon", "steps_per_request")
 
 
@@ -51,12 +57,24 @@ def frame(cam: int, step: int, variant: int) -> np.ndarray:
     return img
 
 
-def observation(step: int, variant: int, prompt: str) -> dict:
-    state = np.array([0.25 * (i - 3) + 0.125 * step + variant for i in range(8)], dtype=np.float64)
-    obs = {key: frame(c, step, variant) for c, key in enumerate(CAMERAS)}
-    obs["observation/state"] = state
-    obs["prompt"] = prompt
-    return obs
+def state_of(step: int, variant: int, dim: int) -> np.ndarray:
+    return np.array([0.25 * (i - 3) + 0.125 * step + variant for i in range(dim)], dtype=np.float64)
+
+
+def observation(step: int, variant: int, prompt: str, layout: str = "libero") -> tuple:
+    """The observation, and each camera's image as HWC (what was meant)."""
+    spec = LAYOUTS[layout]
+    images = [frame(c, step, variant) for c in range(len(spec["cameras"]))]
+    obs = {}
+    for key, img in zip(spec["cameras"], images):
+        if layout == "aloha":
+            obs.setdefault("images", {})[key.split("/")[1]] = np.ascontiguousarray(img.transpose(2, 0, 1))
+        else:
+            obs[key] = img
+    obs[spec["state"]] = state_of(step, variant, spec["state_dim"])
+    if prompt:
+        obs["prompt"] = prompt
+    return obs, images
 
 
 def connect(url: str, api_key=None) -> wcp.WebsocketClientPolicy:
@@ -88,16 +106,16 @@ def check_reply(reply, meta, index: int) -> np.ndarray:
     return actions
 
 
-def run_episode(policy, steps: int, variant: int, prompt: str, dump=None, barrier=None) -> dict:
+def run_episode(policy, steps: int, variant: int, prompt: str, dump=None, barrier=None, layout="libero") -> dict:
     meta = policy.get_server_metadata()
     check_metadata(meta)
     actions, timings, rtts = [], [], []
     for i in range(steps):
-        obs = observation(i, variant, prompt)
+        obs, images = observation(i, variant, prompt, layout)
         if dump is not None:
-            for c, key in enumerate(CAMERAS):
-                (dump / f"{i}_{c}.rgb").write_bytes(obs[key].tobytes())
-            (dump / f"{i}_state.json").write_text(json.dumps(obs["observation/state"].tolist()))
+            for c, img in enumerate(images):
+                (dump / f"{i}_{c}.rgb").write_bytes(img.tobytes())
+            (dump / f"{i}_state.json").write_text(json.dumps(obs[LAYOUTS[layout]["state"]].tolist()))
         if barrier is not None:
             barrier.wait(timeout=60)
         t0 = time.perf_counter()
@@ -118,7 +136,7 @@ def episode(args) -> dict:
     if dump:
         dump.mkdir(parents=True, exist_ok=True)
     policy = connect(args.url)
-    out = run_episode(policy, args.steps, 0, args.prompt, dump)
+    out = run_episode(policy, args.steps, 0, args.prompt, dump, layout=args.layout)
     out["actions"] = [a.tolist() for a in out["actions"]]
     out["round_trip"] = summary(out.pop("round_trip_ms"))
     return out
@@ -188,7 +206,8 @@ def main():
     p.add_argument("mode", choices=["episode", "concurrent", "auth"])
     p.add_argument("--url", required=True, help="ws://HOST:PORT")
     p.add_argument("--steps", type=int, default=5)
-    p.add_argument("--prompt", default="put the bowl on the plate")
+    p.add_argument("--prompt", default="put the bowl on the plate", help='"" sends none')
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="libero", help="episode mode")
     p.add_argument("--dump", help="directory for the observations sent (episode mode)")
     p.add_argument("--api-key", default="")
     args = p.parse_args()
