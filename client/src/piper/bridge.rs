@@ -344,10 +344,6 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         &self.arms
     }
 
-    pub fn link(&self) -> &L {
-        &self.link
-    }
-
     /// Gives the link back (to close its transport).
     pub fn into_link(self) -> L {
         self.link
