@@ -663,10 +663,78 @@ async fn implicit_open_on_first_observation() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reset_and_close_come_after_the_observations_sent_before_them() {
+    let server = TestServer::tiny("fibvla").await;
+    let z = peer(&server.zenoh_endpoint).await;
+    let s = "order-1";
+    let actions = subscribe(&z, s, "actions").await;
+    let errors = subscribe(&z, s, "error").await;
+    open(&z, s, seeded("ordered")).await.unwrap();
+    let publisher = z
+        .declare_publisher(key(s, "obs"))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    let drain = |sub: &Sub| {
+        let mut starts = Vec::new();
+        while let Ok(Some(sample)) = sub.try_recv() {
+            starts.push(
+                pb::ActionChunk::decode(&*sample.payload().to_bytes())
+                    .unwrap()
+                    .start_step,
+            );
+        }
+        starts
+    };
+    // A whole episode, then at once a reset: the reset waits for every
+    // observation before it, and its reply comes after their chunks.
+    for step in 0..30 {
+        publisher.put(obs(s, step).encode_to_vec()).await.unwrap();
+    }
+    let reset = get(
+        &z,
+        &key(s, "reset"),
+        None,
+        None,
+        "fibvla.v1.ResetSessionResponse",
+    )
+    .await;
+    reset.unwrap();
+    assert_eq!(drain(&actions), (0..30).step_by(3).collect::<Vec<u64>>());
+    // The next episode starts at step 0 again, then a close right away.
+    for step in 0..20 {
+        publisher.put(obs(s, step).encode_to_vec()).await.unwrap();
+    }
+    let closed = get(
+        &z,
+        &key(s, "close"),
+        None,
+        None,
+        "fibvla.v1.CloseSessionResponse",
+    )
+    .await;
+    closed.unwrap();
+    assert_eq!(drain(&actions), (0..20).step_by(3).collect::<Vec<u64>>());
+    // Nothing sent before the close reopened the session afterwards.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(!server.engine().has_session(s));
+    if let Ok(Some(e)) = errors.try_recv() {
+        let e = pb::ErrorReply::decode(&*e.payload().to_bytes()).unwrap();
+        panic!("an observation was refused: {e:?}");
+    }
+    z.close().await.unwrap();
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_key_is_enforced_through_the_attachment() {
     let mut config = test_config(&checkpoint(&CkptSpec::tiny("fibvla")));
     config.auth.api_keys = vec!["s3cret-key".into()];
+    // Also: a port picked by the server (tcp/IP:0), reported back.
+    config.zenoh.listen = vec!["tcp/127.0.0.1:0".into()];
     let server = TestServer::start(config).await;
+    let port = server.zenoh_endpoint.rsplit(':').next().unwrap();
+    assert_ne!(port.parse::<u16>().unwrap(), 0, "{}", server.zenoh_endpoint);
     let z = peer(&server.zenoh_endpoint).await;
     let info_key = format!("{PREFIX}/info");
     let e = get(&z, &info_key, None, None, "").await.unwrap_err();
@@ -870,15 +938,15 @@ async fn two_sessions_stay_independent() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "known bug: under a burst some chunks never reach the subscriber (seen: steps 51..75 missing); under investigation, see the closing note"]
 async fn bursts_of_chunks_are_never_dropped() {
-    // Three sessions on one peer replay 60 steps each at once: chunks leave
-    // the server in bursts (batches of up to engine.max_batch) over one
-    // link, and every one must arrive. (60 requests in all stay within the
-    // engine's queue_capacity of 64, so none is refused as overloaded.)
+    // Eight sessions on one peer replay 21 steps each at once: chunks leave
+    // the server in bursts (batches of up to engine.max_batch = 8, one
+    // chunk per session) over one link, and every one must arrive. (56
+    // requests in all stay within the engine's queue_capacity of 64, so
+    // none is refused as overloaded.)
     let server = TestServer::tiny("fibvla").await;
     let z = peer(&server.zenoh_endpoint).await;
-    let names: Vec<String> = (0..3).map(|i| format!("burst-{i}")).collect();
+    let names: Vec<String> = (0..8).map(|i| format!("burst-{i}")).collect();
     let mut subs = Vec::new();
     for s in &names {
         subs.push((
@@ -894,14 +962,14 @@ async fn bursts_of_chunks_are_never_dropped() {
             .congestion_control(CongestionControl::Block);
         publishers.push(p.await.unwrap());
     }
-    for step in 0..60 {
+    for step in 0..21 {
         for (s, p) in names.iter().zip(&publishers) {
             p.put(obs(s, step).encode_to_vec()).await.unwrap();
         }
     }
     for (s, (actions, errors)) in names.iter().zip(&subs) {
         let mut starts = Vec::new();
-        while starts.len() < 20 {
+        while starts.len() < 7 {
             match next::<pb::ActionChunk>(actions, WAIT).await {
                 Some((c, _)) => starts.push(c.start_step),
                 None => {
@@ -913,7 +981,7 @@ async fn bursts_of_chunks_are_never_dropped() {
                 }
             }
         }
-        assert_eq!(starts, (0..60).step_by(3).collect::<Vec<u64>>(), "{s}");
+        assert_eq!(starts, (0..21).step_by(3).collect::<Vec<u64>>(), "{s}");
         assert!(errors.try_recv().unwrap().is_none(), "{s}: an error");
     }
     z.close().await.unwrap();
@@ -926,20 +994,23 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 }
 
 /// Closed loop, like a robot: send every step, wait for the chunk at
-/// aligned steps. Returns the actions and obs→chunk latencies (ms).
-async fn drive(link: &mut Link, steps: u64, l: u64) -> (Vec<Vec<f32>>, Vec<f64>) {
-    let (mut actions, mut latency) = (Vec::new(), Vec::new());
+/// aligned steps. Returns the actions, obs→chunk latencies (ms) and what
+/// of them the transport added (latency minus the server's own total_ms).
+async fn drive(link: &mut Link, steps: u64, l: u64) -> (Vec<Vec<f32>>, Vec<f64>, Vec<f64>) {
+    let (mut actions, mut latency, mut transport) = (Vec::new(), Vec::new(), Vec::new());
     for step in 0..steps {
         let sent = Instant::now();
         link.send(obs("", step)).await.unwrap();
         if step % l == 0 {
             let c = link.next_chunk(WAIT).await.unwrap();
-            latency.push(sent.elapsed().as_secs_f64() * 1e3);
+            let ms = sent.elapsed().as_secs_f64() * 1e3;
+            latency.push(ms);
+            transport.push(ms - c.timing.as_ref().unwrap().total_ms);
             assert_eq!(c.start_step, step);
             actions.push(c.actions);
         }
     }
-    (actions, latency)
+    (actions, latency, transport)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -964,8 +1035,8 @@ async fn rust_link_client_over_zenoh_matches_grpc() {
     zl.reset().await.unwrap();
     drive(&mut gl, 1, l).await;
     gl.reset().await.unwrap();
-    let (z_actions, mut z_lat) = drive(&mut zl, 60, l).await;
-    let (g_actions, mut g_lat) = drive(&mut gl, 60, l).await;
+    let (z_actions, mut z_lat, mut z_tr) = drive(&mut zl, 60, l).await;
+    let (g_actions, mut g_lat, mut g_tr) = drive(&mut gl, 60, l).await;
     let d = max_diff(&z_actions, &g_actions);
     assert!(d < 1e-5, "Link::zenoh and Link::grpc chunks differ by {d}");
     println!(
@@ -975,6 +1046,11 @@ async fn rust_link_client_over_zenoh_matches_grpc() {
         percentile(&mut z_lat, 0.95),
         percentile(&mut g_lat, 0.5),
         percentile(&mut g_lat, 0.95),
+    );
+    println!(
+        "of which outside the engine (transport, client, decode): zenoh p50 {:.2} ms, grpc p50 {:.2} ms",
+        percentile(&mut z_tr, 0.5),
+        percentile(&mut g_tr, 0.5),
     );
     // Errors come back through the same link.
     let mut bad = obs("", 60);

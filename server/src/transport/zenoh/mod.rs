@@ -29,12 +29,14 @@ pub use stream::QUEUE_CAPACITY;
 use super::auth::ApiKeys;
 use crate::config::ZenohConfig;
 use crate::engine::Engine;
+use ::zenoh::handlers::{FifoChannel, IntoHandler};
 use keys::Op;
 use queries::Kind;
 use shared::Shared;
 use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
+use stream::Event;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinSet;
 
@@ -64,10 +66,7 @@ pub async fn start(
 }
 
 async fn open(engine: Engine, keys: ApiKeys, c: &ZenohConfig) -> Result<ZenohHandle, ZenohError> {
-    let (zconfig, endpoints) = config::zenoh_config(c)?;
-    let session = ::zenoh::open(zconfig)
-        .await
-        .map_err(|e| ZenohError::Open(e.to_string()))?;
+    let (session, endpoints) = open_session(c).await?;
     let (alive, drained) = mpsc::channel(1);
     let shared = Arc::new(Shared {
         engine,
@@ -80,24 +79,37 @@ async fn open(engine: Engine, keys: ApiKeys, c: &ZenohConfig) -> Result<ZenohHan
     let (stop, stop_rx) = watch::channel(false);
     let mut tasks = JoinSet::new();
 
+    // One inbox for every sample and query, filled by Zenoh's callbacks in
+    // the order they arrive (see stream.rs).
+    let (inbox_tx, inbox) =
+        IntoHandler::<Event>::into_handler(FifoChannel::new(stream::INBOX_CAPACITY));
     let obs_key = shared.layout.any_session(Op::Obs);
-    let sub = session
+    let tx = inbox_tx.clone();
+    let subscriber = session
         .declare_subscriber(obs_key.clone())
+        .callback(move |s| tx.call(Event::Obs(s)))
         .await
         .map_err(|e| declare_error("subscriber", obs_key, e))?;
-    tasks.spawn(stream::dispatch(shared.clone(), sub, stop_rx.clone()));
-
-    let mut queryables = vec![(Kind::Info, shared.layout.info())];
+    let mut keys = vec![(Kind::Info, shared.layout.info())];
     for op in [Op::Open, Op::Infer, Op::Reset, Op::Close] {
-        queryables.push((Kind::Session(op), shared.layout.any_session(op)));
+        keys.push((Kind::Session(op), shared.layout.any_session(op)));
     }
-    for (kind, key) in queryables {
+    let mut queryables = Vec::new();
+    for (kind, key) in keys {
+        let tx = inbox_tx.clone();
         let q = session
             .declare_queryable(key.clone())
+            .callback(move |q| tx.call(Event::Query(kind, q)))
             .await
             .map_err(|e| declare_error("queryable", key, e))?;
-        tasks.spawn(queries::serve(shared.clone(), kind, q, stop_rx.clone()));
+        queryables.push(q);
     }
+    drop(inbox_tx);
+    let declared = stream::Declared {
+        subscriber,
+        queryables,
+    };
+    tasks.spawn(stream::dispatch(shared.clone(), inbox, declared, stop_rx));
     Ok(ZenohHandle {
         endpoints,
         session,
@@ -106,6 +118,29 @@ async fn open(engine: Engine, keys: ApiKeys, c: &ZenohConfig) -> Result<ZenohHan
         stop,
         tasks,
     })
+}
+
+/// Opens the zenoh session. A port picked for `tcp/IP:0` can be taken by
+/// someone else before zenoh binds it; then another one is tried.
+async fn open_session(c: &ZenohConfig) -> Result<(::zenoh::Session, Vec<String>), ZenohError> {
+    const ATTEMPTS: usize = 5;
+    let mut attempt = 1;
+    loop {
+        let (zconfig, endpoints) = config::zenoh_config(c)?;
+        match ::zenoh::open(zconfig).await {
+            Ok(session) => return Ok((session, endpoints)),
+            Err(e) => {
+                let message = e.to_string();
+                let picked = endpoints != c.listen;
+                if picked && attempt < ATTEMPTS && message.contains("Address already in use") {
+                    tracing::debug!(attempt, error = %message, "zenoh: the picked port was taken; picking another");
+                    attempt += 1;
+                    continue;
+                }
+                return Err(ZenohError::Open(message));
+            }
+        }
+    }
 }
 
 fn declare_error(what: &'static str, key: String, e: impl std::fmt::Display) -> ZenohError {

@@ -1,6 +1,5 @@
-//! Queryables: `<prefix>/info` and `<prefix>/*/{open,infer,reset,close}`.
-//! Each query is answered by its own task, so a slow `/infer` never
-//! delays another session's query.
+//! Queryables: `<prefix>/info` and `<prefix>/*/{open,infer,reset,close}`:
+//! what each answers.
 
 use super::super::proto;
 use super::codec;
@@ -10,10 +9,8 @@ use super::shared::Shared;
 use fibvla_proto::v1 as pb;
 use std::sync::Arc;
 use std::time::Instant;
-use tokio::sync::watch;
 use zenoh::bytes::Encoding;
-use zenoh::handlers::FifoChannelHandler;
-use zenoh::query::{Query, Queryable};
+use zenoh::query::Query;
 
 /// What a queryable answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -21,8 +18,6 @@ pub enum Kind {
     Info,
     Session(Op),
 }
-
-pub type QueryQueue = Queryable<FifoChannelHandler<Query>>;
 
 /// A successful reply: protobuf bytes and their encoding.
 struct Answer(Vec<u8>, Encoding);
@@ -55,33 +50,10 @@ impl From<(RequestError, &str)> for Refusal {
     }
 }
 
-/// Answers queries on one queryable until `stop`.
-pub async fn serve(
-    shared: Arc<Shared>,
-    kind: Kind,
-    queryable: QueryQueue,
-    mut stop: watch::Receiver<bool>,
-) -> Result<(), String> {
-    let key = queryable.key_expr().to_string();
-    let result = loop {
-        let query = tokio::select! {
-            _ = stop.wait_for(|s| *s) => break Ok(()),
-            q = queryable.recv_async() => q,
-        };
-        match query {
-            Ok(query) => {
-                tokio::spawn(handle(shared.clone(), kind, query));
-            }
-            Err(e) => break Err(format!("the queryable on {key} stopped: {e}")),
-        }
-    };
-    if let Err(e) = queryable.undeclare().await {
-        tracing::debug!(%key, error = %e, "zenoh: undeclaring a queryable");
-    }
-    result
-}
-
-async fn handle(shared: Arc<Shared>, kind: Kind, query: Query) {
+/// Answers one query and counts it. Info, open and infer run on a task
+/// of their own (see `stream::dispatch`); reset and close of a streaming
+/// session run in that session's order, after its earlier observations.
+pub async fn handle(shared: Arc<Shared>, kind: Kind, query: Query) {
     let started = Instant::now();
     let (sent, error) = match answer(&shared, kind, &query).await {
         Ok(Answer(bytes, encoding)) => {

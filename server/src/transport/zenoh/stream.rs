@@ -1,26 +1,33 @@
 //! Streaming: `<prefix>/*/obs` in; `<prefix>/<session>/actions` and
 //! `<prefix>/<session>/error` out.
 //!
-//! One worker per session, fed by a bounded queue, ingests that session's
-//! observations strictly in arrival order; a companion task waits for the
-//! chunk tickets in the same order and publishes them. Sessions never wait
+//! Everything the server receives (observations and queries) enters one
+//! inbox in arrival order, straight from Zenoh's callbacks, and one
+//! dispatcher routes it. One worker per session, fed by a bounded queue,
+//! ingests that session's observations strictly in arrival order; a
+//! companion task waits for the chunk tickets in the same order and
+//! publishes them. `/reset` and `/close` of a streaming session travel the
+//! same path, so they take effect after every observation sent before them
+//! and are answered after the chunks those produced. Sessions never wait
 //! on each other: a session whose queue is full has its observation
 //! dropped with a `resource_exhausted` error instead.
 
 use super::codec;
 use super::error::RequestError;
 use super::keys::Op;
+use super::queries::{self, Kind};
 use super::shared::Shared;
 use crate::engine::{ChunkTicket, OpenSession};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::{CongestionControl, Priority};
+use zenoh::query::{Query, Queryable};
 use zenoh::sample::Sample;
 use zenoh::Wait;
 
@@ -28,23 +35,42 @@ use zenoh::Wait;
 /// absorbs bursts (e.g. a whole episode replayed at once) without letting
 /// one runaway client hold unbounded memory.
 pub const QUEUE_CAPACITY: usize = 128;
+/// Samples and queries received but not yet routed. When it is full,
+/// Zenoh's receiving thread waits (back-pressure to the senders).
+pub const INBOX_CAPACITY: usize = 256;
 /// Chunks being computed per session before its worker waits.
 const PENDING_CAPACITY: usize = 32;
 /// How often an idle worker checks whether its session still exists.
 const IDLE_CHECK: Duration = Duration::from_secs(10);
 
+/// What Zenoh's callbacks put in the inbox, in arrival order.
+pub enum Event {
+    Obs(Sample),
+    Query(Kind, Query),
+}
+
 /// One observation as it arrived, not decoded yet.
-struct Inbound {
+struct Observed {
     payload: ZBytes,
     encoding: Encoding,
     client: String,
     arrived: Instant,
 }
 
+/// What a session's worker takes, in arrival order.
+enum Inbound {
+    Obs(Observed),
+    /// `/reset` or `/close` of this session.
+    Control(Kind, Query),
+}
+
 /// What a worker hands its publisher, in step order.
 enum Outgoing {
     Chunk(ChunkTicket, Instant),
     Error(RequestError, u64),
+    /// Answer this query once everything before it is published, then
+    /// tell the worker.
+    Control(Kind, Query, oneshot::Sender<()>),
 }
 
 struct Entry {
@@ -73,7 +99,7 @@ impl Workers {
 
     /// Queues an observation for its session's worker, starting one if
     /// needed. Never waits.
-    fn push(&self, shared: &Arc<Shared>, session: &str, msg: Inbound) -> Result<(), RequestError> {
+    fn push(&self, shared: &Arc<Shared>, session: &str, msg: Observed) -> Result<(), RequestError> {
         let mut map = self.lock();
         let entry = map
             .entry(session.to_string())
@@ -81,7 +107,7 @@ impl Workers {
         let full = |_| RequestError::QueueFull {
             capacity: QUEUE_CAPACITY,
         };
-        match entry.tx.try_send(msg) {
+        match entry.tx.try_send(Inbound::Obs(msg)) {
             Ok(()) => Ok(()),
             Err(mpsc::error::TrySendError::Full(m)) => Err(full(m)),
             // The worker is gone (its publisher failed): start afresh.
@@ -89,6 +115,23 @@ impl Workers {
                 *entry = self.spawn(shared, session);
                 entry.tx.try_send(m).map_err(|e| full(e.into_inner()))
             }
+        }
+    }
+
+    /// Queues a reset or close behind the session's observations. Gives
+    /// the query back when the session has no live worker (nothing to
+    /// order it after) or its queue is full.
+    fn push_control(&self, session: &str, kind: Kind, query: Query) -> Option<Query> {
+        let map = self.lock();
+        let Some(entry) = map.get(session) else {
+            return Some(query);
+        };
+        match entry.tx.try_send(Inbound::Control(kind, query)) {
+            Ok(()) => None,
+            Err(e) => match e.into_inner() {
+                Inbound::Control(_, q) => Some(q),
+                Inbound::Obs(_) => None,
+            },
         }
     }
 
@@ -117,29 +160,64 @@ impl Workers {
     }
 }
 
-pub type ObsSubscriber = Subscriber<FifoChannelHandler<Sample>>;
+/// The declarations feeding the inbox, kept alive (and undeclared at
+/// shutdown) by the dispatcher.
+pub struct Declared {
+    pub subscriber: Subscriber<()>,
+    pub queryables: Vec<Queryable<()>>,
+}
 
-/// Routes every observation to its session's worker until `stop`.
+/// Routes everything in the inbox until `stop`: observations to their
+/// session's worker; resets and closes behind them; other queries to a
+/// task of their own, so a slow `/infer` never delays anything else.
 pub async fn dispatch(
     shared: Arc<Shared>,
-    sub: ObsSubscriber,
+    inbox: FifoChannelHandler<Event>,
+    declared: Declared,
     mut stop: watch::Receiver<bool>,
 ) -> Result<(), String> {
-    let key = sub.key_expr().to_string();
     let result = loop {
-        let sample = tokio::select! {
+        let event = tokio::select! {
             _ = stop.wait_for(|s| *s) => break Ok(()),
-            s = sub.recv_async() => s,
+            e = inbox.recv_async() => e,
         };
-        match sample {
-            Ok(sample) => on_sample(&shared, sample).await,
-            Err(e) => break Err(format!("the subscriber on {key} stopped: {e}")),
+        match event {
+            Ok(Event::Obs(sample)) => on_sample(&shared, sample).await,
+            Ok(Event::Query(kind, query)) => on_query(&shared, kind, query),
+            Err(e) => break Err(format!("the zenoh inbox closed: {e}")),
         }
     };
-    if let Err(e) = sub.undeclare().await {
+    let key = declared.subscriber.key_expr().to_string();
+    if let Err(e) = declared.subscriber.undeclare().await {
         tracing::debug!(%key, error = %e, "zenoh: undeclaring the subscriber");
     }
+    for q in declared.queryables {
+        let key = q.key_expr().to_string();
+        if let Err(e) = q.undeclare().await {
+            tracing::debug!(%key, error = %e, "zenoh: undeclaring a queryable");
+        }
+    }
     result
+}
+
+fn on_query(shared: &Arc<Shared>, kind: Kind, query: Query) {
+    let query = match kind {
+        Kind::Session(op @ (Op::Reset | Op::Close)) => {
+            match shared.layout.session(query.key_expr().as_str(), op) {
+                Ok(session) => {
+                    let session = session.to_string();
+                    match shared.workers.push_control(&session, kind, query) {
+                        None => return,
+                        Some(q) => q,
+                    }
+                }
+                // Refused by `handle`, naming the key.
+                Err(_) => query,
+            }
+        }
+        _ => query,
+    };
+    tokio::spawn(queries::handle(shared.clone(), kind, query));
 }
 
 async fn on_sample(shared: &Arc<Shared>, sample: Sample) {
@@ -148,7 +226,7 @@ async fn on_sample(shared: &Arc<Shared>, sample: Sample) {
     let raw = shared.layout.raw_session(key, Op::Obs).unwrap_or_default();
     let routed = shared.layout.session(key, Op::Obs).and_then(|session| {
         let client = shared.authenticate(sample.attachment())?;
-        let msg = Inbound {
+        let msg = Observed {
             payload: sample.payload().clone(),
             encoding: sample.encoding().clone(),
             client,
@@ -180,8 +258,27 @@ async fn worker(shared: Arc<Shared>, session: String, id: u64, mut rx: mpsc::Rec
                 continue;
             }
         };
-        let Some(item) = ingest(&shared, &session, &mut first, msg).await else {
-            continue;
+        let item = match msg {
+            Inbound::Obs(o) => match ingest(&shared, &session, &mut first, o).await {
+                Some(item) => item,
+                None => continue,
+            },
+            Inbound::Control(kind, query) => {
+                // Wait until it is answered: observations sent after a
+                // reset belong to the new episode.
+                let (done, answered) = oneshot::channel();
+                if let Err(mpsc::error::SendError(unsent)) =
+                    out.send(Outgoing::Control(kind, query, done)).await
+                {
+                    // The publisher is gone: answer anyway, then stop.
+                    if let Outgoing::Control(kind, query, _) = unsent {
+                        queries::handle(shared.clone(), kind, query).await;
+                    }
+                    break;
+                }
+                let _ = answered.await;
+                continue;
+            }
         };
         if out.send(item).await.is_err() {
             break;
@@ -197,7 +294,7 @@ async fn ingest(
     shared: &Shared,
     session: &str,
     first: &mut bool,
-    msg: Inbound,
+    msg: Observed,
 ) -> Option<Outgoing> {
     let obs = match codec::observation(session, Some(&msg.payload), Some(&msg.encoding)) {
         Ok(o) => o,
@@ -280,6 +377,11 @@ async fn publish(shared: Arc<Shared>, session: String, mut rx: mpsc::Receiver<Ou
                 }
             }
             Outgoing::Error(e, step) => (e, step, None),
+            Outgoing::Control(kind, query, done) => {
+                queries::handle(shared.clone(), kind, query).await;
+                let _ = done.send(());
+                continue;
+            }
         };
         let reply = error.reply(&session, step);
         let put = send(&errors, codec::encode(&reply), "fibvla.v1.ErrorReply");
