@@ -131,7 +131,12 @@ impl Link {
             }
             Self::Zenoh(z) => {
                 let key = format!("{}/{}/obs", z.prefix, z.id);
-                let mut put = z.session.put(key, obs.encode_to_vec());
+                // `put` defaults to `Drop`: under load an observation could
+                // vanish and its aligned chunk never come.
+                let mut put = z
+                    .session
+                    .put(key, obs.encode_to_vec())
+                    .congestion_control(zenoh::qos::CongestionControl::Block);
                 if let Some(k) = &z.api_key {
                     put = put.attachment(format!("Bearer {k}"));
                 }

@@ -78,15 +78,16 @@ pub fn checkpoint(spec: &CkptSpec) -> PathBuf {
     dir
 }
 
-/// A config with every transport on a loopback port (Zenoh on a fixed
-/// free port, multicast scouting off) for the given checkpoint.
+/// A config with every transport on a loopback port picked by the server
+/// (multicast scouting off) for the given checkpoint.
 pub fn test_config(ckpt: &Path) -> ServerConfig {
     let mut c = ServerConfig::default();
     c.model.checkpoint = ckpt.display().to_string();
     c.grpc.listen = "127.0.0.1:0".into();
     c.http.listen = "127.0.0.1:0".into();
     c.openpi.listen = "127.0.0.1:0".into();
-    c.zenoh.listen = vec![format!("tcp/127.0.0.1:{}", free_port())];
+    // Port 0: the server picks (and retries) its port and reports it.
+    c.zenoh.listen = vec!["tcp/127.0.0.1:0".into()];
     c.zenoh.multicast_scouting = false;
     c.log.level = "warn".into();
     c
