@@ -213,6 +213,24 @@ async fn openpi_client_gets_the_engines_actions() {
     let (v, dump) = episode.run(&server, "openpi-libero").await;
     let meta = &v["metadata"];
     assert_eq!(meta["steps_per_request"], 5, "{meta}");
+    // The tiny fibvla offsets [1, 2, 3, 5, 8, 13, 21, 34] with a frame every
+    // 5 steps resolve to the newest frame at or before t − k.
+    assert_eq!(
+        meta["history"]["resolved_offsets"],
+        serde_json::json!([5, 5, 5, 5, 10, 15, 25, 35]),
+        "{meta}"
+    );
+    assert_eq!(meta["history"]["exact"], 1);
+    assert_eq!(meta["history"]["distinct_frames"], 5);
+    let (_, _, metrics) = fibvla_tests::http_get(&format!("{}/metrics", server.http_url)).await;
+    let metrics = String::from_utf8_lossy(&metrics);
+    for line in [
+        "fibvla_openpi_steps_per_request 5",
+        "fibvla_openpi_history_offsets{kind=\"exact\"} 1",
+        "fibvla_openpi_history_offsets{kind=\"distinct_frames\"} 5",
+    ] {
+        assert!(metrics.lines().any(|l| l == line), "{line} not in /metrics");
+    }
     assert_eq!(meta["action_horizon"], 50);
     assert_eq!(meta["action_dim"], 7);
     assert_eq!(meta["state_dim"], 8);

@@ -104,6 +104,23 @@ pub struct CacheLabel {
     pub result: CacheResult,
 }
 
+/// What `fibvla_openpi_history_offsets` counts (see `temporal::sparse`).
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
+#[allow(non_camel_case_types)]
+pub enum OffsetKind {
+    /// The model's offsets K'.
+    model,
+    /// Offsets an openpi client's frames fill exactly.
+    exact,
+    /// Different frames the offsets resolve to.
+    distinct_frames,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct OffsetLabel {
+    pub kind: OffsetKind,
+}
+
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct AlignedLabel {
     pub aligned: String,
@@ -199,6 +216,8 @@ pub struct Metrics {
     pub queue_depth: Gauge,
     pub batch_size: Histogram,
     pub last_batch_size: Gauge,
+    pub openpi_steps_per_request: Gauge,
+    pub openpi_history: Family<OffsetLabel, Gauge>,
     pub recent: Recent,
     pub started: Instant,
     pub started_unix_ms: u128,
@@ -234,6 +253,8 @@ impl Metrics {
             queue_depth: Gauge::default(),
             batch_size: batch_histogram(),
             last_batch_size: Gauge::default(),
+            openpi_steps_per_request: Gauge::default(),
+            openpi_history: Family::default(),
             recent: Recent {
                 events: Mutex::new(VecDeque::new()),
                 cap: 100_000,
@@ -311,7 +332,31 @@ impl Metrics {
             "Requests in the latest model call",
             self.last_batch_size.clone(),
         );
+        r.register(
+            "fibvla_openpi_steps_per_request",
+            "Control steps an openpi client executes between two requests",
+            self.openpi_steps_per_request.clone(),
+        );
+        r.register(
+            "fibvla_openpi_history_offsets",
+            "The model's history offsets, those an openpi client's frames fill exactly, and the frames they resolve to",
+            self.openpi_history.clone(),
+        );
         self
+    }
+
+    /// Publishes what an openpi client's sparse frames give the history.
+    pub fn set_openpi_history(&self, m: &crate::temporal::SparseMapping) {
+        self.openpi_steps_per_request.set(m.steps_per_request as i64);
+        for (kind, n) in [
+            (OffsetKind::model, m.offsets.len()),
+            (OffsetKind::exact, m.exact),
+            (OffsetKind::distinct_frames, m.distinct_frames),
+        ] {
+            self.openpi_history
+                .get_or_create(&OffsetLabel { kind })
+                .set(n as i64);
+        }
     }
 
     /// Records a completed chunk's stages and cache work.

@@ -5,9 +5,11 @@
 pub mod cte;
 pub mod sampling;
 pub mod schedule;
+pub mod sparse;
 pub mod store;
 
 pub use cte::{CteConfig, MotionMask};
 pub use sampling::{SamplingError, SamplingScheme, SamplingSet};
 pub use schedule::{RequestPlan, Schedule};
+pub use sparse::SparseMapping;
 pub use store::{StepError, StepStore};

@@ -48,7 +48,7 @@ pub async fn run(
         &conn.id,
         settings.engine.info(),
         &settings.map,
-        settings.steps_per_request(),
+        &settings.history,
     );
     if ws.send(Message::Binary(meta.into())).await.is_ok() {
         serve_requests(&mut ws, &mut conn, &settings, &mut stop).await;

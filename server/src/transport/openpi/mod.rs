@@ -12,7 +12,7 @@ mod error;
 mod mapping;
 mod msgpack;
 mod numpy;
-mod observation;
+pub mod observation;
 mod reply;
 mod session;
 
@@ -22,6 +22,7 @@ pub use mapping::KeyMap;
 use super::auth::ApiKeys;
 use crate::config::OpenpiConfig;
 use crate::engine::{Engine, Transport};
+use crate::temporal::SparseMapping;
 use axum::extract::ws::{rejection::WebSocketUpgradeRejection, WebSocketUpgrade};
 use axum::extract::{ConnectInfo, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -71,12 +72,27 @@ pub async fn serve(
         prompt = %map.prompt,
         "openpi key mapping"
     );
+    let execute_steps = (config.steps_per_request > 0).then_some(config.steps_per_request);
+    let history = SparseMapping::new(
+        &info.offsets,
+        execute_steps.unwrap_or(info.execute_steps),
+    );
+    tracing::info!(
+        steps_per_request = history.steps_per_request,
+        offsets = ?history.offsets,
+        resolve_to = ?history.effective,
+        exact = history.exact,
+        distinct_frames = history.distinct_frames,
+        "openpi clients send a frame per request: the history offsets resolve to these frame ages"
+    );
+    engine.metrics().set_openpi_history(&history);
     let (stop_tx, stop) = watch::channel(false);
     let server = Arc::new(Server {
         settings: Arc::new(Settings {
             engine,
             map,
-            execute_steps: (config.steps_per_request > 0).then_some(config.steps_per_request),
+            execute_steps,
+            history,
             default_prompt: config.default_prompt,
         }),
         keys,

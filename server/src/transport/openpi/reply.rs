@@ -6,6 +6,7 @@
 use super::mapping::KeyMap;
 use super::numpy::f32_array;
 use crate::engine::{Chunk, PolicyInfo};
+use crate::temporal::SparseMapping;
 use rmpv::Value as Out;
 
 fn s(v: &str) -> Out {
@@ -29,8 +30,9 @@ pub fn metadata(
     session_id: &str,
     info: &PolicyInfo,
     map: &KeyMap,
-    steps_per_request: u32,
+    history: &SparseMapping,
 ) -> Vec<u8> {
+    let steps_per_request = history.steps_per_request;
     let cameras = Out::Map(map.cameras.iter().map(|(k, c)| (s(k), s(c))).collect());
     let entries = vec![
         ("server", s("fibvla")),
@@ -52,6 +54,17 @@ pub fn metadata(
         ("sampling_scheme", s(&info.sampling_scheme)),
         ("fusion", s(&info.fusion)),
         ("state_history", Out::Boolean(info.state_history)),
+        (
+            "history",
+            Out::Map(vec![
+                (s("steps_per_request"), Out::from(steps_per_request)),
+                (s("offsets"), uints(&history.offsets)),
+                (s("resolved_offsets"), uints(&history.effective)),
+                (s("exact"), Out::from(history.exact as u64)),
+                (s("distinct_frames"), Out::from(history.distinct_frames as u64)),
+                (s("complete"), Out::Boolean(history.is_complete())),
+            ]),
+        ),
         (
             "openpi",
             Out::Map(vec![
@@ -214,7 +227,7 @@ mod tests {
             state: "observation/state".into(),
             prompt: "prompt".into(),
         };
-        let b = metadata("openpi-1", &info, &map, 5);
+        let b = metadata("openpi-1", &info, &map, &SparseMapping::new(&info.offsets, 5));
         let v = decode(&b).unwrap();
         for k in [
             "session_id",
@@ -241,5 +254,14 @@ mod tests {
                 .and_then(|c| c.get("observation/image")),
             Some(&Value::Str("image"))
         );
+        // Offsets 1 and 2 both resolve to the previous request's frame.
+        let history = v.get("history").expect("history");
+        assert_eq!(
+            history.get("resolved_offsets"),
+            Some(&Value::Array(vec![Value::Int(5), Value::Int(5)]))
+        );
+        assert_eq!(history.get("exact"), Some(&Value::Int(0)));
+        assert_eq!(history.get("distinct_frames"), Some(&Value::Int(1)));
+        assert_eq!(history.get("complete"), Some(&Value::Bool(false)));
     }
 }

@@ -7,6 +7,7 @@ use super::mapping::KeyMap;
 use super::observation::{self, Parsed};
 use super::reply::{self, ServerTiming};
 use crate::engine::{Engine, EngineError, Observation, OpenSession};
+use crate::temporal::SparseMapping;
 use bytes::Bytes;
 use std::time::{Duration, Instant};
 
@@ -21,15 +22,9 @@ pub struct Settings {
     /// `openpi.steps_per_request` when set (the sessions' execute_steps),
     /// else `None`: the session's own execute_steps.
     pub execute_steps: Option<u32>,
+    /// What the offsets resolve to with one frame per request.
+    pub history: SparseMapping,
     pub default_prompt: String,
-}
-
-impl Settings {
-    /// Control steps between two requests of a connection.
-    pub fn steps_per_request(&self) -> u32 {
-        self.execute_steps
-            .unwrap_or(self.engine.info().execute_steps)
-    }
 }
 
 pub struct ConnSession {
