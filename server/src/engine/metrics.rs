@@ -347,7 +347,8 @@ impl Metrics {
 
     /// Publishes what an openpi client's sparse frames give the history.
     pub fn set_openpi_history(&self, m: &crate::temporal::SparseMapping) {
-        self.openpi_steps_per_request.set(m.steps_per_request as i64);
+        self.openpi_steps_per_request
+            .set(m.steps_per_request as i64);
         for (kind, n) in [
             (OffsetKind::model, m.offsets.len()),
             (OffsetKind::exact, m.exact),

@@ -74,7 +74,10 @@ mod tests {
         let m = SparseMapping::new(&[1, 2, 3, 5, 8], 1);
         assert_eq!(m.effective, m.offsets);
         assert!(m.is_complete());
-        assert_eq!(SparseMapping::new(&[1, 2, 3], 0), SparseMapping::new(&[1, 2, 3], 1));
+        assert_eq!(
+            SparseMapping::new(&[1, 2, 3], 0),
+            SparseMapping::new(&[1, 2, 3], 1)
+        );
     }
 
     proptest! {

@@ -73,10 +73,7 @@ pub async fn serve(
         "openpi key mapping"
     );
     let execute_steps = (config.steps_per_request > 0).then_some(config.steps_per_request);
-    let history = SparseMapping::new(
-        &info.offsets,
-        execute_steps.unwrap_or(info.execute_steps),
-    );
+    let history = SparseMapping::new(&info.offsets, execute_steps.unwrap_or(info.execute_steps));
     tracing::info!(
         steps_per_request = history.steps_per_request,
         offsets = ?history.offsets,

@@ -61,7 +61,10 @@ pub fn metadata(
                 (s("offsets"), uints(&history.offsets)),
                 (s("resolved_offsets"), uints(&history.effective)),
                 (s("exact"), Out::from(history.exact as u64)),
-                (s("distinct_frames"), Out::from(history.distinct_frames as u64)),
+                (
+                    s("distinct_frames"),
+                    Out::from(history.distinct_frames as u64),
+                ),
                 (s("complete"), Out::Boolean(history.is_complete())),
             ]),
         ),
@@ -227,7 +230,12 @@ mod tests {
             state: "observation/state".into(),
             prompt: "prompt".into(),
         };
-        let b = metadata("openpi-1", &info, &map, &SparseMapping::new(&info.offsets, 5));
+        let b = metadata(
+            "openpi-1",
+            &info,
+            &map,
+            &SparseMapping::new(&info.offsets, 5),
+        );
         let v = decode(&b).unwrap();
         for k in [
             "session_id",
