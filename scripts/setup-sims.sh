@@ -189,7 +189,15 @@ pip_install() {
     return
   fi
   say "pip: installing into $(basename "$dir"): $*"
-  "$dir/bin/python" -m pip install -q "$@"
+  # PyPI's CDN resets connections now and then during multi-GB installs:
+  # pip retries each request, and the whole install is retried twice more
+  # (already-downloaded wheels come from pip's cache).
+  local try
+  for try in 1 2 3; do
+    "$dir/bin/python" -m pip install -q --retries 10 --timeout 60 "$@" && break
+    [ "$try" -lt 3 ] || return 1
+    say "pip: install failed (try $try of 3), retrying"
+  done
   printf '%s\n' "$want" > "$stamp"
 }
 

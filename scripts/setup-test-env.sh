@@ -31,7 +31,8 @@ else
   say "creating .venv-test with $($py --version)"
   "$py" -m venv "$venv"
   "$venv/bin/pip" install -q --upgrade pip
-  "$venv/bin/pip" install -q -r tests/python/requirements.txt
+  "$venv/bin/pip" install -q --retries 10 --timeout 60 -r tests/python/requirements.txt \
+    || "$venv/bin/pip" install -q --retries 10 --timeout 60 -r tests/python/requirements.txt
   echo "$want" > "$stamp"
   say "installed: $("$venv/bin/pip" freeze | grep -ciE '^(grpcio|eclipse-zenoh|openpi-client|prometheus.client|playwright)') peer packages"
 fi

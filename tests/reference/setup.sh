@@ -18,7 +18,9 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
-"$VENV/bin/python" -m pip install -r "$HERE/requirements.txt"
+# torch is ~3 GB of wheels; PyPI resets connections now and then.
+"$VENV/bin/python" -m pip install --retries 10 --timeout 60 -r "$HERE/requirements.txt" \
+  || "$VENV/bin/python" -m pip install --retries 10 --timeout 60 -r "$HERE/requirements.txt"
 "$VENV/bin/python" - <<'PY'
 import importlib.metadata as md, sys
 print("python", sys.version.split()[0])
