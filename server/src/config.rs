@@ -29,13 +29,9 @@ pub struct ServerConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
-    /// A LeRobot pi0 / FibVLA checkpoint directory. Empty: the embedded
-    /// model (or, failing that, a deterministic generated one).
+    /// A LeRobot pi0 / FibVLA checkpoint directory. Empty: the model
+    /// embedded in the binary.
     pub checkpoint: String,
-    /// History preset for the generated checkpoint (when `checkpoint` is
-    /// empty and no model is embedded).
-    pub generated_history: String,
-    pub generated_seed: u64,
     /// `cpu`, `cuda` or `cuda:N` (CUDA needs a build with `--features cuda`).
     pub device: String,
 }
@@ -44,8 +40,6 @@ impl Default for ModelConfig {
     fn default() -> Self {
         Self {
             checkpoint: String::new(),
-            generated_history: "fibvla".into(),
-            generated_seed: 0,
             device: "cpu".into(),
         }
     }

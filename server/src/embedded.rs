@@ -40,13 +40,13 @@ fn fingerprint() -> u64 {
 
 /// Writes the embedded checkpoint under `cache` (once) and returns its
 /// directory.
-pub fn materialize(cache: &Path) -> Result<Option<PathBuf>, String> {
+pub fn materialize(cache: &Path) -> Result<PathBuf, String> {
     let dir = cache
         .join("embedded")
         .join(format!("{:016x}", fingerprint()))
         .join(NAME);
     if FILES.iter().all(|(name, _)| dir.join(name).exists()) {
-        return Ok(Some(dir));
+        return Ok(dir);
     }
     // Written beside the target and renamed: a concurrent start or a crash
     // never leaves a half-written checkpoint under the final name.
@@ -67,7 +67,7 @@ pub fn materialize(cache: &Path) -> Result<Option<PathBuf>, String> {
             dir.display()
         )
     })?;
-    Ok(Some(dir))
+    Ok(dir)
 }
 
 #[cfg(test)]
@@ -78,9 +78,9 @@ mod tests {
     #[test]
     fn the_embedded_model_loads_and_is_the_shell_game_policy() {
         let cache = tempfile::tempdir().unwrap();
-        let dir = materialize(cache.path()).unwrap().unwrap();
+        let dir = materialize(cache.path()).unwrap();
         // A second call reuses the directory.
-        assert_eq!(materialize(cache.path()).unwrap().unwrap(), dir);
+        assert_eq!(materialize(cache.path()).unwrap(), dir);
         let ckpt = LoadedCheckpoint::load(&dir, &candle_core::Device::Cpu, Kernels::Fast).unwrap();
         let spec = ckpt.model.spec();
         assert_eq!(spec.cameras, vec!["top".to_string()]);

@@ -4,8 +4,7 @@
 
 use crate::config::{Addresses, ServerConfig};
 use crate::engine::{Engine, EngineError};
-use crate::model::make::{make_checkpoint, MakeOptions, Preset};
-use crate::model::{config::HistoryConfig, Kernels, LoadedCheckpoint, ModelError};
+use crate::model::{Kernels, LoadedCheckpoint, ModelError};
 use crate::transport::auth::ApiKeys;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -32,16 +31,13 @@ pub enum ServeError {
     Transport { what: &'static str, message: String },
 }
 
-/// Where the checkpoint comes from: the config, the model shipped with the
-/// binary, or a deterministic generated tiny model.
+/// Where the checkpoint comes from: the config, else the model shipped
+/// with the binary (written once to the cache dir).
 pub fn resolve_checkpoint(config: &ServerConfig) -> Result<PathBuf, ServeError> {
     if !config.model.checkpoint.is_empty() {
         return Ok(PathBuf::from(&config.model.checkpoint));
     }
-    if let Some(dir) = crate::embedded::materialize(&cache_dir()).map_err(ServeError::Config)? {
-        return Ok(dir);
-    }
-    generated_checkpoint(&config.model.generated_history, config.model.generated_seed)
+    crate::embedded::materialize(&cache_dir()).map_err(ServeError::Config)
 }
 
 fn cache_dir() -> PathBuf {
@@ -55,34 +51,6 @@ fn cache_dir() -> PathBuf {
         return PathBuf::from(h).join(".cache/fibvla");
     }
     std::env::temp_dir().join("fibvla")
-}
-
-/// A tiny random checkpoint (LIBERO-shaped: cameras `image`, `wrist_image`,
-/// state 8, action 7), generated once per (history, seed) into the cache.
-pub fn generated_checkpoint(history: &str, seed: u64) -> Result<PathBuf, ServeError> {
-    let h = HistoryConfig::preset(history).ok_or_else(|| {
-        ServeError::Config(format!(
-            "model.generated_history = {history:?} is not a preset"
-        ))
-    })?;
-    let dir = cache_dir().join(format!(
-        "generated/tiny-{history}-{seed}-v{}",
-        env!("CARGO_PKG_VERSION")
-    ));
-    if dir.join(crate::model::config::WEIGHTS_FILE).exists() {
-        return Ok(dir);
-    }
-    let mut opts = MakeOptions::new(Preset::Tiny, seed);
-    opts.history = h;
-    let tmp = dir.with_extension(format!("tmp{}", std::process::id()));
-    make_checkpoint(&opts, &tmp).map_err(|source| ServeError::Model {
-        path: tmp.display().to_string(),
-        source,
-    })?;
-    std::fs::rename(&tmp, &dir)
-        .or_else(|e| if dir.exists() { Ok(()) } else { Err(e) })
-        .map_err(|e| ServeError::Config(format!("cannot write {}: {e}", dir.display())))?;
-    Ok(dir)
 }
 
 pub fn load_checkpoint(
