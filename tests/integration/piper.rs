@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex};
 use fibvla_client::piper::audit::AuditBus;
 use fibvla_client::piper::bridge::{check_policy, open_request};
 use fibvla_client::piper::bus::MemoryHub;
-use fibvla_client::piper::camera::{open_cameras, ImageEncoding};
+use fibvla_client::piper::camera::{open_cameras, test_patterns, ImageEncoding};
 use fibvla_client::piper::command::Command;
 use fibvla_client::piper::sim::{SimClock, SimPiper};
 use fibvla_client::piper::{Arm, ArmGroup, Bridge, EndReason, GrpcLink, Pacing, PiperConfig};
@@ -19,6 +19,8 @@ use fibvla_tests::{checkpoint, repo_root, test_config, CkptSpec, TestServer};
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
     let mut cfg = PiperConfig::load(&repo_root().join("configs/piper.toml")).expect("piper.toml");
+    // The shipped config names V4L2 cameras; this machine has none.
+    cfg.cameras = test_patterns(&cfg.cameras);
     for c in &mut cfg.cameras {
         (c.width, c.height) = (64, 48);
     }
@@ -33,15 +35,15 @@ async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
         chunk: 50,
     };
     let server = TestServer::start(test_config(&checkpoint(&spec))).await;
-    let (link, session) = GrpcLink::open(
+    let link = GrpcLink::open(
         &server.grpc_url,
         ConnectOptions::default(),
         open_request(&cfg),
     )
     .await
     .expect("session opens");
-    check_policy(session.info(), &cfg).expect("the policy fits one Piper");
-    let l = u64::from(session.info().execute_steps);
+    check_policy(link.info(), &cfg).expect("the policy fits one Piper");
+    let l = u64::from(link.info().execute_steps);
 
     // One simulated arm, its bus audited; simulated time only moves when the
     // loop sleeps, so waiting for the server never looks like silence.
@@ -53,16 +55,17 @@ async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
     let cameras = open_cameras(&cfg.cameras).expect("cameras");
     let stop = Arc::new(AtomicBool::new(false));
     let run_cfg = cfg.clone();
-    let (end, report) = tokio::task::spawn_blocking(move || {
+    let (end, report, link) = tokio::task::spawn_blocking(move || {
         let arms = ArmGroup::new(vec![arm]);
         let mut b =
             Bridge::new(&run_cfg, arms, cameras, link, Pacing::Lockstep, stop).expect("bridge");
         let end = b.run();
-        (end, b.report())
+        let report = b.report();
+        (end, report, b.into_link())
     })
     .await
     .expect("control thread");
-    session.close().await;
+    link.close().await;
     server.stop().await;
 
     eprintln!(
@@ -73,7 +76,8 @@ async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
     assert_eq!((report.steps, report.observations_sent), (45, 45));
     assert_eq!(report.chunks_received, 45u64.div_ceil(l), "{report:?}");
     assert_eq!(report.chunks_rejected, 0);
-    assert_eq!(report.hold_ticks, 0);
+    assert_eq!((report.hold_ticks, report.stale_ticks), (0, 0));
+    assert_eq!((report.episodes, report.reconnects), (1, 0));
     assert_eq!(
         report.action_ticks, report.ticks,
         "a chunk action every cycle"

@@ -13,7 +13,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
 use fibvla_client::piper::bridge::{check_policy, open_request};
-use fibvla_client::piper::camera::open_cameras;
+use fibvla_client::piper::camera::{open_cameras, test_patterns};
 use fibvla_client::piper::config::BusConfig;
 use fibvla_client::piper::group::{connect, open_bus, Connected};
 use fibvla_client::piper::sim::SimConfig;
@@ -98,6 +98,9 @@ struct BridgeArgs {
     /// Simulated arm(s) on in-process buses instead of the configured ones.
     #[arg(long)]
     sim: bool,
+    /// Send the synthetic test pattern instead of every configured camera.
+    #[arg(long)]
+    test_pattern: bool,
     /// Stop after this many observation steps (overrides [bridge] max_steps).
     #[arg(long)]
     steps: Option<u64>,
@@ -244,6 +247,9 @@ fn bridge(args: BridgeArgs) -> Result<()> {
     if let Some(i) = args.instruction.clone() {
         cfg.bridge.instruction = i;
     }
+    if args.test_pattern {
+        cfg.cameras = test_patterns(&cfg.cameras);
+    }
     cfg.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -254,8 +260,13 @@ fn bridge(args: BridgeArgs) -> Result<()> {
 }
 
 /// The gRPC side runs on the runtime; the control loop on a blocking thread
-/// of its own, so network hiccups never delay a command.
+/// of its own, so network hiccups never delay a command. Ctrl-C / SIGTERM is
+/// watched from the start: during the connection it ends the run before
+/// anything is enabled, during enabling it disables what was enabled, later
+/// it holds the pose and disables.
 async fn run_bridge(cfg: PiperConfig, args: BridgeArgs) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let signals = tokio::spawn(stop_on_signal(stop.clone()));
     // Buses first: a missing adapter should not cost a server session.
     let Connected { arms, sims } = connect(&cfg, args.sim)?;
     let cameras = open_cameras(&cfg.cameras)?;
@@ -263,38 +274,51 @@ async fn run_bridge(cfg: PiperConfig, args: BridgeArgs) -> Result<()> {
         api_key: args.api_key.clone(),
         ..ConnectOptions::default()
     };
-    let (link, session) = GrpcLink::open(&args.server, opts, open_request(&cfg))
+    let opened = GrpcLink::open_unless_stopped(&args.server, opts, open_request(&cfg), &stop)
         .await
         .with_context(|| format!("policy server {}", args.server))?;
-    check_policy(session.info(), &cfg)?;
-    tracing::info!(session = session.session_id(), "session open");
-    let stop = Arc::new(AtomicBool::new(false));
-    let signals = tokio::spawn(stop_on_signal(stop.clone()));
+    let Some(link) = opened else {
+        signals.abort();
+        eprintln!("fibvla-piper: stopped before a session was open; nothing was enabled");
+        return Ok(());
+    };
+    if let Err(e) = check_policy(link.info(), &cfg) {
+        link.close().await;
+        return Err(e.into());
+    }
+    tracing::info!(session = link.session_id(), "session open");
+    let fits = cfg.clone();
+    let link = link.with_check(Arc::new(move |info: &fibvla_proto::v1::PolicyInfo| {
+        check_policy(info, &fits).map_err(|e| e.to_string())
+    }));
     let control = tokio::task::spawn_blocking(move || {
         let mut b = Bridge::new(&cfg, arms, cameras, link, Pacing::RealTime, stop)?;
         let result = b.run();
         let report = b.report();
-        // Dropping the bridge drops the link, which ends the observation
-        // stream; the simulators stop only after the arms were disabled.
-        drop(b);
+        // The arms are disabled by now (the bridge's guard sees to it even
+        // on a panic); the simulators stop only after that.
+        let link = b.into_link();
         drop(sims);
-        Ok::<_, BridgeError>((report, result))
+        Ok::<_, BridgeError>((report, result, link))
     });
     let joined = control.await;
     signals.abort();
-    session.close().await;
-    let (report, result) = joined.context("the control thread panicked")??;
+    let (report, result, link) = joined.context("the control thread panicked")??;
+    link.close().await;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         eprintln!(
-            "fibvla-piper: {} steps, {} chunks ({} refused, {} late), {} cycles ({} holding, {} overruns), latency p50 {:.1} ms p99 {:.1} ms",
+            "fibvla-piper: {} steps in {} episode(s), {} chunks ({} refused, {} late), {} cycles ({} holding, {} stale, {} reconnecting, {} overruns), latency p50 {:.1} ms p99 {:.1} ms",
             report.steps,
+            report.episodes,
             report.chunks_received,
             report.chunks_rejected,
             report.chunks_late,
             report.ticks,
             report.hold_ticks,
+            report.stale_ticks,
+            report.reconnect_ticks,
             report.overruns,
             report.latency_ms.p50,
             report.latency_ms.p99
@@ -331,7 +355,7 @@ async fn stop_on_signal(stop: Arc<AtomicBool>) {
         _ = ctrl_c => {}
         _ = term => {}
     }
-    eprintln!("fibvla-piper: stopping: holding the pose, then disabling");
+    eprintln!("fibvla-piper: stopping: enabled arms hold their pose, then are disabled");
     stop.store(true, Ordering::Relaxed);
 }
 

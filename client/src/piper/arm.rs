@@ -149,7 +149,12 @@ pub struct Arm<B: CanBus, C: Clock> {
     watchdog_cfg: WatchdogConfig,
     watchdog: Watchdog,
     enabled: bool,
+    /// An `EnableArm` went out since the last confirmed disable: some
+    /// drivers may hold torque even if `enable` never completed.
+    enable_sent: bool,
     hold: Option<[f32; ARM_DOF]>,
+    /// `request_hold`: hold the measured pose at the next `tick`.
+    hold_requested: bool,
     stats: ArmStats,
 }
 
@@ -172,7 +177,9 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
             watchdog_cfg: *watchdog,
             watchdog: Watchdog::new(watchdog, now),
             enabled: false,
+            enable_sent: false,
             hold: None,
+            hold_requested: false,
             stats: ArmStats::default(),
         }
     }
@@ -195,6 +202,12 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
 
     pub fn is_enabled(&self) -> bool {
         self.enabled
+    }
+
+    /// Whether a `DisableArm` is owed: the arm is enabled, or an enable was
+    /// attempted and no disable has been confirmed since.
+    pub fn needs_disable(&self) -> bool {
+        self.enabled || self.enable_sent
     }
 
     pub fn stats(&self) -> ArmStats {
@@ -277,10 +290,21 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
     /// `EnableArm(7)` until all six drivers report enabled and the state is
     /// known, then arms the safety filter at the measured pose.
     pub fn enable(&mut self) -> Result<(), ArmError> {
+        self.enable_until(&|| false).map(|_| ())
+    }
+
+    /// [`enable`](Self::enable), giving up when `stop()` turns true between
+    /// two retries: `Ok(false)`, and the caller owes a `disable` (some
+    /// drivers may already be enabled; see [`needs_disable`](Self::needs_disable)).
+    pub fn enable_until(&mut self, stop: &dyn Fn() -> bool) -> Result<bool, ArmError> {
         let start = self.clock.now();
         let timeout = Duration::from_millis(self.cfg.enable_timeout_ms);
         let retry = Duration::from_millis(self.cfg.enable_retry_ms);
         loop {
+            if stop() {
+                return Ok(false);
+            }
+            self.enable_sent = true;
             self.send(Command::enable(ALL_MOTORS))?;
             self.clock.sleep(retry);
             self.poll()?;
@@ -291,7 +315,7 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
                     self.enabled = true;
                     self.hold = None;
                     tracing::info!(arm = %self.name, "enabled");
-                    return Ok(());
+                    return Ok(true);
                 }
             }
             let after = self.clock.now().saturating_sub(start);
@@ -303,6 +327,21 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
                 });
             }
         }
+    }
+
+    /// Restarts the safety filter at the measured pose and returns it: the
+    /// target for a deliberate hold (commanded, so the watchdog is fed).
+    pub fn hold_here(&mut self) -> Result<[f32; ARM_DOF], ArmError> {
+        self.poll()?;
+        let here = self.state()?;
+        self.filter.reset(here);
+        Ok(self.filter.last().unwrap_or(here))
+    }
+
+    /// Holds the measured pose at the next `tick` instead of the last target,
+    /// without feeding the watchdog: for a cycle whose action is not executed.
+    pub fn request_hold(&mut self) {
+        self.hold_requested = true;
     }
 
     /// The SDK demos' cycle: `MotionCtrl_2(0x01, 0x01, speed, 0x00)`, `JointCtrl`,
@@ -363,9 +402,10 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
             return Ok(WatchdogState::Disable);
         }
         let state = self.watchdog.tick(self.clock.now());
+        let requested = std::mem::take(&mut self.hold_requested);
         match state {
-            WatchdogState::Active => {}
-            WatchdogState::Hold => {
+            WatchdogState::Active if !requested => {}
+            WatchdogState::Active | WatchdogState::Hold => {
                 let target = match self.hold {
                     Some(t) => t,
                     None => {
@@ -401,6 +441,7 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
             self.clock.sleep(retry);
             self.poll()?;
             if self.fb.all_drivers_disabled() {
+                self.enable_sent = false;
                 tracing::info!(arm = %self.name, "disabled");
                 return Ok(());
             }

@@ -8,6 +8,13 @@
 //! with a non-finite value is refused whole by the action queue. Time comes
 //! from the arms' `Clock` and the server from a [`PolicyLink`], so the tests
 //! run this loop in lock-step with the simulated arm.
+//!
+//! A failing server does not end the run at once: the arms hold where they
+//! are while the link re-opens a session (backoff, `reconnect_window_ms`);
+//! the run then goes on as a new episode from step 0. Actions planned from
+//! an observation older than `max_chunk_age_ms` are not executed (the pose
+//! is held). The arms sit in an [`ArmGuard`], so a panic anywhere in the
+//! loop still holds and disables them.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,6 +31,7 @@ use super::camera::{grab_image, CameraError, CameraSource, ImageEncoding};
 use super::clock::Clock;
 use super::config::PiperConfig;
 use super::group::ArmGroup;
+use super::guard::ArmGuard;
 use super::policy_link::PolicyLink;
 use super::safety::{SafetyStats, WatchdogState};
 use crate::action_queue::ActionQueue;
@@ -55,6 +63,14 @@ pub struct BridgeConfig {
     /// Feedback older than this stops the bridge (cable, adapter, power).
     pub max_feedback_age_ms: u64,
     pub image_encoding: ImageEncoding,
+    /// A chunk action is executed only while the observation it was planned
+    /// from is at most this old; otherwise the measured pose is held.
+    pub max_chunk_age_ms: u64,
+    /// After a policy-server failure: hold the pose and re-open a session for
+    /// up to this long before stopping (0: stop at once).
+    pub reconnect_window_ms: u64,
+    /// Wait after the first failed reconnection attempt; doubles up to 2 s.
+    pub reconnect_backoff_ms: u64,
 }
 
 impl Default for BridgeConfig {
@@ -70,6 +86,9 @@ impl Default for BridgeConfig {
             stop_settle_ms: 200,
             max_feedback_age_ms: 100,
             image_encoding: ImageEncoding::Jpeg,
+            max_chunk_age_ms: 1000,
+            reconnect_window_ms: 10_000,
+            reconnect_backoff_ms: 100,
         }
     }
 }
@@ -86,6 +105,8 @@ impl BridgeConfig {
             ("first_chunk_timeout_ms", self.first_chunk_timeout_ms),
             ("chunk_timeout_ms", self.chunk_timeout_ms),
             ("max_feedback_age_ms", self.max_feedback_age_ms),
+            ("max_chunk_age_ms", self.max_chunk_age_ms),
+            ("reconnect_backoff_ms", self.reconnect_backoff_ms),
         ] {
             if v == 0 {
                 return Err(format!("bridge: {k} must be > 0"));
@@ -137,6 +158,13 @@ pub enum BridgeError {
     ChunkTimeout { step: u64, after: Duration },
     #[error("arm {arm}: feedback is {age:?} old (cable, adapter or power?)")]
     StaleFeedback { arm: String, age: Duration },
+    #[error("the policy server was lost and not regained within {after:?} ({attempts} attempts)")]
+    ReconnectFailed {
+        after: Duration,
+        attempts: u32,
+        #[source]
+        cause: ClientError,
+    },
     #[error("the served policy does not fit this robot: {0}")]
     Mismatch(String),
     #[error("invalid bridge config: {0}")]
@@ -213,8 +241,15 @@ impl ArmReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct BridgeReport {
     pub end: Option<EndReason>,
-    /// Observation steps reached (the last executed step + 1).
+    /// Observation steps reached (the last executed step + 1), summed over episodes.
     pub steps: u64,
+    /// Sessions run: 1 + successful reconnections.
+    pub episodes: u64,
+    pub reconnects: u64,
+    /// Control cycles spent holding while reconnecting.
+    pub reconnect_ticks: u64,
+    /// Control cycles whose action was older than `max_chunk_age_ms`: held instead.
+    pub stale_ticks: u64,
     pub observations_sent: u64,
     /// Observations the transport had no room for.
     pub observations_dropped: u64,
@@ -242,7 +277,13 @@ pub struct BridgeReport {
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Counters {
+    /// Steps of the episodes before the current one.
+    prior_steps: u64,
     steps: u64,
+    episodes: u64,
+    reconnects: u64,
+    reconnect_ticks: u64,
+    stale_ticks: u64,
     observations_sent: u64,
     observations_dropped: u64,
     steps_skipped: u64,
@@ -257,17 +298,24 @@ struct Counters {
 
 /// Send times kept to measure chunk latency (steps; older ones are dropped).
 const LATENCY_WINDOW: usize = 256;
+/// Longest wait between two reconnection attempts.
+const MAX_BACKOFF: Duration = Duration::from_secs(2);
 
 pub struct Bridge<B: CanBus, C: Clock + Clone, L: PolicyLink> {
     cfg: BridgeConfig,
     control_period: Duration,
-    arms: ArmGroup<B, C>,
+    arms: ArmGuard<B, C>,
     clock: C,
     cameras: Vec<Box<dyn CameraSource>>,
     link: L,
     pacing: Pacing,
     stop: Arc<AtomicBool>,
     queue: ActionQueue,
+    /// `(start, horizon)` of the chunks in `queue`, kept the same way, to
+    /// know which chunk (and so which observation) an action comes from.
+    spans: Vec<(u64, u64)>,
+    /// Clock time at which the current episode's step 0 began.
+    t0: Duration,
     /// The step being executed.
     step: u64,
     /// The step at which the server sends its next chunk (0: none received yet).
@@ -323,7 +371,9 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
             cfg: cfg.bridge.clone(),
             control_period: Duration::from_secs_f64(1.0 / cfg.control_hz),
             queue: ActionQueue::new(arms.state_dim()),
-            arms,
+            arms: ArmGuard::new(arms, ms(cfg.bridge.stop_settle_ms)),
+            spans: Vec::new(),
+            t0: Duration::ZERO,
             clock,
             cameras,
             link,
@@ -353,7 +403,11 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         let n = self.n;
         BridgeReport {
             end: self.end,
-            steps: n.steps,
+            steps: n.prior_steps + n.steps,
+            episodes: n.episodes,
+            reconnects: n.reconnects,
+            reconnect_ticks: n.reconnect_ticks,
+            stale_ticks: n.stale_ticks,
             observations_sent: n.observations_sent,
             observations_dropped: n.observations_dropped,
             steps_skipped: n.steps_skipped,
@@ -377,11 +431,23 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
     }
 
     /// Enables, runs until finished, stopped, silenced or failed, and then
-    /// always stops motion and disables the arms.
+    /// always stops motion and disables the arms. A stop while enabling
+    /// disables whatever was enabled and ends `Stopped` without any motion.
     pub fn run(&mut self) -> Result<EndReason, BridgeError> {
-        // A failed enable has already disabled the arms it had enabled.
-        self.arms.enable()?;
         let started = self.clock.now();
+        let stop = self.stop.clone();
+        // A failed or stopped enable has already disabled the arms it had
+        // enabled; a stop that came as the enable completed gets no motion either.
+        let enabled = self.arms.enable_until(&|| stop.load(Ordering::Relaxed))?;
+        if !enabled || self.stopped() {
+            if enabled {
+                self.arms.shutdown(Duration::ZERO)?;
+            }
+            self.duration = self.clock.now().saturating_sub(started);
+            self.end = Some(EndReason::Stopped);
+            tracing::info!("stopped while enabling; arms disabled");
+            return Ok(EndReason::Stopped);
+        }
         let result = self.drive();
         let shut = self.arms.shutdown(ms(self.cfg.stop_settle_ms));
         self.duration = self.clock.now().saturating_sub(started);
@@ -404,13 +470,39 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         self.stop.load(Ordering::Relaxed)
     }
 
+    /// Episodes until one ends; a server failure in between is bridged by
+    /// reconnecting (within `reconnect_window_ms`).
     fn drive(&mut self) -> Result<EndReason, BridgeError> {
-        let enabled_pose = self.arms.state()?;
+        loop {
+            let cause = match self.episode() {
+                Err(BridgeError::Policy(e)) if self.cfg.reconnect_window_ms > 0 => e,
+                other => return other,
+            };
+            tracing::warn!(error = %cause, "policy server lost: holding the pose, reconnecting");
+            if let Some(end) = self.reconnect(cause)? {
+                return Ok(end);
+            }
+        }
+    }
+
+    /// One session's run: observation 0, its chunk, then steps from 0.
+    fn episode(&mut self) -> Result<EndReason, BridgeError> {
+        self.n.prior_steps += self.n.steps;
+        self.n.steps = 0;
+        self.n.episodes += 1;
+        self.step = 0;
+        self.next_due = 0;
+        self.queue.clear();
+        self.spans.clear();
+        self.sent_at.clear();
+        let pose = self.arms.hold_here()?;
         self.observe(0)?;
-        if !self.wait_first_chunk(&enabled_pose)? {
+        if !self.wait_first_chunk(&pose)? {
             return Ok(EndReason::Stopped);
         }
+        // Observation 0 dates from here: the pose was held while waiting.
         let t0 = self.clock.now();
+        self.t0 = t0;
         let mut next_obs = 1u64;
         let mut next_tick = t0;
         self.n.steps = 1;
@@ -433,11 +525,17 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
                 }
             }
             self.drain()?;
-            self.queue.prune(self.step);
-            if let Some(a) = self.queue.action_at(self.step) {
-                let a = a.to_vec();
-                self.arms.command(&a)?;
-                self.n.action_ticks += 1;
+            self.prune();
+            match self.current_action() {
+                Some((a, true)) => {
+                    self.arms.command(&a)?;
+                    self.n.action_ticks += 1;
+                }
+                Some((_, false)) => {
+                    self.arms.request_hold();
+                    self.n.stale_ticks += 1;
+                }
+                None => {}
             }
             let states = self.arms.tick()?;
             self.n.ticks += 1;
@@ -450,6 +548,91 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
             self.check_feedback()?;
             self.sleep_to_next_tick(&mut next_tick);
         }
+    }
+
+    /// Holds the measured pose (fed: a deliberate hold) while the link
+    /// re-opens a session, retrying with backoff. `Ok(None)`: a new session
+    /// is ready; `Ok(Some(end))`: stopped meanwhile.
+    fn reconnect(&mut self, cause: ClientError) -> Result<Option<EndReason>, BridgeError> {
+        let window = ms(self.cfg.reconnect_window_ms);
+        let mut backoff = ms(self.cfg.reconnect_backoff_ms);
+        let pose = self.arms.hold_here()?;
+        let start = self.clock.now();
+        let mut next_try = Some(start);
+        let mut attempts = 0u32;
+        let mut next_tick = start;
+        loop {
+            if self.stopped() {
+                return Ok(Some(EndReason::Stopped));
+            }
+            let now = self.clock.now();
+            match next_try {
+                Some(t) if now >= t => {
+                    self.link.start_reconnect();
+                    attempts += 1;
+                    next_try = None;
+                }
+                Some(_) => {}
+                None => match self.link.poll_reconnect() {
+                    Some(Ok(session)) => {
+                        self.n.reconnects += 1;
+                        tracing::info!(%session, attempts, "policy server regained: new episode");
+                        return Ok(None);
+                    }
+                    Some(Err(e)) => {
+                        tracing::warn!(error = %e, attempts, "reconnection failed");
+                        next_try = Some(now + backoff);
+                        backoff = (backoff * 2).min(MAX_BACKOFF);
+                    }
+                    None => {}
+                },
+            }
+            if now.saturating_sub(start) >= window {
+                return Err(BridgeError::ReconnectFailed {
+                    after: window,
+                    attempts,
+                    cause,
+                });
+            }
+            self.arms.command(&pose)?;
+            let states = self.arms.tick()?;
+            self.n.ticks += 1;
+            self.n.reconnect_ticks += 1;
+            if states.contains(&WatchdogState::Disable) {
+                return Ok(Some(EndReason::WatchdogDisabled));
+            }
+            self.check_feedback()?;
+            self.sleep_to_next_tick(&mut next_tick);
+        }
+    }
+
+    /// The queue's action for the current step, and whether it is fresh
+    /// enough to execute (its chunk's observation is at most
+    /// `max_chunk_age_ms` old). Observation `s` is dated by the schedule,
+    /// `t0 + s / observation_hz`, which it never precedes.
+    fn current_action(&self) -> Option<(Vec<f32>, bool)> {
+        let a = self.queue.action_at(self.step)?.to_vec();
+        let fresh = self
+            .spans
+            .iter()
+            .rev()
+            .find(|(s, h)| *s <= self.step && self.step < s + h)
+            .is_some_and(|(s, _)| {
+                let observed =
+                    self.t0 + Duration::from_secs_f64(*s as f64 / self.cfg.observation_hz);
+                self.clock.now().saturating_sub(observed) <= ms(self.cfg.max_chunk_age_ms)
+            });
+        Some((a, fresh))
+    }
+
+    /// Drops chunks no future step will use, in the queue and in `spans`.
+    fn prune(&mut self) {
+        let step = self.step;
+        self.queue.prune(step);
+        if let Some(newest) = self.spans.iter().rposition(|c| c.0 <= step) {
+            self.spans.drain(..newest);
+        }
+        self.spans.retain(|c| step < c.0 + c.1);
     }
 
     /// Until the chunk for step 0 arrives, holds the pose the arms were
@@ -482,7 +665,9 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
                 }
             }
         }
-        self.first_chunk_ms = Some(wall.elapsed().as_secs_f64() * 1e3);
+        // The first episode's: later ones measure reconnections, not inference.
+        self.first_chunk_ms
+            .get_or_insert(wall.elapsed().as_secs_f64() * 1e3);
         Ok(true)
     }
 
@@ -529,6 +714,9 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
             tracing::warn!(error = %e, "chunk refused: none of its actions is executed");
             return;
         }
+        let span = (c.start_step, u64::from(c.horizon));
+        let pos = self.spans.partition_point(|s| s.0 <= span.0);
+        self.spans.insert(pos, span);
         self.n.chunks_received += 1;
         if c.start_step < self.step {
             self.n.chunks_late += 1;

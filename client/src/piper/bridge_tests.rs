@@ -21,6 +21,7 @@ use super::command::Command;
 use super::config::{ArmConfig, BusConfig, PiperConfig};
 use super::frame::CanFrame;
 use super::group::ArmGroup;
+use super::policy_link::ReconnectError;
 use super::sim::{SimClock, SimPiper};
 use super::units::{m_to_gripper_units, rad_to_joint_units};
 use crate::policy::ClientError;
@@ -41,6 +42,20 @@ struct FakePolicy {
     seen: Arc<Mutex<Vec<pb::Observation>>>,
     /// Raise this flag once this step has been observed.
     trigger: Option<(u64, Arc<AtomicBool>)>,
+    /// The server dies when the first session's observation of this step
+    /// is sent (that one and everything after fails).
+    fail_at: Option<u64>,
+    failed: bool,
+    /// Outcome of each reconnection attempt in turn; once used up, they fail.
+    reconnects: VecDeque<bool>,
+    /// Polls before an attempt's outcome is known.
+    attempt_polls: u32,
+    /// The attempt in flight: polls so far.
+    attempt: Option<u32>,
+    session: u32,
+    /// Simulated time of each `start_reconnect`.
+    attempts_at: Arc<Mutex<Vec<Duration>>>,
+    clock: Option<SimClock>,
 }
 
 impl FakePolicy {
@@ -52,6 +67,22 @@ impl FakePolicy {
             pending: VecDeque::new(),
             seen: Arc::new(Mutex::new(Vec::new())),
             trigger: None,
+            fail_at: None,
+            failed: false,
+            reconnects: VecDeque::new(),
+            attempt_polls: 4,
+            attempt: None,
+            session: 0,
+            attempts_at: Arc::new(Mutex::new(Vec::new())),
+            clock: None,
+        }
+    }
+
+    fn check_alive(&self) -> Result<(), ClientError> {
+        if self.failed {
+            Err(ClientError::Closed)
+        } else {
+            Ok(())
         }
     }
 
@@ -64,8 +95,13 @@ impl FakePolicy {
 }
 
 impl super::policy_link::PolicyLink for FakePolicy {
-    fn send(&mut self, obs: pb::Observation) -> Result<bool, ClientError> {
+    fn send(&mut self, mut obs: pb::Observation) -> Result<bool, ClientError> {
         let step = obs.step;
+        if self.session == 0 && self.fail_at.is_some_and(|f| step >= f) {
+            self.failed = true;
+        }
+        self.check_alive()?;
+        obs.session_id = format!("s{}", self.session);
         self.seen.lock().unwrap().push(obs);
         if let Some((at, flag)) = &self.trigger {
             if step >= *at {
@@ -95,6 +131,7 @@ impl super::policy_link::PolicyLink for FakePolicy {
     }
 
     fn try_recv(&mut self) -> Result<Option<pb::ActionChunk>, ClientError> {
+        self.check_alive()?;
         if let Some(c) = self.ready() {
             return Ok(Some(c));
         }
@@ -106,7 +143,33 @@ impl super::policy_link::PolicyLink for FakePolicy {
 
     /// Waiting delivers what is pending (the server took its time).
     fn recv_timeout(&mut self, _: Duration) -> Result<Option<pb::ActionChunk>, ClientError> {
+        self.check_alive()?;
         Ok(self.pending.pop_front().map(|p| p.1))
+    }
+
+    fn start_reconnect(&mut self) {
+        if let Some(c) = &self.clock {
+            self.attempts_at.lock().unwrap().push(c.now());
+        }
+        self.attempt = Some(0);
+    }
+
+    fn poll_reconnect(&mut self) -> Option<Result<String, ReconnectError>> {
+        let polls = self.attempt.as_mut()?;
+        *polls += 1;
+        if *polls < self.attempt_polls {
+            return None;
+        }
+        self.attempt = None;
+        if !self.reconnects.pop_front().unwrap_or(false) {
+            return Some(Err(ClientError::Closed.into()));
+        }
+        // A fresh server session: its own schedule, nothing pending.
+        self.session += 1;
+        self.failed = false;
+        self.due = 0;
+        self.pending.clear();
+        Some(Ok(format!("s{}", self.session)))
     }
 }
 
@@ -130,14 +193,23 @@ fn ramp(pose: [f32; 7], rate: f32) -> MakeChunk {
     })
 }
 
-/// A bus whose received frames vanish once `mute` is raised (a pulled cable).
+/// A bus whose received frames vanish once `mute` is raised (a pulled
+/// cable), and that raises `stop` as an `EnableArm` goes out while
+/// `stop_on_enable` is set (Ctrl-C while enabling).
 struct MuteBus {
     inner: MemoryBus,
     mute: Arc<AtomicBool>,
+    stop_on_enable: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
 }
 
 impl CanBus for MuteBus {
     fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        if self.stop_on_enable.load(Ordering::Relaxed)
+            && matches!(Command::decode(frame), Ok(c) if c == Command::enable(7))
+        {
+            self.stop.store(true, Ordering::Relaxed);
+        }
         self.inner.send(frame)
     }
 
@@ -154,6 +226,7 @@ struct Rig {
     audits: Vec<AuditHandle>,
     mute: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
+    stop_on_enable: Arc<AtomicBool>,
 }
 
 impl Rig {
@@ -189,6 +262,8 @@ fn config(arms: usize) -> PiperConfig {
 
 fn rig(cfg: &PiperConfig) -> (TestArms, Rig) {
     let mute = Arc::new(AtomicBool::new(false));
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop_on_enable = Arc::new(AtomicBool::new(false));
     let mut sims = vec![];
     let mut buses = vec![];
     for _ in &cfg.arms {
@@ -206,9 +281,16 @@ fn rig(cfg: &PiperConfig) -> (TestArms, Rig) {
         .iter()
         .zip(buses)
         .map(|(a, bus)| {
+            // Only the first arm's bus stops the run.
             let muted = MuteBus {
                 inner: bus,
                 mute: mute.clone(),
+                stop_on_enable: if audits.is_empty() {
+                    stop_on_enable.clone()
+                } else {
+                    Arc::new(AtomicBool::new(false))
+                },
+                stop: stop.clone(),
             };
             let (bus, audit) = AuditBus::new(muted, &cfg.safety);
             audits.push(audit);
@@ -219,7 +301,8 @@ fn rig(cfg: &PiperConfig) -> (TestArms, Rig) {
         clock,
         audits,
         mute,
-        stop: Arc::new(AtomicBool::new(false)),
+        stop,
+        stop_on_enable,
     };
     (ArmGroup::new(arms), rig)
 }
@@ -565,4 +648,246 @@ fn a_policy_that_does_not_fit_is_refused() {
         rig.stop.clone(),
     );
     assert!(matches!(no_cameras, Err(BridgeError::Config(_))));
+}
+
+/// The longest run of identical consecutive targets.
+fn longest_hold(targets: &[[i32; 7]]) -> usize {
+    let mut best = 0;
+    let mut run = 0;
+    for (i, t) in targets.iter().enumerate() {
+        run = if i > 0 && *t == targets[i - 1] {
+            run + 1
+        } else {
+            1
+        };
+        best = best.max(run);
+    }
+    best
+}
+
+#[test]
+fn a_lost_server_is_held_through_and_reconnected_as_a_new_episode() {
+    let mut cfg = config(1);
+    cfg.bridge.max_steps = Some(30); // per episode
+    let mut policy = FakePolicy::new(ramp(POSE, 0.004));
+    policy.fail_at = Some(20);
+    policy.reconnects = VecDeque::from([false, false, true]);
+    let (arms, rig) = rig(&cfg);
+    policy.clock = Some(rig.clock.clone());
+    let seen = policy.seen.clone();
+    let attempts = policy.attempts_at.clone();
+    let cams = open_cameras(&cfg.cameras).unwrap();
+    let mut b = Bridge::new(&cfg, arms, cams, policy, Pacing::RealTime, rig.stop.clone()).unwrap();
+    assert_eq!(b.run().unwrap(), EndReason::Finished);
+    let r = b.report();
+    // Episode 1 reached step 20 (its observation failed), episode 2 ran 30.
+    assert_eq!((r.episodes, r.reconnects, r.steps), (2, 1, 51), "{r:?}");
+    let seen = seen.lock().unwrap();
+    let by_session = |id: &str| -> Vec<u64> {
+        seen.iter()
+            .filter(|o| o.session_id == id)
+            .map(|o| o.step)
+            .collect()
+    };
+    assert_eq!(by_session("s0"), (0..20).collect::<Vec<_>>());
+    assert_eq!(by_session("s1"), (0..30).collect::<Vec<_>>());
+    assert_eq!(seen.len(), 50);
+    // Backoff: each failure (known 4 cycles = 20 ms after the attempt)
+    // waits 100 ms, then 200 ms, before the next attempt.
+    let at = attempts.lock().unwrap();
+    assert_eq!(at.len(), 3);
+    let gaps: Vec<u128> = at.windows(2).map(|w| (w[1] - w[0]).as_millis()).collect();
+    assert!(
+        (115..=125).contains(&gaps[0]) && (215..=225).contains(&gaps[1]),
+        "{gaps:?}"
+    );
+    // 120 + 220 + 20 ms of reconnecting, the arm held (fed: no watchdog hold).
+    assert!(
+        (70..=74).contains(&r.reconnect_ticks),
+        "{}",
+        r.reconnect_ticks
+    );
+    assert_eq!(r.hold_ticks, 0);
+    let audit = rig.audit(0);
+    assert!(
+        longest_hold(&audit.targets) as u64 >= r.reconnect_ticks,
+        "the pose was not held while reconnecting"
+    );
+    assert!(rig.disabled(0));
+    assert_eq!(audit.last_sent, Some(Command::disable(7)));
+}
+
+#[test]
+fn reconnecting_gives_up_after_the_window_and_disables() {
+    for window in [1000, 0] {
+        let mut cfg = config(1);
+        cfg.bridge.max_steps = None;
+        cfg.bridge.reconnect_window_ms = window;
+        let mut policy = FakePolicy::new(ramp(POSE, 0.004));
+        policy.fail_at = Some(20); // and every attempt fails
+        let (mut b, rig) = bridge(&cfg, policy, Pacing::RealTime);
+        let r = b.run();
+        let report = b.report();
+        if window == 0 {
+            assert!(
+                matches!(r, Err(BridgeError::Policy(ClientError::Closed))),
+                "{r:?}"
+            );
+            assert_eq!(report.reconnect_ticks, 0);
+        } else {
+            match r {
+                // Attempts at 0, 120, 340 and 760 ms; the next would be at 1580.
+                Err(BridgeError::ReconnectFailed {
+                    after,
+                    attempts,
+                    cause,
+                }) => {
+                    assert_eq!((after, attempts), (Duration::from_millis(1000), 4));
+                    assert!(matches!(cause, ClientError::Closed));
+                }
+                other => panic!("{other:?}"),
+            }
+            assert!((198..=202).contains(&report.reconnect_ticks), "{report:?}");
+            assert!(longest_hold(&rig.audit(0).targets) >= 198);
+        }
+        assert_eq!(report.episodes, 1);
+        assert!(rig.disabled(0), "window {window}");
+        assert_eq!(rig.audit(0).last_sent, Some(Command::disable(7)));
+    }
+}
+
+#[test]
+fn actions_of_a_chunk_older_than_max_chunk_age_are_held_not_executed() {
+    let mut cfg = config(1);
+    cfg.bridge.max_steps = None;
+    cfg.bridge.max_chunk_age_ms = 300;
+    let rate = 0.004;
+    let mut moving = ramp(POSE, rate);
+    // Chunks for steps 0, 3, …, 18, then silence; each covers 50 steps.
+    let policy = FakePolicy::new(Box::new(move |s| if s <= 20 { moving(s) } else { None }));
+    let (mut b, rig) = bridge(&cfg, policy, Pacing::RealTime);
+    assert_eq!(b.run().unwrap(), EndReason::WatchdogDisabled);
+    let r = b.report();
+    // Chunk 18 was observed at 600 ms: executed up to 900 ms (step 27),
+    // held from there until its last step (67, ending at 2266 ms).
+    assert!((270..=275).contains(&r.stale_ticks), "{r:?}");
+    let audit = rig.audit(0);
+    let max_j1 = audit.targets.iter().map(|t| t[0]).max().unwrap();
+    let unit = |step: f64| rad_to_joint_units(rate as f64 * step);
+    assert!(
+        (unit(26.0)..=unit(27.0) + 3).contains(&max_j1),
+        "J1 reached {max_j1}, step 27 is {}",
+        unit(27.0)
+    );
+    let held = &audit.targets[r.action_ticks as usize..];
+    assert!(held.len() > 300 && held.windows(2).all(|w| w[0] == w[1]));
+    // Stale actions do not feed the watchdog: 2 s after the last fresh one.
+    let silent = r.ticks - r.action_ticks;
+    assert!((398..=402).contains(&silent), "{silent} silent cycles");
+    assert!(rig.disabled(0));
+}
+
+#[test]
+fn a_stop_while_enabling_disables_without_any_motion() {
+    let cfg = config(2);
+    let policy = FakePolicy::new(constant(vec![0.1; 14]));
+    let seen = policy.seen.clone();
+    let (arms, rig) = rig(&cfg);
+    rig.stop_on_enable.store(true, Ordering::Relaxed);
+    let cams = open_cameras(&cfg.cameras).unwrap();
+    let mut b = Bridge::new(&cfg, arms, cams, policy, Pacing::RealTime, rig.stop.clone()).unwrap();
+    assert_eq!(b.run().unwrap(), EndReason::Stopped);
+    assert_eq!(b.report().end, Some(EndReason::Stopped));
+    assert_eq!(b.report().ticks, 0);
+    assert!(seen.lock().unwrap().is_empty(), "no session step may start");
+    let first = rig.audit(0);
+    assert_eq!(first.commands, 0, "a target was sent");
+    assert!(
+        first.enables_sent >= 1 && first.disables_sent >= 1,
+        "{first:?}"
+    );
+    assert_eq!(first.last_sent, Some(Command::disable(7)));
+    assert!(rig.disabled(0));
+    // The second arm was never enabled, so it is left alone.
+    let second = rig.audit(1);
+    assert_eq!(
+        (second.enables_sent, second.disables_sent, second.commands),
+        (0, 0, 0)
+    );
+}
+
+/// A camera that panics from step `at` on.
+struct PanickingCamera {
+    inner: super::camera::TestPattern,
+    at: u64,
+}
+
+impl super::camera::CameraSource for PanickingCamera {
+    fn name(&self) -> &str {
+        "cam_high"
+    }
+
+    fn grab(&mut self, step: u64) -> Result<image::RgbImage, super::camera::CameraError> {
+        assert!(step < self.at, "camera driver bug");
+        self.inner.grab(step)
+    }
+}
+
+/// Runs a bridge that panics, then drops it: the guard must hold and disable.
+fn panics_then_guard_disables(
+    cfg: &PiperConfig,
+    policy: FakePolicy,
+    cams: Vec<Box<dyn super::camera::CameraSource>>,
+) {
+    let (arms, rig) = rig(cfg);
+    let mut b = Bridge::new(cfg, arms, cams, policy, Pacing::RealTime, rig.stop.clone()).unwrap();
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| b.run()));
+    assert!(r.is_err(), "the run did not panic");
+    assert!(
+        !rig.disabled(0),
+        "still enabled: only the guard can disable it now"
+    );
+    let moving = rig.audit(0).commands;
+    drop(b);
+    let audit = rig.audit(0);
+    assert!(rig.disabled(0));
+    assert_eq!(audit.last_sent, Some(Command::disable(7)));
+    // stop_settle_ms = 200 at the 10 ms retry period: the measured pose, held.
+    assert_eq!(audit.commands, moving + 20);
+    let settle = &audit.targets[audit.targets.len() - 20..];
+    assert!(settle.windows(2).all(|w| w[0] == w[1]), "{settle:?}");
+    let here = rig.joints_units(0);
+    assert!(
+        (here[0] - settle[0][0]).abs() < 60,
+        "{here:?} vs {:?}",
+        settle[0]
+    );
+    assert!(
+        settle[0][0] > rad_to_joint_units(0.1),
+        "it was moving: {:?}",
+        settle[0]
+    );
+}
+
+#[test]
+fn a_panicking_camera_leaves_the_arm_held_then_disabled() {
+    let cfg = config(1);
+    let cam = PanickingCamera {
+        inner: super::camera::TestPattern::new("cam_high", 16, 12, 0),
+        at: 30,
+    };
+    let policy = FakePolicy::new(ramp(POSE, 0.01));
+    panics_then_guard_disables(&cfg, policy, vec![Box::new(cam)]);
+}
+
+#[test]
+fn a_panicking_policy_link_leaves_the_arm_held_then_disabled() {
+    let cfg = config(1);
+    let mut moving = ramp(POSE, 0.01);
+    let policy = FakePolicy::new(Box::new(move |s| {
+        assert!(s < 30, "policy link bug");
+        moving(s)
+    }));
+    let cams = open_cameras(&cfg.cameras).unwrap();
+    panics_then_guard_disables(&cfg, policy, cams);
 }

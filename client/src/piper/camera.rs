@@ -1,6 +1,7 @@
 //! Camera sources for the bridge: a trait that yields one RGB frame per
-//! observation step, and a synthetic test-pattern source (tests, `--sim`,
-//! bring-up without cameras). Real cameras plug in behind the same trait.
+//! observation step, a synthetic test-pattern source (tests, `--sim`,
+//! bring-up without cameras) and, with the `v4l2` feature, V4L2 devices
+//! (`piper::v4l2`).
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -15,6 +16,8 @@ pub enum CameraError {
     Grab { camera: String, reason: String },
     #[error("invalid camera config: {0}")]
     Invalid(String),
+    #[error("camera {camera}: {device} is a V4L2 camera, and this build has no V4L2 support (build fibvla-client with `--features v4l2`, on Linux)")]
+    NoV4l2 { camera: String, device: String },
 }
 
 /// One `[[camera]]` entry of the Piper config.
@@ -29,15 +32,91 @@ pub struct CameraConfig {
     pub width: u32,
     #[serde(default = "default_height")]
     pub height: u32,
+    /// Frame rate asked of a live camera (the newest frame is sent each step).
+    #[serde(default = "default_fps")]
+    pub fps: u32,
+    /// What to ask a V4L2 camera for; `auto`: MJPEG, else YUYV.
+    #[serde(default)]
+    pub pixel_format: PixelFormat,
 }
 
-/// Where a camera's frames come from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PixelFormat {
+    #[default]
+    Auto,
+    Mjpeg,
+    Yuyv,
+}
+
+/// Where a camera's frames come from. In TOML either a string,
+/// `"test-pattern"` or `"v4l2:/dev/video0"`, or a table,
+/// `{ kind = "test_pattern" }` or `{ kind = "v4l2", device = "/dev/video0" }`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "SourceSpec", into = "String")]
 pub enum SourceConfig {
     /// A gradient with a moving square (`synthetic::frame`), one per camera.
     #[default]
     TestPattern,
+    /// A V4L2 capture device (needs the `v4l2` feature).
+    V4l2 { device: String },
+}
+
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum SourceSpec {
+    Text(String),
+    Table(SourceTable),
+}
+
+#[derive(Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+enum SourceTable {
+    TestPattern,
+    V4l2 { device: String },
+}
+
+impl TryFrom<SourceSpec> for SourceConfig {
+    type Error = String;
+
+    fn try_from(s: SourceSpec) -> Result<Self, String> {
+        match s {
+            SourceSpec::Text(t) => t.parse(),
+            SourceSpec::Table(SourceTable::TestPattern) => Ok(Self::TestPattern),
+            SourceSpec::Table(SourceTable::V4l2 { device }) => format!("v4l2:{device}").parse(),
+        }
+    }
+}
+
+impl std::str::FromStr for SourceConfig {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.split_once(':') {
+            None if s == "test-pattern" => Ok(Self::TestPattern),
+            Some(("v4l2", dev)) if dev.starts_with('/') => Ok(Self::V4l2 {
+                device: dev.to_string(),
+            }),
+            _ => Err(format!(
+                "camera source {s:?}: expected \"test-pattern\" or \"v4l2:/dev/videoN\""
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for SourceConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::TestPattern => f.write_str("test-pattern"),
+            Self::V4l2 { device } => write!(f, "v4l2:{device}"),
+        }
+    }
+}
+
+impl From<SourceConfig> for String {
+    fn from(s: SourceConfig) -> Self {
+        s.to_string()
+    }
 }
 
 /// How frames travel to the server.
@@ -68,6 +147,9 @@ fn default_width() -> u32 {
 fn default_height() -> u32 {
     224
 }
+fn default_fps() -> u32 {
+    30
+}
 
 /// Largest accepted side; bigger frames only cost bandwidth (the server resizes).
 const MAX_SIDE: u32 = 4096;
@@ -79,6 +161,8 @@ impl CameraConfig {
             source: SourceConfig::TestPattern,
             width,
             height,
+            fps: default_fps(),
+            pixel_format: PixelFormat::Auto,
         }
     }
 
@@ -91,6 +175,15 @@ impl CameraConfig {
                 "camera {}: {}x{} must be within 1..={MAX_SIDE} per side",
                 self.name, self.width, self.height
             ));
+        }
+        if !(1..=240).contains(&self.fps) {
+            return Err(format!(
+                "camera {}: fps = {} must be in 1..=240",
+                self.name, self.fps
+            ));
+        }
+        if self.pixel_format == PixelFormat::Yuyv && !self.width.is_multiple_of(2) {
+            return Err(format!("camera {}: YUYV needs an even width", self.name));
         }
         Ok(())
     }
@@ -141,12 +234,37 @@ pub fn open_cameras(cfg: &[CameraConfig]) -> Result<Vec<Box<dyn CameraSource>>, 
         .map(|(i, c)| {
             c.validate().map_err(CameraError::Invalid)?;
             let seed = u32::try_from(i).unwrap_or(u32::MAX);
-            let cam: Box<dyn CameraSource> = match c.source {
+            let cam: Box<dyn CameraSource> = match &c.source {
                 SourceConfig::TestPattern => {
                     Box::new(TestPattern::new(&c.name, c.width, c.height, seed))
                 }
+                SourceConfig::V4l2 { device } => open_v4l2(c, device)?,
             };
             Ok(cam)
+        })
+        .collect()
+}
+
+#[cfg(all(feature = "v4l2", target_os = "linux"))]
+fn open_v4l2(c: &CameraConfig, device: &str) -> Result<Box<dyn CameraSource>, CameraError> {
+    Ok(Box::new(super::v4l2::V4l2Camera::open(c, device)?))
+}
+
+#[cfg(not(all(feature = "v4l2", target_os = "linux")))]
+fn open_v4l2(c: &CameraConfig, device: &str) -> Result<Box<dyn CameraSource>, CameraError> {
+    Err(CameraError::NoV4l2 {
+        camera: c.name.clone(),
+        device: device.to_string(),
+    })
+}
+
+/// Every camera of `cfg` with its source replaced by the test pattern
+/// (`fibvla-piper bridge --test-pattern`: bring-up without cameras).
+pub fn test_patterns(cfg: &[CameraConfig]) -> Vec<CameraConfig> {
+    cfg.iter()
+        .map(|c| CameraConfig {
+            source: SourceConfig::TestPattern,
+            ..c.clone()
         })
         .collect()
 }
@@ -192,6 +310,83 @@ mod tests {
         );
     }
 
+    #[derive(Deserialize)]
+    struct One {
+        camera: CameraConfig,
+    }
+
+    fn parse(toml_text: &str) -> Result<CameraConfig, String> {
+        toml::from_str::<One>(toml_text)
+            .map(|o| o.camera)
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn sources_parse_as_strings_or_tables() {
+        let v4l2 = SourceConfig::V4l2 {
+            device: "/dev/video4".into(),
+        };
+        let c = parse("[camera]\nname = \"c\"\nsource = \"v4l2:/dev/video4\"\nwidth = 640\nheight = 480\nfps = 15\npixel_format = \"yuyv\"\n").unwrap();
+        assert_eq!(c.source, v4l2);
+        assert_eq!(
+            (c.width, c.height, c.fps, c.pixel_format),
+            (640, 480, 15, PixelFormat::Yuyv)
+        );
+        let t = parse(
+            "[camera]\nname = \"c\"\nsource = { kind = \"v4l2\", device = \"/dev/video4\" }\n",
+        )
+        .unwrap();
+        assert_eq!(t.source, v4l2);
+        assert_eq!((t.fps, t.pixel_format), (30, PixelFormat::Auto));
+        for text in ["\"test-pattern\"", "{ kind = \"test_pattern\" }"] {
+            let c = parse(&format!("[camera]\nname = \"c\"\nsource = {text}\n")).unwrap();
+            assert_eq!(c.source, SourceConfig::TestPattern, "{text}");
+        }
+        assert_eq!(
+            parse("[camera]\nname = \"c\"\n").unwrap().source,
+            SourceConfig::TestPattern
+        );
+        for bad in [
+            "\"v4l2:video0\"",
+            "\"webcam\"",
+            "\"v4l2:\"",
+            "{ kind = \"v4l2\" }",
+            "{ kind = \"usb\" }",
+        ] {
+            assert!(
+                parse(&format!("[camera]\nname = \"c\"\nsource = {bad}\n")).is_err(),
+                "{bad}"
+            );
+        }
+        assert!(parse("[camera]\nname = \"c\"\npixel_format = \"h264\"\n").is_err());
+        // Written back as the string form.
+        assert_eq!(
+            toml::to_string(&c)
+                .unwrap()
+                .lines()
+                .find(|l| l.starts_with("source")),
+            Some("source = \"v4l2:/dev/video4\"")
+        );
+    }
+
+    #[test]
+    fn a_missing_v4l2_device_is_named_in_the_error() {
+        let mut c = CameraConfig::test_pattern("cam_wrist", 64, 48);
+        c.source = "v4l2:/dev/video-missing-9".parse().unwrap();
+        let msg = match open_cameras(&[c.clone()]) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("opened a missing camera"),
+        };
+        assert!(
+            msg.contains("/dev/video-missing-9") && msg.contains("cam_wrist"),
+            "{msg}"
+        );
+        let swapped = test_patterns(&[c]);
+        assert_eq!(swapped[0].source, SourceConfig::TestPattern);
+        assert_eq!(swapped[0].name, "cam_wrist");
+        assert!(open_cameras(&swapped).is_ok());
+    }
+
     #[test]
     fn bad_sizes_are_refused() {
         for (w, h) in [(0, 10), (10, 0), (5000, 10)] {
@@ -200,5 +395,8 @@ mod tests {
         }
         let unnamed = CameraConfig::test_pattern("", 8, 8);
         assert!(unnamed.validate().is_err());
+        let mut slow = CameraConfig::test_pattern("c", 8, 8);
+        slow.fps = 0;
+        assert!(slow.validate().is_err());
     }
 }

@@ -31,17 +31,42 @@ impl<B: CanBus, C: Clock> ArmGroup<B, C> {
         ARM_DOF * self.arms.len()
     }
 
-    /// Enables every arm; if one fails, the ones already enabled are disabled again.
+    /// Enables every arm; if one fails, every arm an enable was sent to is
+    /// disabled again.
     pub fn enable(&mut self) -> Result<(), ArmError> {
+        self.enable_until(&|| false).map(|_| ())
+    }
+
+    /// [`enable`](Self::enable) that gives up when `stop()` turns true:
+    /// `Ok(false)`, after disabling every arm an enable was sent to.
+    pub fn enable_until(&mut self, stop: &dyn Fn() -> bool) -> Result<bool, ArmError> {
         for i in 0..self.arms.len() {
-            if let Err(e) = self.arms[i].enable() {
-                for a in &mut self.arms[..i] {
-                    let _ = a.disable();
+            let r = self.arms[i].enable_until(stop);
+            if !matches!(r, Ok(true)) {
+                for a in self.arms.iter_mut().filter(|a| a.needs_disable()) {
+                    if let Err(e) = a.disable() {
+                        tracing::error!(arm = a.name(), error = %e, "disabling failed");
+                    }
                 }
-                return Err(e);
+                return r;
             }
         }
-        Ok(())
+        Ok(true)
+    }
+
+    /// Every arm's [`Arm::hold_here`], concatenated: a target to command
+    /// every cycle to stay where the arms are.
+    pub fn hold_here(&mut self) -> Result<Vec<f32>, ArmError> {
+        let mut v = Vec::with_capacity(self.state_dim());
+        for a in &mut self.arms {
+            v.extend_from_slice(&a.hold_here()?);
+        }
+        Ok(v)
+    }
+
+    /// [`Arm::request_hold`] on every arm.
+    pub fn request_hold(&mut self) {
+        self.arms.iter_mut().for_each(Arm::request_hold);
     }
 
     /// The arms' states concatenated in config order.

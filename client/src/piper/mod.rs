@@ -39,9 +39,13 @@ pub mod camera;
 pub mod clock;
 pub mod config;
 pub mod group;
+pub mod guard;
+pub mod pixfmt;
 pub mod policy_link;
 pub mod safety;
 pub mod sim;
+#[cfg(all(feature = "v4l2", target_os = "linux"))]
+pub mod v4l2;
 
 #[cfg(test)]
 mod arm_tests;
@@ -54,5 +58,6 @@ pub use bus::{BusError, CanBus};
 pub use clock::{Clock, SystemClock};
 pub use config::PiperConfig;
 pub use group::{connect, ArmGroup};
-pub use policy_link::{GrpcLink, GrpcSession, PolicyLink};
+pub use guard::ArmGuard;
+pub use policy_link::{GrpcLink, PolicyCheck, PolicyLink, ReconnectError};
 pub use safety::{SafetyFilter, Watchdog, WatchdogState};
