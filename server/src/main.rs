@@ -53,8 +53,7 @@ fn main() -> ExitCode {
         Command::MakeCheckpoint(a) => cli::model_tools::make(a),
         Command::Infer(a) => cli::model_tools::infer(a),
         Command::Train(a) => cli::train::run(a),
-        Command::Bench(cli::bench::BenchCommand::Model(a)) => cli::bench::model(a),
-        Command::Bench(cli::bench::BenchCommand::History(a)) => cli::bench::history(a),
+        Command::Bench(c) => cli::bench::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

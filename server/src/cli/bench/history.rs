@@ -1,158 +1,14 @@
-//! `fibvla bench`: measurements, never assertions. `model` times one
-//! inference per stage on a checkpoint (generated from a preset or given).
+//! `fibvla bench history`: the history machinery through the engine, per
+//! sampling scheme, caches on and off, configurations interleaved step by
+//! step so machine drift hits all alike.
 
-use anyhow::{Context, Result};
-use clap::{Args, Subcommand};
-use fibvla::imaging::PlanarImage;
-use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
-use fibvla::model::{Kernels, LoadedCheckpoint, PreparedRow, SlotInput};
+use super::{bench_checkpoint, environment, mean, median, moving_frame, print, stats, CAMERAS};
+use anyhow::Result;
+use clap::Args;
+use fibvla::model::make::Preset;
+use fibvla::model::{Kernels, LoadedCheckpoint};
 use serde_json::json;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::Instant;
-
-#[derive(Debug, Subcommand)]
-pub enum BenchCommand {
-    /// Per-stage latency of the model alone (vision, prefix, denoise).
-    Model(ModelArgs),
-    /// The history machinery through the engine: per-request preprocessing
-    /// work and time for each sampling scheme, caches on and off.
-    History(HistoryArgs),
-}
-
-#[derive(Debug, Args)]
-pub struct ModelArgs {
-    /// Generate a checkpoint of this size (ignored with --checkpoint).
-    #[arg(long, value_enum, default_value = "small")]
-    pub preset: Preset,
-    #[arg(long)]
-    pub checkpoint: Option<PathBuf>,
-    /// History preset of the generated checkpoint.
-    #[arg(long, default_value = "none")]
-    pub history: String,
-    #[arg(long, default_value_t = 20)]
-    pub iters: usize,
-    #[arg(long, default_value_t = 2)]
-    pub warmup: usize,
-    /// Rows per model call.
-    #[arg(long, default_value_t = 1)]
-    pub batch: usize,
-    /// Where generated checkpoints go (reused across runs).
-    #[arg(long, default_value = "target/bench-checkpoints")]
-    pub dir: PathBuf,
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Median and p90 of samples (ms).
-pub fn stats(samples: &[f64]) -> serde_json::Value {
-    let mut s = samples.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let q = |p: f64| s[((p * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
-    json!({"median_ms": q(0.5), "p90_ms": q(0.9), "n": s.len()})
-}
-
-/// A generated checkpoint for (preset, history), made once.
-pub fn bench_checkpoint(
-    dir: &std::path::Path,
-    preset: Preset,
-    history: &str,
-    cameras: &[&str],
-) -> Result<PathBuf> {
-    let path = dir.join(format!("{preset:?}-{history}-{}", cameras.join("+")).to_lowercase());
-    if !path.join("model.safetensors").exists() {
-        let mut opts = MakeOptions::new(preset, 0);
-        opts.history = super::model_tools::history_from_arg(history)?;
-        opts.cameras = cameras.iter().map(|c| c.to_string()).collect();
-        make_checkpoint(&opts, &path).with_context(|| format!("generating {}", path.display()))?;
-    }
-    Ok(path)
-}
-
-/// A request with every slot filled with a random-ish image.
-pub fn synthetic_row(ckpt: &LoadedCheckpoint, seed: u64) -> PreparedRow {
-    let spec = ckpt.model.spec();
-    let s = spec.image_size;
-    let noise = fibvla::model::flow::gaussian(seed, 3 * s * s);
-    let img = Arc::new(PlanarImage {
-        channels: 3,
-        height: s,
-        width: s,
-        data: noise
-            .iter()
-            .map(|v| (v * 0.2 + 0.5).clamp(0.0, 1.0))
-            .collect(),
-    });
-    let hindsight = Arc::new(PlanarImage {
-        channels: 3,
-        height: s,
-        width: s,
-        data: noise
-            .iter()
-            .map(|v| if *v > 1.0 { 1.0 } else { 0.0 })
-            .collect(),
-    });
-    let tokens = ckpt.tokenizer.as_ref().and_then(|t| {
-        t.encode("pick up the red block and put it in the bowl")
-            .ok()
-    });
-    PreparedRow {
-        slots: (0..spec.slot_count())
-            .map(|_| SlotInput::Image {
-                pixels: img.clone(),
-                hindsight: Some(hindsight.clone()),
-            })
-            .collect(),
-        tokens: tokens.unwrap_or_else(|| vec![2, 5, 6, 7]),
-        states: vec![vec![0.1; spec.state_dim]; spec.state_tokens],
-        noise: fibvla::model::flow::gaussian(seed + 1, spec.chunk * spec.action_pad),
-    }
-}
-
-pub fn model(args: ModelArgs) -> Result<()> {
-    let dir = match &args.checkpoint {
-        Some(d) => d.clone(),
-        None => bench_checkpoint(
-            &args.dir,
-            args.preset,
-            &args.history,
-            &["image", "wrist_image"],
-        )?,
-    };
-    let ckpt = LoadedCheckpoint::load(&dir, &candle_core::Device::Cpu, Kernels::Fast)?;
-    let rows: Vec<PreparedRow> = (0..args.batch)
-        .map(|i| synthetic_row(&ckpt, i as u64))
-        .collect();
-    let (mut vision, mut prefix, mut denoise, mut total) = (vec![], vec![], vec![], vec![]);
-    for i in 0..args.warmup + args.iters {
-        let t = Instant::now();
-        let (_, timing) = ckpt.model.sample_actions(&rows, None)?;
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        if i >= args.warmup {
-            vision.push(timing.vision_ms);
-            prefix.push(timing.prefix_ms);
-            denoise.push(timing.denoise_total_ms());
-            total.push(ms);
-        }
-    }
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
-    let out = json!({
-        "checkpoint": dir.display().to_string(),
-        "batch": args.batch,
-        "threads": threads,
-        "vision": stats(&vision),
-        "prefix": stats(&prefix),
-        "denoise": stats(&denoise),
-        "total": stats(&total),
-        "build": if cfg!(debug_assertions) { "debug" } else { "release" },
-    });
-    if args.json {
-        println!("{out}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    Ok(())
-}
 
 #[derive(Debug, Args)]
 pub struct HistoryArgs {
@@ -200,27 +56,6 @@ fn config_history(name: &str) -> Result<fibvla::model::HistoryConfig> {
     Ok(h)
 }
 
-/// A frame with a square that moves with the step, JPEG-encoded (what a
-/// camera client sends).
-fn moving_frame(step: u64, size: u32, camera: u32) -> Vec<u8> {
-    let side = (size / 5).max(1);
-    let span = size.saturating_sub(side).max(1);
-    let x0 = (step as u32 * 7 + camera * 31) % span;
-    let y0 = (step as u32 * 3 + camera * 17) % span;
-    let img = image::RgbImage::from_fn(size, size, |x, y| {
-        if (x0..x0 + side).contains(&x) && (y0..y0 + side).contains(&y) {
-            image::Rgb([230, 40, 40])
-        } else {
-            image::Rgb([(x * 255 / size) as u8, (y * 255 / size) as u8, 90])
-        }
-    });
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
-        .encode_image(&img)
-        .map(|_| out)
-        .unwrap_or_default()
-}
-
 /// One configuration under test: its engine, session and samples.
 struct Subject {
     config: String,
@@ -236,14 +71,6 @@ struct Subject {
     frames_reused: Vec<f64>,
     pairs_computed: Vec<f64>,
     pairs_reused: Vec<f64>,
-}
-
-fn mean(xs: &[f64]) -> f64 {
-    xs.iter().sum::<f64>() / xs.len().max(1) as f64
-}
-
-fn median(xs: &[f64]) -> Option<f64> {
-    stats(xs)["median_ms"].as_f64()
 }
 
 async fn subject(dir: &std::path::Path, config: &str, cache: bool) -> Result<Subject> {
@@ -324,22 +151,14 @@ async fn feed(s: &mut Subject, step: u64, frames: &[bytes::Bytes]) -> Result<()>
     Ok(())
 }
 
-pub fn history(args: HistoryArgs) -> Result<()> {
+pub fn run(args: HistoryArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     let mut subjects = Vec::new();
     for name in &args.configs {
         let history = config_history(name)?;
-        let dir = args
-            .dir
-            .join(format!("{:?}-bench-{name}", args.preset).to_lowercase());
-        if !dir.join("model.safetensors").exists() {
-            let mut opts = MakeOptions::new(args.preset, 0);
-            opts.history = history;
-            make_checkpoint(&opts, &dir)
-                .with_context(|| format!("generating {}", dir.display()))?;
-        }
+        let dir = bench_checkpoint(&args.dir, args.preset, &history, name, &CAMERAS)?;
         for cache in [true, false] {
             subjects.push(rt.block_on(subject(&dir, name, cache))?);
         }
@@ -399,20 +218,13 @@ pub fn history(args: HistoryArgs) -> Result<()> {
     for s in &subjects {
         s.engine.shutdown();
     }
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     let out = json!({
         "preset": format!("{:?}", args.preset).to_lowercase(),
         "steps": args.steps,
         "frame_size": args.frame_size,
         "cameras": 2,
-        "threads": threads,
-        "build": if cfg!(debug_assertions) { "debug" } else { "release" },
+        "environment": environment(),
         "results": results,
     });
-    if args.json {
-        println!("{out}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    Ok(())
+    print(&out, args.json)
 }

@@ -1,0 +1,184 @@
+//! `fibvla bench`: measurements, never assertions. One module per bench:
+//! `model` (the model alone), `history` (the history machinery through the
+//! engine), `serve` (transport round trips against a server in this
+//! process), `memory` (resident memory and bytes held per session). This
+//! module holds what they share: sample statistics, generated checkpoints
+//! and synthetic camera frames.
+
+mod clients;
+mod history;
+mod memory;
+mod model;
+mod serve;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
+use fibvla::model::HistoryConfig;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Per-stage latency of the model alone (vision, prefix, denoise).
+    Model(model::ModelArgs),
+    /// The history machinery through the engine: per-request preprocessing
+    /// work and time for each sampling scheme, caches on and off.
+    History(history::HistoryArgs),
+    /// Server overhead: round trips over gRPC, Zenoh and openpi against a
+    /// server in this process, minus the engine's own time; throughput and
+    /// batch sizes with batching on and off.
+    Serve(serve::ServeArgs),
+    /// Resident memory with idle and active sessions, and bytes held per
+    /// session against the retention rule's prediction.
+    Memory(memory::MemoryArgs),
+}
+
+pub fn run(command: BenchCommand) -> Result<()> {
+    match command {
+        BenchCommand::Model(a) => model::run(a),
+        BenchCommand::History(a) => history::run(a),
+        BenchCommand::Serve(a) => serve::run(a),
+        BenchCommand::Memory(a) => memory::run(a),
+    }
+}
+
+/// Nearest-rank percentile (`p` in 0..=1) of ascending samples.
+pub fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let rank = (p * sorted.len() as f64).ceil() as usize;
+    Some(sorted[rank.clamp(1, sorted.len()) - 1])
+}
+
+/// Median, p90, p99 and mean of samples (ms).
+pub fn stats(samples: &[f64]) -> serde_json::Value {
+    let mut s = samples.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let mean = (!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64);
+    json!({
+        "median_ms": percentile(&s, 0.5),
+        "p90_ms": percentile(&s, 0.9),
+        "p99_ms": percentile(&s, 0.99),
+        "mean_ms": mean,
+        "n": s.len(),
+    })
+}
+
+pub fn median(xs: &[f64]) -> Option<f64> {
+    let mut s = xs.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    percentile(&s, 0.5)
+}
+
+pub fn mean(xs: &[f64]) -> f64 {
+    xs.iter().sum::<f64>() / xs.len().max(1) as f64
+}
+
+/// Threads and build, recorded with every result.
+pub fn environment() -> serde_json::Value {
+    json!({
+        "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+        "build": if cfg!(debug_assertions) { "debug" } else { "release" },
+        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    })
+}
+
+pub fn print(out: &serde_json::Value, compact: bool) -> Result<()> {
+    if compact {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(out)?);
+    }
+    Ok(())
+}
+
+/// A generated checkpoint of `preset` with `history`, made once under
+/// `dir/<preset>-<name>-<cameras>` and reused by later runs.
+pub fn bench_checkpoint(
+    dir: &Path,
+    preset: Preset,
+    history: &HistoryConfig,
+    name: &str,
+    cameras: &[&str],
+) -> Result<PathBuf> {
+    // A history given as a file path still makes one flat directory name.
+    let name: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let path = dir.join(format!("{preset:?}-{name}-{}", cameras.join("+")).to_lowercase());
+    if !path.join("model.safetensors").exists() {
+        let mut opts = MakeOptions::new(preset, 0);
+        opts.history = history.clone();
+        opts.cameras = cameras.iter().map(|c| c.to_string()).collect();
+        make_checkpoint(&opts, &path).with_context(|| format!("generating {}", path.display()))?;
+    }
+    Ok(path)
+}
+
+/// The cameras of every generated bench checkpoint (LIBERO's).
+pub const CAMERAS: [&str; 2] = ["image", "wrist_image"];
+
+/// A frame with a square that moves with the step: row-major RGB, 8 bits
+/// per channel (what a camera produces).
+pub fn moving_rgb(step: u64, size: u32, camera: u32) -> image::RgbImage {
+    let side = (size / 5).max(1);
+    let span = size.saturating_sub(side).max(1);
+    let x0 = (step as u32 * 7 + camera * 31) % span;
+    let y0 = (step as u32 * 3 + camera * 17) % span;
+    image::RgbImage::from_fn(size, size, |x, y| {
+        if (x0..x0 + side).contains(&x) && (y0..y0 + side).contains(&y) {
+            image::Rgb([230, 40, 40])
+        } else {
+            image::Rgb([(x * 255 / size) as u8, (y * 255 / size) as u8, 90])
+        }
+    })
+}
+
+/// The moving frame, JPEG-encoded (what a camera client usually sends).
+pub fn moving_frame(step: u64, size: u32, camera: u32) -> Vec<u8> {
+    let img = moving_rgb(step, size, camera);
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+        .encode_image(&img)
+        .map(|_| out)
+        .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let s: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&s, 0.5), Some(50.0));
+        assert_eq!(percentile(&s, 0.99), Some(99.0));
+        assert_eq!(percentile(&s, 1.0), Some(100.0));
+        assert_eq!(percentile(&s, 0.0), Some(1.0));
+        assert_eq!(percentile(&[7.0], 0.99), Some(7.0));
+        assert_eq!(percentile(&[], 0.5), None);
+        // Ten samples: p99 is the largest, the median the fifth.
+        let t: Vec<f64> = (1..=10).map(f64::from).collect();
+        assert_eq!(percentile(&t, 0.99), Some(10.0));
+        assert_eq!(percentile(&t, 0.5), Some(5.0));
+    }
+
+    #[test]
+    fn stats_sorts_and_summarises() {
+        let v = stats(&[3.0, 1.0, 2.0, 10.0]);
+        assert_eq!(v["median_ms"], 2.0);
+        assert_eq!(v["p99_ms"], 10.0);
+        assert_eq!(v["mean_ms"], 4.0);
+        assert_eq!(v["n"], 4);
+        assert!(stats(&[])["median_ms"].is_null());
+    }
+}
