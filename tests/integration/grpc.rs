@@ -9,13 +9,13 @@ use fibvla_tests::{repo_root, run_python, TestServer};
 use std::time::Duration;
 use tonic::Code;
 
-async fn client(url: &str) -> PolicyClient {
+pub(crate) async fn client(url: &str) -> PolicyClient {
     PolicyClient::connect(url, ConnectOptions::default())
         .await
         .expect("connect")
 }
 
-async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session {
+pub(crate) async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session {
     c.open_session(pb::OpenSessionRequest {
         instruction: instruction.into(),
         seed: Some(1),
@@ -25,7 +25,7 @@ async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session
     .expect("open session")
 }
 
-fn obs(s: &fibvla_client::Session, step: u64) -> pb::Observation {
+pub(crate) fn obs(s: &fibvla_client::Session, step: u64) -> pb::Observation {
     observation(
         &s.id,
         step,
@@ -174,14 +174,14 @@ async fn concurrent_sessions_stay_independent() {
 }
 
 /// One bad observation: the code and a field named in the message.
-struct Bad {
-    name: &'static str,
-    code: Code,
-    mentions: &'static str,
-    make: fn(&fibvla_client::Session, u64) -> pb::Observation,
+pub(crate) struct Bad {
+    pub(crate) name: &'static str,
+    pub(crate) code: Code,
+    pub(crate) mentions: &'static str,
+    pub(crate) make: fn(&fibvla_client::Session, u64) -> pb::Observation,
 }
 
-fn bad_inputs() -> Vec<Bad> {
+pub(crate) fn bad_inputs() -> Vec<Bad> {
     fn img(o: &mut pb::Observation) -> &mut pb::Image {
         &mut o.images[0]
     }

@@ -23,7 +23,7 @@ const SIDE: u32 = 224;
 const CAMERAS: [&str; 2] = ["image", "wrist_image"];
 
 /// Runs a `tests/python/openpi_*.py` script; returns its JSON line.
-async fn python(script: &str, args: Vec<String>) -> Value {
+pub(crate) async fn python(script: &str, args: Vec<String>) -> Value {
     let script = repo_root().join("tests/python").join(script);
     let out = tokio::task::spawn_blocking(move || {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -172,7 +172,7 @@ fn assert_same_actions(got: &[Vec<f32>], want: &[Vec<f32>]) {
 
 /// Waits until the engine holds no openpi session (connections close
 /// theirs when the socket ends, a moment after the client returns).
-async fn no_openpi_sessions_left(engine: &Engine) {
+pub(crate) async fn no_openpi_sessions_left(engine: &Engine) {
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {
         let left: Vec<String> = engine
@@ -192,7 +192,7 @@ async fn no_openpi_sessions_left(engine: &Engine) {
     }
 }
 
-fn host_port(ws_url: &str) -> String {
+pub(crate) fn host_port(ws_url: &str) -> String {
     ws_url.trim_start_matches("ws://").to_string()
 }
 
@@ -313,6 +313,67 @@ async fn openpi_aloha_preset_nested_chw_images_and_default_prompt() {
     server.stop().await;
 }
 
+/// tests/python/openpi_errors.py's cases → what each error text must
+/// contain (after `invalid_argument: `).
+pub(crate) const ERROR_CASES: [(&str, &str); 14] = [
+    (
+        "malformed_msgpack",
+        "the observation is not valid msgpack: byte 0: 0xc1",
+    ),
+    (
+        "truncated_msgpack",
+        "the observation is not valid msgpack: truncated",
+    ),
+    (
+        "not_a_map",
+        "the observation must be a msgpack map (a dict), got array",
+    ),
+    (
+        "text_frame",
+        "expected a binary msgpack frame, got a text frame",
+    ),
+    (
+        "image_2d",
+        "observation/image: image of shape [224, 224] and dtype \"|u1\"",
+    ),
+    (
+        "image_int64",
+        "observation/image: image of shape [224, 224, 3] and dtype \"<i8\"",
+    ),
+    (
+        "image_not_array",
+        "observation/image: expected an image ndarray",
+    ),
+    (
+        "no_images",
+        "observation: no camera image: expected [\"observation/image\"",
+    ),
+    (
+        "missing_state",
+        "observation/state: missing (the model takes 8 state values)",
+    ),
+    (
+        "state_length",
+        "observation/state: 5 values, the model takes 8",
+    ),
+    (
+        "state_nan",
+        "observation/state[2]: NaN is not a finite number",
+    ),
+    (
+        "prompt_not_str",
+        "prompt: expected a string, got msgpack int",
+    ),
+    (
+        "camera_dropped",
+        "observation/wrist_image: missing; this connection's first",
+    ),
+    (
+        "camera_added",
+        "observation/wrist_image: not in this connection's first observation",
+    ),
+];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openpi_bad_input_gets_a_text_frame_then_close_1011() {
     let server = TestServer::tiny("fibvla").await;
@@ -321,66 +382,7 @@ async fn openpi_bad_input_gets_a_text_frame_then_close_1011() {
         vec!["--url".into(), server.openpi_url.clone()],
     )
     .await;
-    // case → what the error text must contain.
-    let expected = [
-        (
-            "malformed_msgpack",
-            "the observation is not valid msgpack: byte 0: 0xc1",
-        ),
-        (
-            "truncated_msgpack",
-            "the observation is not valid msgpack: truncated",
-        ),
-        (
-            "not_a_map",
-            "the observation must be a msgpack map (a dict), got array",
-        ),
-        (
-            "text_frame",
-            "expected a binary msgpack frame, got a text frame",
-        ),
-        (
-            "image_2d",
-            "observation/image: image of shape [224, 224] and dtype \"|u1\"",
-        ),
-        (
-            "image_int64",
-            "observation/image: image of shape [224, 224, 3] and dtype \"<i8\"",
-        ),
-        (
-            "image_not_array",
-            "observation/image: expected an image ndarray",
-        ),
-        (
-            "no_images",
-            "observation: no camera image: expected [\"observation/image\"",
-        ),
-        (
-            "missing_state",
-            "observation/state: missing (the model takes 8 state values)",
-        ),
-        (
-            "state_length",
-            "observation/state: 5 values, the model takes 8",
-        ),
-        (
-            "state_nan",
-            "observation/state[2]: NaN is not a finite number",
-        ),
-        (
-            "prompt_not_str",
-            "prompt: expected a string, got msgpack int",
-        ),
-        (
-            "camera_dropped",
-            "observation/wrist_image: missing; this connection's first",
-        ),
-        (
-            "camera_added",
-            "observation/wrist_image: not in this connection's first observation",
-        ),
-    ];
-    for (case, mentions) in expected {
+    for (case, mentions) in ERROR_CASES {
         let r = &v[case];
         let text = r["text"].as_str().unwrap_or_else(|| panic!("{case}: {r}"));
         eprintln!("{case}: {text}");
@@ -405,7 +407,7 @@ async fn openpi_bad_input_gets_a_text_frame_then_close_1011() {
     let metrics = server.engine().metrics().render();
     assert_eq!(
         openpi_requests(&metrics, "invalid_argument"),
-        expected.len() as u64
+        ERROR_CASES.len() as u64
     );
     // pipelined 2, after_errors 1, one good first observation per camera case.
     assert_eq!(openpi_requests(&metrics, "ok"), 5);
@@ -425,22 +427,22 @@ fn openpi_requests(metrics: &str, code: &str) -> u64 {
 /// A bare RFC 6455 client on a TCP stream, enough to see the server's
 /// answers byte for byte (status line, opcodes, FIN bits, close codes)
 /// without a websocket library in this crate.
-struct RawWs {
+pub(crate) struct RawWs {
     stream: tokio::net::TcpStream,
     /// Bytes read but not consumed yet.
     buf: Vec<u8>,
 }
 
-const FIN: u8 = 0x80;
-const OP_TEXT: u8 = 0x1;
-const OP_BINARY: u8 = 0x2;
-const OP_CLOSE: u8 = 0x8;
+pub(crate) const FIN: u8 = 0x80;
+pub(crate) const OP_TEXT: u8 = 0x1;
+pub(crate) const OP_BINARY: u8 = 0x2;
+pub(crate) const OP_CLOSE: u8 = 0x8;
 const IO_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl RawWs {
     /// Sends an upgrade request with `extra` header lines; returns the
     /// status code, the body (for refusals) and the connection.
-    async fn connect(addr: &str, extra: &str) -> (u16, String, Self) {
+    pub(crate) async fn connect(addr: &str, extra: &str) -> (u16, String, Self) {
         let stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
         let mut ws = Self {
             stream,
@@ -503,7 +505,7 @@ impl RawWs {
     }
 
     /// The next frame: (first header byte = FIN/RSV/opcode, payload).
-    async fn frame(&mut self) -> (u8, Vec<u8>) {
+    pub(crate) async fn frame(&mut self) -> (u8, Vec<u8>) {
         let h = self.take(2).await;
         assert_eq!(h[1] & 0x80, 0, "server frames must not be masked");
         let len = match h[1] & 0x7f {
@@ -514,18 +516,28 @@ impl RawWs {
         (h[0], self.take(len).await)
     }
 
-    /// Sends one masked frame with FIN set (short payloads only).
-    async fn send(&mut self, opcode: u8, payload: &[u8]) {
-        assert!(payload.len() < 126);
+    /// Sends one masked frame with FIN set.
+    pub(crate) async fn send(&mut self, opcode: u8, payload: &[u8]) {
         let mask = [0x37u8, 0xfa, 0x21, 0x3d];
-        let mut f = vec![FIN | opcode, 0x80 | payload.len() as u8];
+        let mut f = vec![FIN | opcode];
+        match payload.len() {
+            n if n < 126 => f.push(0x80 | n as u8),
+            n if n <= 0xffff => {
+                f.push(0x80 | 126);
+                f.extend_from_slice(&(n as u16).to_be_bytes());
+            }
+            n => {
+                f.push(0x80 | 127);
+                f.extend_from_slice(&(n as u64).to_be_bytes());
+            }
+        }
         f.extend_from_slice(&mask);
         f.extend(payload.iter().enumerate().map(|(i, b)| b ^ mask[i % 4]));
         self.stream.write_all(&f).await.expect("send frame");
     }
 
     /// The close frame's (code, reason); answers it, as RFC 6455 asks.
-    async fn expect_close(&mut self) -> (u16, String) {
+    pub(crate) async fn expect_close(&mut self) -> (u16, String) {
         let (h, payload) = self.frame().await;
         assert_eq!(h, FIN | OP_CLOSE, "expected a close frame, got {payload:?}");
         self.send(OP_CLOSE, &payload[..2]).await;
@@ -535,7 +547,7 @@ impl RawWs {
 
     /// The metadata frame the server sends first: one binary frame holding
     /// a msgpack map.
-    async fn expect_metadata(&mut self) -> Vec<u8> {
+    pub(crate) async fn expect_metadata(&mut self) -> Vec<u8> {
         let (h, payload) = self.frame().await;
         assert_eq!(h, FIN | OP_BINARY, "metadata must be one binary frame");
         assert!(

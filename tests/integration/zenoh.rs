@@ -18,16 +18,16 @@ use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
-const PREFIX: &str = "fibvla";
-const WAIT: Duration = Duration::from_secs(60);
-type Sub = Subscriber<FifoChannelHandler<Sample>>;
+pub(crate) const PREFIX: &str = "fibvla";
+pub(crate) const WAIT: Duration = Duration::from_secs(60);
+pub(crate) type Sub = Subscriber<FifoChannelHandler<Sample>>;
 
-fn key(session: &str, op: &str) -> String {
+pub(crate) fn key(session: &str, op: &str) -> String {
     format!("{PREFIX}/{session}/{op}")
 }
 
 /// A plain zenoh peer (no router) connected to the server over loopback.
-async fn peer(endpoint: &str) -> zenoh::Session {
+pub(crate) async fn peer(endpoint: &str) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     for (k, v) in [
         ("mode", r#""peer""#.to_string()),
@@ -43,7 +43,7 @@ async fn peer(endpoint: &str) -> zenoh::Session {
 
 /// One query; the single reply's payload, or its `ErrorReply`. Also
 /// checks that exactly one reply came and that it is labelled `expect`.
-async fn get(
+pub(crate) async fn get(
     z: &zenoh::Session,
     key: &str,
     payload: Option<Vec<u8>>,
@@ -86,11 +86,11 @@ async fn get(
     }
 }
 
-fn decode<M: Message + Default>(bytes: Vec<u8>) -> M {
+pub(crate) fn decode<M: Message + Default>(bytes: Vec<u8>) -> M {
     M::decode(bytes.as_slice()).expect("a protobuf reply")
 }
 
-async fn info(z: &zenoh::Session) -> pb::PolicyInfo {
+pub(crate) async fn info(z: &zenoh::Session) -> pb::PolicyInfo {
     let key = format!("{PREFIX}/info");
     decode(
         get(z, &key, None, None, "fibvla.v1.PolicyInfo")
@@ -99,7 +99,7 @@ async fn info(z: &zenoh::Session) -> pb::PolicyInfo {
     )
 }
 
-async fn open(
+pub(crate) async fn open(
     z: &zenoh::Session,
     session: &str,
     req: pb::OpenSessionRequest,
@@ -116,7 +116,7 @@ async fn open(
     .map(decode)
 }
 
-fn seeded(instruction: &str) -> pb::OpenSessionRequest {
+pub(crate) fn seeded(instruction: &str) -> pb::OpenSessionRequest {
     pb::OpenSessionRequest {
         instruction: instruction.into(),
         seed: Some(1),
@@ -124,7 +124,7 @@ fn seeded(instruction: &str) -> pb::OpenSessionRequest {
     }
 }
 
-async fn infer(
+pub(crate) async fn infer(
     z: &zenoh::Session,
     session: &str,
     o: &pb::Observation,
@@ -140,19 +140,19 @@ async fn infer(
     .map(decode)
 }
 
-fn obs(session: &str, step: u64) -> pb::Observation {
+pub(crate) fn obs(session: &str, step: u64) -> pb::Observation {
     let cameras = ["image".to_string(), "wrist_image".to_string()];
     observation(session, step, &cameras, 8, (64, 48), ImageEncoding::Jpeg)
 }
 
-async fn subscribe(z: &zenoh::Session, session: &str, op: &str) -> Sub {
+pub(crate) async fn subscribe(z: &zenoh::Session, session: &str, op: &str) -> Sub {
     z.declare_subscriber(key(session, op))
         .await
         .expect("subscriber")
 }
 
 /// The next sample on `sub` within `wait`, decoded; None on timeout.
-async fn next<M: Message + Default>(sub: &Sub, wait: Duration) -> Option<(M, String)> {
+pub(crate) async fn next<M: Message + Default>(sub: &Sub, wait: Duration) -> Option<(M, String)> {
     let s = tokio::time::timeout(wait, sub.recv_async())
         .await
         .ok()?
@@ -162,7 +162,7 @@ async fn next<M: Message + Default>(sub: &Sub, wait: Duration) -> Option<(M, Str
 }
 
 /// Publishes `o` on the session's `/obs` key, reliably (Block).
-async fn put(
+pub(crate) async fn put(
     z: &zenoh::Session,
     session: &str,
     payload: Vec<u8>,
@@ -179,7 +179,7 @@ async fn put(
     p.await.expect("put");
 }
 
-fn protobuf() -> Encoding {
+pub(crate) fn protobuf() -> Encoding {
     Encoding::APPLICATION_PROTOBUF.with_schema("fibvla.v1.Observation")
 }
 
@@ -477,16 +477,16 @@ async fn queryables_info_open_infer_reset_close() {
 
 /// One bad observation streamed on `/obs`: the code, what the message
 /// names, and the step the `ErrorReply` carries.
-struct Bad {
-    name: &'static str,
-    code: &'static str,
-    mentions: &'static str,
-    step: u64,
-    payload: Vec<u8>,
-    encoding: Encoding,
+pub(crate) struct Bad {
+    pub(crate) name: &'static str,
+    pub(crate) code: &'static str,
+    pub(crate) mentions: &'static str,
+    pub(crate) step: u64,
+    pub(crate) payload: Vec<u8>,
+    pub(crate) encoding: Encoding,
 }
 
-fn bad_inputs(s: &str, step: u64) -> Vec<Bad> {
+pub(crate) fn bad_inputs(s: &str, step: u64) -> Vec<Bad> {
     let mut nan = obs(s, step);
     nan.state[2] = f32::NAN;
     let mut missing = obs(s, step);

@@ -301,6 +301,7 @@ async fn ingest(
         Err((e, step)) => return Some(Outgoing::Error(e, step)),
     };
     let step = obs.step;
+    let mut opened = false;
     if std::mem::take(first) && !shared.engine.has_session(session) {
         let open = OpenSession {
             instruction: obs.prompt.clone().unwrap_or_default(),
@@ -309,11 +310,13 @@ async fn ingest(
             ..OpenSession::default()
         };
         // Losing a race with `/open` is fine.
-        if let Err(e) = shared.engine.open_session(open).await {
-            if !shared.engine.has_session(session) {
+        match shared.engine.open_session(open).await {
+            Ok(_) => opened = true,
+            Err(e) if !shared.engine.has_session(session) => {
                 *first = true;
                 return Some(Outgoing::Error(e.into(), step));
             }
+            Err(_) => {}
         }
     }
     match shared.engine.observe(obs, false).await {
@@ -322,7 +325,15 @@ async fn ingest(
             shared.record(None, None);
             None
         }
-        Err(e) => Some(Outgoing::Error(e.into(), step)),
+        Err(e) => {
+            // A refused observation changes nothing: not even the session
+            // its arrival opened (it would linger until the TTL).
+            if opened {
+                let _ = shared.engine.close_session(session);
+                *first = true;
+            }
+            Some(Outgoing::Error(e.into(), step))
+        }
     }
 }
 
