@@ -4,4 +4,6 @@ mod grpc;
 mod http;
 mod openpi;
 mod piper;
+mod reliability;
+mod tls;
 mod zenoh;
