@@ -4,40 +4,11 @@ observation, and prints one JSON line with what it saw."""
 
 import argparse
 import json
-import pathlib
-import sys
-import tempfile
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-from grpc_tools import protoc
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-
-
-def stubs():
-    out = tempfile.mkdtemp(prefix="fibvla-grpc-")
-    proto_dir = ROOT / "proto"
-    rc = protoc.main(["protoc", f"-I{proto_dir}", f"--python_out={out}", f"--grpc_python_out={out}", str(proto_dir / "fibvla/v1/policy.proto")])
-    if rc != 0:
-        sys.exit(f"protoc failed ({rc})")
-    sys.path.insert(0, out)
-    from fibvla.v1 import policy_pb2, policy_pb2_grpc  # noqa: E402
-
-    return policy_pb2, policy_pb2_grpc
-
-
-def observation(pb, session, info, step):
-    w, h = 40, 30
-    pixels = bytearray(w * h * 3)
-    x0 = (step * 2) % (w - 6)
-    for y in range(10, 16):
-        for x in range(x0, x0 + 6):
-            i = (y * w + x) * 3
-            pixels[i : i + 3] = b"\xe0\xc0\x30"
-    images = [pb.Image(camera=c, width=w, height=h, raw_rgb=bytes(pixels)) for c in info.cameras]
-    return pb.Observation(session_id=session, step=step, images=images, state=[0.1 * step] * info.state_dim)
+from peer_common import compile_proto, observation
 
 
 def main():
@@ -45,7 +16,7 @@ def main():
     ap.add_argument("--server", required=True)
     ap.add_argument("--steps", type=int, default=30)
     args = ap.parse_args()
-    pb, pb_grpc = stubs()
+    pb, pb_grpc = compile_proto(grpc=True)
     channel = grpc.insecure_channel(args.server)
     grpc.channel_ready_future(channel).result(timeout=30)
 

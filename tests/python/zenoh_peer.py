@@ -7,42 +7,12 @@ prints one JSON line with what it saw."""
 
 import argparse
 import json
-import pathlib
 import queue
 import sys
-import tempfile
 import time
 
 import zenoh
-from grpc_tools import protoc
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-
-
-def messages():
-    out = tempfile.mkdtemp(prefix="fibvla-zenoh-")
-    proto_dir = ROOT / "proto"
-    rc = protoc.main(["protoc", f"-I{proto_dir}", f"--python_out={out}", str(proto_dir / "fibvla/v1/policy.proto")])
-    if rc != 0:
-        sys.exit(f"protoc failed ({rc})")
-    sys.path.insert(0, out)
-    from fibvla.v1 import policy_pb2  # noqa: E402
-
-    return policy_pb2
-
-
-def observation(pb, session, info, step):
-    # The same frames as tests/python/grpc_peer.py (and python_observation
-    # in tests/integration/zenoh.rs): a block moving 2 px per step.
-    w, h = 40, 30
-    pixels = bytearray(w * h * 3)
-    x0 = (step * 2) % (w - 6)
-    for y in range(10, 16):
-        for x in range(x0, x0 + 6):
-            i = (y * w + x) * 3
-            pixels[i : i + 3] = b"\xe0\xc0\x30"
-    images = [pb.Image(camera=c, width=w, height=h, raw_rgb=bytes(pixels)) for c in info.cameras]
-    return pb.Observation(session_id=session, step=step, images=images, state=[0.1 * step] * info.state_dim)
+from peer_common import compile_proto, observation
 
 
 def main():
@@ -53,7 +23,7 @@ def main():
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args()
-    pb = messages()
+    pb = compile_proto(grpc=False)
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
