@@ -76,8 +76,11 @@ tail -n 2 "$work/setup-sims.log"
 PY="$root/.venv-sims/bin/python"
 [ -x "$PY" ] || fail ".venv-sims/bin/python missing after scripts/setup-sims.sh"
 
-say "build: cargo build --locked -p fibvla --bin fibvla"
-run cargo build --locked -p fibvla --bin fibvla || fail "cargo build -p fibvla --bin fibvla"
+# The same package set as scripts/smoke-train.sh: another set unifies other
+# dependency features and rebuilds candle & co. (12 min on 2 cores).
+say "build: cargo build --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim"
+run cargo build --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim \
+  || fail "cargo build -p fibvla --bin fibvla"
 bin="$root/target/debug/fibvla"
 
 say "checkpoint: tiny, LIBERO-shaped (state 8, action 7, cameras image,wrist_image, history fibvla)"

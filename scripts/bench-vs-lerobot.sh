@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Candle vs LeRobot PyTorch on the same `small` pi0 weights, CPU, same
+# thread count, interleaved round by round so machine drift hits both.
+# Prints one JSON object: per-round medians of both and their ratio.
+#
+#   scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
+#
+# Needs the reference virtualenv (tests/reference/setup.sh) and a built
+# `fibvla` (FIBVLA_BIN, default target/release/fibvla if present, else
+# target/debug/fibvla).
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+rounds="${1:-5}" iters="${2:-5}" threads="${3:-2}"
+bin="${FIBVLA_BIN:-}"
+if [ -z "$bin" ]; then
+  bin=target/release/fibvla
+  [ -x "$bin" ] || bin=target/debug/fibvla
+fi
+py=.venv-ref/bin/python
+[ -x "$py" ] || { echo "bench-vs-lerobot: run tests/reference/setup.sh first" >&2; exit 1; }
+# Plain pi0 (LeRobot has no FibVLA history), LeRobot layout + dims.json.
+ckpt=target/bench-checkpoints/vs-lerobot-small-pi0
+[ -f "$ckpt/model.safetensors" ] || "$bin" make-checkpoint --preset small \
+  --cameras image,wrist_image --out "$ckpt" >/dev/null
+out="$(mktemp)"
+for r in $(seq "$rounds"); do
+  RAYON_NUM_THREADS="$threads" "$bin" bench model --checkpoint "$ckpt" \
+    --iters "$iters" --warmup 1 --json | sed "s/^/candle $r /" >>"$out"
+  "$py" tests/reference/bench_lerobot.py "$ckpt" --threads "$threads" \
+    --iters "$iters" --warmup 1 2>/dev/null | tail -1 | sed "s/^/lerobot $r /" >>"$out"
+done
+"$py" - "$out" "$bin" "$threads" <<'PY'
+import json, statistics, sys
+rows = [l.split(" ", 2) for l in open(sys.argv[1]) if l.strip()]
+candle = {int(r): json.loads(j) for k, r, j in rows if k == "candle"}
+torch = {int(r): json.loads(j) for k, r, j in rows if k == "lerobot"}
+per_round = []
+for r in sorted(candle):
+    c, t = candle[r]["total"]["median_ms"], torch[r]["median_ms"]
+    per_round.append({"round": r, "candle_ms": c, "lerobot_ms": t, "ratio": c / t,
+                      "candle_stages_ms": {s: candle[r][s]["median_ms"] for s in ("vision", "prefix", "denoise")}})
+print(json.dumps({
+    "threads": int(sys.argv[3]),
+    "fibvla_build": candle[1]["environment"]["build"],
+    "torch": torch[1]["torch"], "lerobot": torch[1]["lerobot"],
+    "checkpoint": candle[1]["checkpoint"],
+    "candle_median_ms": statistics.median(p["candle_ms"] for p in per_round),
+    "lerobot_median_ms": statistics.median(p["lerobot_ms"] for p in per_round),
+    "ratio_candle_over_lerobot": statistics.median(p["ratio"] for p in per_round),
+    "rounds": per_round,
+}, indent=1))
+PY
+rm -f "$out"
