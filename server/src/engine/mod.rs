@@ -77,9 +77,9 @@ impl EngineConfig {
         if self.max_batch == 0 || self.queue_capacity == 0 {
             return Err("engine.max_batch and engine.queue_capacity must be >= 1".into());
         }
-        if !(self.batch_wait_ms.is_finite() && self.batch_wait_ms >= 0.0)
-            || !(self.session_ttl_s.is_finite() && self.session_ttl_s > 0.0)
-        {
+        let wait_ok = self.batch_wait_ms.is_finite() && self.batch_wait_ms >= 0.0;
+        let ttl_ok = self.session_ttl_s.is_finite() && self.session_ttl_s > 0.0;
+        if !(wait_ok && ttl_ok) {
             return Err("engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0".into());
         }
         Ok(())
@@ -547,9 +547,9 @@ impl Engine {
         let handle = self.session(id)?;
         let img = handle.lock().await.hindsight(slot);
         let img = img.ok_or_else(|| EngineError::NotFound(format!("session {id:?} has no hindsight image for camera {camera:?} yet (no request with history so far)")))?;
-        Ok(tokio::task::spawn_blocking(move || encode_png(&img))
+        tokio::task::spawn_blocking(move || encode_png(&img))
             .await
-            .map_err(|e| EngineError::Internal(e.to_string()))?)
+            .map_err(|e| EngineError::Internal(e.to_string()))
     }
 
     /// Stops taking requests; queued work still completes.

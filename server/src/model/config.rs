@@ -156,14 +156,14 @@ impl ModelDims {
         check(
             vis.hidden_size > 0
                 && vis.num_attention_heads > 0
-                && vis.hidden_size % vis.num_attention_heads == 0,
+                && vis.hidden_size.is_multiple_of(vis.num_attention_heads),
             format!(
                 "vision.hidden_size {} must be a positive multiple of num_attention_heads {}",
                 vis.hidden_size, vis.num_attention_heads
             ),
         )?;
         check(
-            vis.patch_size > 0 && self.image_size % vis.patch_size == 0,
+            vis.patch_size > 0 && self.image_size.is_multiple_of(vis.patch_size),
             format!(
                 "image_size {} must be a multiple of patch_size {}",
                 self.image_size, vis.patch_size

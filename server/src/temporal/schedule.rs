@@ -106,7 +106,7 @@ impl Schedule {
 
     /// Whether a chunk is due at step `t`.
     pub fn is_aligned(&self, t: u64) -> bool {
-        t >= self.origin && (t - self.origin) % self.execute_steps as u64 == 0
+        t >= self.origin && (t - self.origin).is_multiple_of(self.execute_steps as u64)
     }
 
     /// The first aligned step at or after `t`.
@@ -280,7 +280,7 @@ mod tests {
                 .set()
                 .with_zero()
                 .iter()
-                .filter(|&&k| (tau + k as u64) % 8 == 0)
+                .filter(|&&k| (tau + k as u64).is_multiple_of(8))
                 .map(|&k| tau + k as u64)
                 .max();
             assert_eq!(s.last_needed(tau, Some(tau + 1)), spec, "tau {tau}");

@@ -193,7 +193,7 @@ pub fn train(
         },
     )?;
 
-    let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed ^ 0x7472_6169_6e);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed ^ 0x0074_7261_696e);
     let (chunk, pad) = (spec.chunk, spec.action_pad);
     let mut losses = Vec::with_capacity(opts.steps);
     let mut curve = Vec::new();
