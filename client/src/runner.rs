@@ -132,6 +132,8 @@ pub async fn run_episodes(
     opts: &RunOptions,
     mut on_episode: impl FnMut(&EpisodeReport),
 ) -> Result<RunReport, RunError> {
+    // Static facts only: the instruction may change per seed (reach names a
+    // colour), so each episode reads it after its reset.
     let spec = env.spec();
     let started = Instant::now();
     let (mut latencies, mut server_ms) = (Vec::new(), Vec::new());
@@ -144,11 +146,13 @@ pub async fn run_episodes(
         }
         let seed = opts.seed + i as u64;
         let mut frame = env.reset(seed);
+        let instruction = env.spec().instruction;
         let mut queue = ActionQueue::new(spec.action_dim);
         let mut due = 0u64;
         let (mut success, mut chunks, mut steps) = (false, 0, 0);
         for t in 0..max_steps as u64 {
-            let prompt = (t == 0).then(|| spec.instruction.clone());
+            // The t = 0 prompt replaces the session's instruction for this episode.
+            let prompt = (t == 0).then(|| instruction.clone());
             let sent = Instant::now();
             link.send(frame_to_observation(&frame, t, prompt)).await?;
             if t >= due {
@@ -218,9 +222,236 @@ pub async fn run_episodes(
     })
 }
 
+/// A scripted `fibvla.v1.Policy` server on loopback for client tests: it
+/// records every streamed observation and answers a chunk at every multiple
+/// of `execute_steps`, computed by a closure over the stream's observations.
+#[cfg(test)]
+pub(crate) mod fake {
+    use crate::link::Link;
+    use fibvla_proto::v1 as pb;
+    use fibvla_proto::v1::policy_server::{Policy, PolicyServer};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::{Arc, Mutex};
+    use tokio::sync::mpsc;
+    use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+    use tonic::{Request, Response, Status, Streaming};
+
+    /// The chunk's actions (horizon × action_dim, row-major) given the
+    /// stream's observations so far (the last one is the chunk's step).
+    pub type Script = Arc<dyn Fn(&[pb::Observation]) -> Vec<f32> + Send + Sync>;
+    type Streams = Arc<Mutex<Vec<Vec<pb::Observation>>>>;
+
+    #[derive(Clone)]
+    struct Fake {
+        info: pb::PolicyInfo,
+        script: Script,
+        streams: Streams,
+        sessions: Arc<AtomicUsize>,
+    }
+
+    pub struct FakeServer {
+        pub url: String,
+        streams: Streams,
+        task: tokio::task::JoinHandle<()>,
+    }
+
+    impl FakeServer {
+        pub async fn start(info: pb::PolicyInfo, script: Script) -> Self {
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let url = format!("http://{}", listener.local_addr().unwrap());
+            let streams = Streams::default();
+            let fake = Fake {
+                info,
+                script,
+                streams: streams.clone(),
+                sessions: Arc::default(),
+            };
+            let task = tokio::spawn(async move {
+                let _ = tonic::transport::Server::builder()
+                    .add_service(PolicyServer::new(fake))
+                    .serve_with_incoming(TcpListenerStream::new(listener))
+                    .await;
+            });
+            Self { url, streams, task }
+        }
+
+        pub async fn link(&self, instruction: &str) -> Link {
+            let open = pb::OpenSessionRequest {
+                instruction: instruction.into(),
+                ..Default::default()
+            };
+            Link::grpc(&self.url, None, open).await.unwrap().0
+        }
+
+        /// Every stream's observations, in the order the streams opened
+        /// (the link opens one per episode).
+        pub fn streams(&self) -> Vec<Vec<pb::Observation>> {
+            self.streams.lock().unwrap().clone()
+        }
+    }
+
+    impl Drop for FakeServer {
+        fn drop(&mut self) {
+            self.task.abort();
+        }
+    }
+
+    #[tonic::async_trait]
+    impl Policy for Fake {
+        async fn get_info(
+            &self,
+            _: Request<pb::GetInfoRequest>,
+        ) -> Result<Response<pb::PolicyInfo>, Status> {
+            Ok(Response::new(self.info.clone()))
+        }
+
+        async fn open_session(
+            &self,
+            _: Request<pb::OpenSessionRequest>,
+        ) -> Result<Response<pb::OpenSessionResponse>, Status> {
+            let n = self.sessions.fetch_add(1, Ordering::Relaxed);
+            Ok(Response::new(pb::OpenSessionResponse {
+                session_id: format!("fake-{n}"),
+                info: Some(self.info.clone()),
+            }))
+        }
+
+        async fn infer(
+            &self,
+            _: Request<pb::Observation>,
+        ) -> Result<Response<pb::ActionChunk>, Status> {
+            Err(Status::unimplemented("the fake only streams"))
+        }
+
+        type StreamStream = ReceiverStream<Result<pb::ActionChunk, Status>>;
+
+        async fn stream(
+            &self,
+            req: Request<Streaming<pb::Observation>>,
+        ) -> Result<Response<Self::StreamStream>, Status> {
+            let mut inbound = req.into_inner();
+            let (tx, rx) = mpsc::channel(16);
+            let index = {
+                let mut s = self.streams.lock().unwrap();
+                s.push(Vec::new());
+                s.len() - 1
+            };
+            let me = self.clone();
+            tokio::spawn(async move {
+                let l = u64::from(me.info.execute_steps);
+                while let Ok(Some(obs)) = inbound.message().await {
+                    let reply = {
+                        let mut s = me.streams.lock().unwrap();
+                        let seen = &mut s[index];
+                        // A real server rejects gaps too; a client bug shows here.
+                        if obs.step != seen.len() as u64 {
+                            Some(Err(Status::invalid_argument(format!(
+                                "step {} after {} observations",
+                                obs.step,
+                                seen.len()
+                            ))))
+                        } else {
+                            seen.push(obs.clone());
+                            obs.step.is_multiple_of(l).then(|| {
+                                Ok(pb::ActionChunk {
+                                    session_id: obs.session_id.clone(),
+                                    start_step: obs.step,
+                                    horizon: me.info.chunk_length,
+                                    action_dim: me.info.action_dim,
+                                    execute_steps: me.info.execute_steps,
+                                    actions: (me.script)(seen),
+                                    aligned: true,
+                                    next_step: obs.step + l,
+                                    ..Default::default()
+                                })
+                            })
+                        }
+                    };
+                    if let Some(r) = reply {
+                        let failed = r.is_err();
+                        if tx.send(r).await.is_err() || failed {
+                            break;
+                        }
+                    }
+                }
+            });
+            Ok(Response::new(ReceiverStream::new(rx)))
+        }
+
+        async fn reset_session(
+            &self,
+            _: Request<pb::ResetSessionRequest>,
+        ) -> Result<Response<pb::ResetSessionResponse>, Status> {
+            Ok(Response::new(pb::ResetSessionResponse {}))
+        }
+
+        async fn close_session(
+            &self,
+            _: Request<pb::CloseSessionRequest>,
+        ) -> Result<Response<pb::CloseSessionResponse>, Status> {
+            Ok(Response::new(pb::CloseSessionResponse {}))
+        }
+    }
+
+    /// PolicyInfo for a 2-D action, 2-D-or-more state env: L = 3.
+    pub fn info(state_dim: u32, horizon: u32) -> pb::PolicyInfo {
+        pb::PolicyInfo {
+            cameras: vec!["top".into()],
+            image_width: 64,
+            image_height: 64,
+            state_dim,
+            action_dim: 2,
+            chunk_length: horizon,
+            execute_steps: 3,
+            ..Default::default()
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::{make_env, EnvOptions};
+    use std::sync::Arc;
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn every_episode_is_prompted_with_its_own_instruction() {
+        let server = fake::FakeServer::start(
+            fake::info(4, 4),
+            Arc::new(|_: &[pb::Observation]| vec![0.0; 8]),
+        )
+        .await;
+        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
+        let (seed, episodes) = (0, 8);
+        let expected: Vec<String> = (seed..seed + episodes as u64)
+            .map(|s| {
+                env.reset(s);
+                env.spec().instruction
+            })
+            .collect();
+        // The test is only sensitive if the seeds name different colours,
+        // and one of them differs from a fresh env's (seed 0's) instruction.
+        assert!(expected.iter().any(|i| *i != expected[0]), "{expected:?}");
+        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
+        let mut link = server.link(&env.spec().instruction).await;
+        let opts = RunOptions {
+            episodes,
+            seed,
+            max_steps: Some(4),
+            chunk_timeout: Duration::from_secs(10),
+        };
+        run_episodes(&mut link, env.as_mut(), &opts, |_| {})
+            .await
+            .unwrap();
+        link.close().await;
+        let streams = server.streams();
+        assert_eq!(streams.len(), episodes);
+        for (i, (seen, want)) in streams.iter().zip(&expected).enumerate() {
+            assert_eq!(seen[0].step, 0);
+            assert_eq!(seen[0].prompt.as_ref(), Some(want), "episode {i}");
+            assert!(seen[1..].iter().all(|o| o.prompt.is_none()), "episode {i}");
+        }
+    }
 
     #[test]
     fn wilson_interval() {
