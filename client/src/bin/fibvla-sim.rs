@@ -56,6 +56,9 @@ struct EpisodeArgs {
     /// Image side rendered by the environment.
     #[arg(long)]
     image_size: Option<u32>,
+    /// A partial env config, e.g. '{"cue_steps": 10}', or @FILE holding one.
+    #[arg(long, value_name = "JSON|@FILE")]
+    env_config: Option<String>,
     /// Seconds to wait for a due chunk.
     #[arg(long, default_value_t = 30.0)]
     chunk_timeout: f64,
@@ -113,15 +116,59 @@ struct RecordArgs {
     noise_std: f32,
     #[arg(long)]
     image_size: Option<u32>,
+    /// A partial env config, e.g. '{"cue_steps": 10}', or @FILE holding one
+    /// (written to meta.json's env_options.config).
+    #[arg(long, value_name = "JSON|@FILE")]
+    env_config: Option<String>,
     #[arg(long)]
     overwrite: bool,
 }
 
-fn env_options(size: Option<u32>) -> EnvOptions {
-    EnvOptions {
+/// `--env-config`: inline JSON or `@path`; must be an object (the env
+/// rejects unknown fields when it is built).
+fn parse_env_config(arg: Option<&str>) -> Result<Option<serde_json::Value>> {
+    let Some(arg) = arg else { return Ok(None) };
+    let (text, what) = match arg.strip_prefix('@') {
+        Some(path) => (
+            std::fs::read_to_string(path)
+                .with_context(|| format!("reading --env-config {path}"))?,
+            path.to_string(),
+        ),
+        None => (arg.to_string(), "--env-config".to_string()),
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{what} is not valid JSON"))?;
+    if !v.is_object() {
+        bail!("{what} must be a JSON object, e.g. '{{\"cue_steps\": 10}}'");
+    }
+    Ok(Some(v))
+}
+
+fn env_options(size: Option<u32>, config: Option<&str>) -> Result<EnvOptions> {
+    Ok(EnvOptions {
         width: size,
         height: size,
+        config: parse_env_config(config)?,
         ..EnvOptions::default()
+    })
+}
+
+/// `--chunk-timeout`: `Duration::from_secs_f64` panics on a negative value.
+fn seconds(s: f64) -> Result<Duration> {
+    Duration::try_from_secs_f64(s).with_context(|| format!("--chunk-timeout {s}: not a duration"))
+}
+
+impl EpisodeArgs {
+    fn env_options(&self) -> Result<EnvOptions> {
+        env_options(self.image_size, self.env_config.as_deref())
+    }
+
+    /// The first episode's instruction, to open the session with (each
+    /// episode's t = 0 prompt then replaces it: reach's varies per seed).
+    fn first_instruction(&self) -> Result<String> {
+        let mut env = make_env(&self.env, &self.env_options()?)?;
+        env.reset(self.seed);
+        Ok(env.spec().instruction)
     }
 }
 
@@ -141,12 +188,12 @@ fn bar(n: usize, show: bool) -> ProgressBar {
 }
 
 async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
-    let mut env = make_env(&args.env, &env_options(args.image_size))?;
+    let mut env = make_env(&args.env, &args.env_options()?)?;
     let opts = RunOptions {
         episodes: args.episodes,
         seed: args.seed,
         max_steps: args.max_steps,
-        chunk_timeout: Duration::from_secs_f64(args.chunk_timeout),
+        chunk_timeout: seconds(args.chunk_timeout)?,
     };
     let pb = bar(args.episodes, args.progress);
     pb.set_prefix(args.env.clone());
@@ -226,6 +273,27 @@ impl Drop for Served {
     }
 }
 
+/// `url` if given, else a `fibvla serve` of `checkpoint` started here.
+fn server_for(
+    checkpoint: &std::path::Path,
+    url: Option<&str>,
+    fibvla: Option<PathBuf>,
+) -> Result<(Option<Served>, String)> {
+    if !checkpoint.join("config.json").exists() {
+        bail!(
+            "{} is not a checkpoint directory (no config.json)",
+            checkpoint.display()
+        );
+    }
+    Ok(match url {
+        Some(url) => (None, url.to_string()),
+        None => {
+            let (s, url) = serve(&fibvla_binary(fibvla), checkpoint)?;
+            (Some(s), url)
+        }
+    })
+}
+
 fn serve(bin: &std::path::Path, checkpoint: &std::path::Path) -> Result<(Served, String)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
@@ -269,9 +337,7 @@ async fn main() -> Result<()> {
             }
         }
         Cmd::Run(a) => {
-            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?
-                .spec()
-                .instruction;
+            let instruction = a.episodes.first_instruction()?;
             let mut link = open_link(
                 &a.server,
                 a.transport,
@@ -285,22 +351,9 @@ async fn main() -> Result<()> {
             print(&report?, a.episodes.json)?;
         }
         Cmd::Eval(a) => {
-            if !a.checkpoint.join("config.json").exists() {
-                bail!(
-                    "{} is not a checkpoint directory (no config.json)",
-                    a.checkpoint.display()
-                );
-            }
-            let (_served, url) = match &a.server {
-                Some(url) => (None, url.clone()),
-                None => {
-                    let (s, url) = serve(&fibvla_binary(a.fibvla.clone()), &a.checkpoint)?;
-                    (Some(s), url)
-                }
-            };
-            let instruction = make_env(&a.episodes.env, &EnvOptions::default())?
-                .spec()
-                .instruction;
+            // Fail on a bad --env-config before starting a server.
+            let instruction = a.episodes.first_instruction()?;
+            let (_served, url) = server_for(&a.checkpoint, a.server.as_deref(), a.fibvla)?;
             let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
             let report = run_against(&mut link, &a.episodes).await;
             link.close().await;
@@ -308,7 +361,7 @@ async fn main() -> Result<()> {
         }
         Cmd::Record(a) => {
             let opts = RecordOptions {
-                env: env_options(a.image_size),
+                env: env_options(a.image_size, a.env_config.as_deref())?,
                 noise_std: a.noise_std,
                 overwrite: a.overwrite,
             };
