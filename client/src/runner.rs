@@ -102,7 +102,19 @@ pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
     let denom = 1.0 + z * z / n_f;
     let centre = (p + z * z / (2.0 * n_f)) / denom;
     let half = z * ((p * (1.0 - p) / n_f) + z * z / (4.0 * n_f * n_f)).sqrt() / denom;
-    [(centre - half).max(0.0), (centre + half).min(1.0)]
+    // The bounds are exactly 0 and 1 at k = 0 and k = n; rounding would
+    // otherwise leave e.g. 5.6e-17.
+    let lo = if k == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if k >= n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    [lo, hi]
 }
 
 /// An environment frame as a protobuf observation (raw RGB: exact pixels).
@@ -462,6 +474,8 @@ mod tests {
         );
         let [lo, hi] = wilson95(0, 10);
         assert_eq!(lo, 0.0);
+        assert_eq!(wilson95(0, 3)[0], 0.0);
+        assert_eq!(wilson95(3, 3)[1], 1.0);
         assert!((hi - 0.2775).abs() < 1e-3);
         let [lo, hi] = wilson95(10, 10);
         assert!(
