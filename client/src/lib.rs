@@ -6,6 +6,7 @@ pub mod action_queue;
 pub mod link;
 pub mod piper;
 pub mod policy;
+pub mod probe;
 pub mod runner;
 pub mod sim;
 pub mod synthetic;

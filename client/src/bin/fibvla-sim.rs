@@ -1,11 +1,16 @@
 //! `fibvla-sim`: run simulated episodes closed-loop through a FibVLA server,
-//! record expert demonstrations, or evaluate a checkpoint end to end.
+//! record expert demonstrations, evaluate a checkpoint end to end, or probe
+//! it open-loop on the shell-game memory task.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use fibvla_client::link::Link;
+use fibvla_client::probe::{probe, ProbeOptions, ProbeReport};
 use fibvla_client::runner::{run_episodes, RunOptions, RunReport};
-use fibvla_client::sim::{env_names, make_env, record_episodes_with, EnvOptions, RecordOptions};
+use fibvla_client::sim::{
+    env_names, make_env, make_shell_game, record_episodes_with, EnvOptions, Environment,
+    RecordOptions,
+};
 use fibvla_proto::v1 as pb;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -31,6 +36,10 @@ enum Cmd {
     Eval(EvalArgs),
     /// Record scripted expert demonstrations (the training data format).
     Record(RecordArgs),
+    /// Open-loop gates for the shell-game memory task (docs/probe.md):
+    /// serve a checkpoint, stream the expert's episodes, score the chunks at
+    /// the decision and hold steps and under a cue swap.
+    Probe(ProbeArgs),
     /// List the built-in environments.
     Envs,
 }
@@ -122,6 +131,41 @@ struct RecordArgs {
     env_config: Option<String>,
     #[arg(long)]
     overwrite: bool,
+}
+
+#[derive(Debug, Args)]
+struct ProbeArgs {
+    /// The checkpoint to serve.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Use this running server instead of starting one.
+    #[arg(long)]
+    server: Option<String>,
+    /// The `fibvla` binary (default: next to this one, else on PATH).
+    #[arg(long)]
+    fibvla: Option<PathBuf>,
+    #[arg(long, default_value_t = 120)]
+    episodes: usize,
+    /// Episode i uses seed + i (use seeds unseen in training).
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// The step whose chunk must stay at the cued place.
+    #[arg(long, default_value_t = 30)]
+    hold_step: u64,
+    #[arg(long)]
+    image_size: Option<u32>,
+    /// A partial shell-game config, e.g. '{"cue_steps": 10}', or @FILE.
+    #[arg(long, value_name = "JSON|@FILE")]
+    env_config: Option<String>,
+    /// Seconds to wait for a due chunk.
+    #[arg(long, default_value_t = 30.0)]
+    chunk_timeout: f64,
+    /// Print one JSON object (the report) instead of text.
+    #[arg(long)]
+    json: bool,
+    /// A progress bar on stderr.
+    #[arg(long)]
+    progress: bool,
 }
 
 /// `--env-config`: inline JSON or `@path`; must be an object (the env
@@ -294,6 +338,53 @@ fn server_for(
     })
 }
 
+fn print_probe(r: &ProbeReport, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(r)?);
+        return Ok(());
+    }
+    let pc = |rate: f64, ci: [f64; 2]| {
+        format!(
+            "{:.1} % [{:.1}, {:.1}]",
+            rate * 100.0,
+            ci[0] * 100.0,
+            ci[1] * 100.0
+        )
+    };
+    println!(
+        "{} probe of {}: {} episodes (seeds {}..{}), decision at step {}, hold at step {}, radius {}",
+        r.env,
+        r.checkpoint.as_deref().unwrap_or("?"),
+        r.n,
+        r.seed,
+        r.seed.wrapping_add(r.n as u64),
+        r.decide_step,
+        r.hold_step,
+        r.success_radius
+    );
+    println!(
+        "  decision: nearest is cued {}, within a place {}, within the cued {}; median distance to the nearest place {:.3}, to the centroid {:.3}",
+        pc(r.decision_nearest_cued, r.decision_nearest_cued_ci95),
+        pc(r.decision_within, r.decision_within_ci95),
+        pc(r.decision_within_cued, r.decision_within_cued_ci95),
+        r.decision_dist_nearest_median,
+        r.decision_dist_centroid_median
+    );
+    println!(
+        "  cue swap ({} replays): follows the new cue {}, shift median {:.3} mean {:.3}",
+        r.swaps,
+        pc(r.swap_follow_rate, r.swap_follow_rate_ci95),
+        r.swap_shift_median,
+        r.swap_shift_mean
+    );
+    println!(
+        "  hold: within the cued place {}",
+        pc(r.hold_within_cued, r.hold_within_cued_ci95)
+    );
+    println!("  {} chunks in {:.1} s", r.chunks, r.wall_s);
+    Ok(())
+}
+
 fn serve(bin: &std::path::Path, checkpoint: &std::path::Path) -> Result<(Served, String)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
@@ -385,6 +476,26 @@ async fn main() -> Result<()> {
                 summary.success_rate() * 100.0,
                 a.out.display()
             );
+        }
+        Cmd::Probe(a) => {
+            let mut env = make_shell_game(&env_options(a.image_size, a.env_config.as_deref())?)?;
+            let opts = ProbeOptions {
+                episodes: a.episodes,
+                seed: a.seed,
+                hold_step: a.hold_step,
+                chunk_timeout: seconds(a.chunk_timeout)?,
+            };
+            let (_served, url) = server_for(&a.checkpoint, a.server.as_deref(), a.fibvla)?;
+            let instruction = env.spec().instruction;
+            let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
+            let pb = bar(a.episodes, a.progress);
+            pb.set_prefix("probe");
+            let report = probe(&mut link, &mut env, &opts, |_| pb.inc(1)).await;
+            pb.finish_and_clear();
+            link.close().await;
+            let mut report = report?;
+            report.checkpoint = Some(a.checkpoint.display().to_string());
+            print_probe(&report, a.json)?;
         }
     }
     Ok(())

@@ -25,5 +25,5 @@ pub use episodes::{
     CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, RecordOptions, RecordSummary,
 };
 pub use reach::{ReachConfig, ReachEnv};
-pub use registry::{env_names, make_env, EnvOptions};
+pub use registry::{env_names, make_env, make_shell_game, EnvOptions};
 pub use shell_game::{ShellGameConfig, ShellGameEnv, ShellLayout};

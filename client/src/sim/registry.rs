@@ -57,16 +57,20 @@ pub fn make_env(name: &str, options: &EnvOptions) -> Result<Box<dyn Environment>
             options.apply(&mut cfg.camera);
             Ok(Box::new(ReachEnv::new(cfg)?))
         }
-        shell_game::NAME => {
-            let mut cfg: ShellGameConfig = options.config(name)?;
-            options.apply(&mut cfg.camera);
-            Ok(Box::new(ShellGameEnv::new(cfg)?))
-        }
+        shell_game::NAME => Ok(Box::new(make_shell_game(options)?)),
         _ => Err(EnvError::UnknownEnv {
             name: name.into(),
             known: env_names().join(", "),
         }),
     }
+}
+
+/// `shell-game` as its own type, for tools that need its layouts (the
+/// probe replays a seed's layout with another cue).
+pub fn make_shell_game(options: &EnvOptions) -> Result<ShellGameEnv, EnvError> {
+    let mut cfg: ShellGameConfig = options.config(shell_game::NAME)?;
+    options.apply(&mut cfg.camera);
+    ShellGameEnv::new(cfg)
 }
 
 #[cfg(test)]
