@@ -206,3 +206,39 @@ async fn work_per_request_matches_the_schedule() {
         }
     }
 }
+
+/// A checkpoint whose fibvla.json says `relative_actions` answers, for the
+/// same weights, noise and inputs, the absolute checkpoint's actions plus
+/// the request's raw state in the shared dims (the remaining dims as is).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn relative_actions_get_the_state_added_back() {
+    let cams = ["top"];
+    let absolute = tiny_checkpoint("fibvla", &cams);
+    let relative = tiny_checkpoint("fibvla", &cams);
+    let path = relative.path().join(crate::model::config::HISTORY_FILE);
+    let mut history: HistoryConfig =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    history.relative_actions = true;
+    std::fs::write(&path, serde_json::to_string(&history).unwrap()).unwrap();
+    let (ea, er) = (engine(absolute.path(), true), engine(relative.path(), true));
+    let (a, r) = (open(&ea).await, open(&er).await);
+    let state_dim = 8;
+    for step in [0u64, 3, 6] {
+        let ca = ea
+            .infer(observation(&a, step, &cams, state_dim))
+            .await
+            .unwrap();
+        let cr = er
+            .infer(observation(&r, step, &cams, state_dim))
+            .await
+            .unwrap();
+        let state = observation(&a, step, &cams, state_dim).state;
+        let ad = ca.action_dim as usize;
+        assert_eq!(ad, 7, "the tiny checkpoint's action dim");
+        for (j, (x, y)) in ca.actions.chunks(ad).zip(cr.actions.chunks(ad)).enumerate() {
+            for d in 0..ad {
+                assert_eq!(y[d], x[d] + state[d], "step {step} action {j} dim {d}");
+            }
+        }
+    }
+}

@@ -18,6 +18,7 @@ pub use types::*;
 
 use crate::imaging::{encode_png, PlanarImage};
 use crate::model::normalize::Normalizer;
+use crate::model::relative::to_absolute as relative_to_absolute;
 use crate::model::{LoadedCheckpoint, PreparedRow, SlotInput};
 use crate::temporal::Schedule;
 use session::{PreparedRequest, Session, SessionContext};
@@ -132,6 +133,7 @@ struct TicketMeta {
     preprocess_ms: f64,
     arrived: Instant,
     cache_tokens: Vec<(usize, usize, u64)>,
+    action_origin: Option<Vec<f32>>,
 }
 
 impl ChunkTicket {
@@ -165,6 +167,9 @@ impl ChunkTicket {
         for row in out.actions.chunks_exact(pad).take(h) {
             let mut a = row[..ad].to_vec();
             inner.action_normalizer.action.unnormalize(&mut a);
+            if let Some(origin) = &m.action_origin {
+                relative_to_absolute(&mut a, origin);
+            }
             actions.extend(a);
         }
         let timing = Timing {
@@ -480,6 +485,7 @@ impl Engine {
                 preprocess_ms: req.preprocess_ms,
                 arrived,
                 cache_tokens: req.cache_tokens,
+                action_origin: req.action_origin,
             },
         })
     }

@@ -41,6 +41,8 @@ pub struct SessionContext {
     pub max_step_gap: u64,
     pub max_prompt_bytes: usize,
     pub vocab_size: usize,
+    /// The checkpoint predicts actions relative to the current state.
+    pub relative_actions: bool,
 }
 
 impl SessionContext {
@@ -71,6 +73,7 @@ impl SessionContext {
             max_step_gap: limits.max_step_gap,
             max_prompt_bytes: limits.max_prompt_bytes,
             vocab_size: spec.config.dims.vocab_size,
+            relative_actions: history.relative_actions,
         })
     }
 }
@@ -151,6 +154,9 @@ pub struct PreparedRequest {
     pub execute_steps: u32,
     pub cache: CacheReport,
     pub preprocess_ms: f64,
+    /// The raw current state, added back to relative actions after
+    /// unnormalising (None for absolute actions).
+    pub action_origin: Option<Vec<f32>>,
 }
 
 fn step_error(e: StepError) -> EngineError {
@@ -689,6 +695,16 @@ impl Session {
         } else {
             &offsets[..1]
         };
+        let action_origin = match ctx.relative_actions {
+            true => Some(
+                self.states
+                    .resolve_offset(t, 0)
+                    .ok_or_else(|| EngineError::Internal("no state stored".into()))?
+                    .1
+                    .clone(),
+            ),
+            false => None,
+        };
         let mut states = Vec::with_capacity(state_offsets.len());
         for &k in state_offsets {
             let (_, s) = self
@@ -719,6 +735,7 @@ impl Session {
             execute_steps: self.execute_steps,
             cache: report,
             preprocess_ms: 0.0,
+            action_origin,
         })
     }
 

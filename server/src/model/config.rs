@@ -431,6 +431,13 @@ pub struct HistoryConfig {
     /// number of K for exact reuse).
     #[serde(default = "default_execute")]
     pub execute_steps: u32,
+    /// Actions are targets relative to the current state (openpi's delta
+    /// actions, LeRobot's relative actions): the model predicts
+    /// `a[t + j] − s[t]` in the first `min(state_dim, action_dim)` dims and
+    /// the engine adds the request's state back after unnormalising. The
+    /// action statistics are those of the differences.
+    #[serde(default)]
+    pub relative_actions: bool,
 }
 
 fn default_execute() -> u32 {
@@ -446,6 +453,7 @@ impl Default for HistoryConfig {
             state_history: false,
             cte: CteConfig::default(),
             execute_steps: 5,
+            relative_actions: false,
         }
     }
 }
@@ -473,6 +481,7 @@ impl HistoryConfig {
             state_history,
             cte: CteConfig::default(),
             execute_steps: 3,
+            relative_actions: false,
         };
         Some(match name {
             "none" | "pi0" => Self::default(),

@@ -11,6 +11,7 @@ pub mod lerobot;
 pub mod make;
 pub mod normalize;
 pub mod pi0;
+pub mod relative;
 pub mod siglip;
 pub mod text;
 pub mod weights;
