@@ -1,69 +1,178 @@
-//! `fibvla train`: flow-matching training on recorded episodes.
+//! `fibvla train`: flow-matching training on recorded episodes, and
+//! `fibvla train --resume DIR` to continue a stopped run.
 
 use super::model_tools::history_from_arg;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use fibvla::model::make::Preset;
-use fibvla::train::{train, TrainOptions};
+use fibvla::train::{
+    resume, train, DimsOverride, Oversample, ResumeOverrides, StepInfo, TrainOptions, TrainReport,
+};
 use indicatif::{ProgressBar, ProgressStyle};
+use std::ops::ControlFlow;
 use std::path::PathBuf;
+use std::time::Instant;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
+    /// Continue the run saved in this output directory (its options are
+    /// kept; --steps, --decay-steps and --checkpoint-every may change).
+    #[arg(long, conflicts_with_all = ["data", "out"])]
+    resume: Option<PathBuf>,
     /// A dataset recorded by `fibvla-sim record` (docs/episodes.md).
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "resume")]
+    data: Option<PathBuf>,
     /// Output checkpoint directory (LeRobot layout, `fibvla serve --checkpoint` loads it).
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
     /// History: a preset (none, fibvla, wo-cte, wo-sampling, …) or a fibvla.json file.
     #[arg(long, default_value = "fibvla")]
     history: String,
     /// Model size.
     #[arg(long, value_enum, default_value = "tiny")]
     preset: Preset,
+    /// Input image side (default: the preset's; 64 keeps shell-game's camera resolution).
+    #[arg(long)]
+    image_size: Option<usize>,
+    /// Vision patch side (default: the preset's).
+    #[arg(long)]
+    patch_size: Option<usize>,
+    /// Layers of the VLM and of the action expert (default: the preset's).
+    #[arg(long)]
+    depth: Option<usize>,
     /// Actions per chunk (H).
     #[arg(long, default_value_t = 10)]
     chunk: usize,
     /// Actions executed per request (L); overrides the history preset's.
     #[arg(long)]
     execute_steps: Option<u32>,
+    /// Predict actions relative to the current state (stored in fibvla.json;
+    /// the server adds the state back).
+    #[arg(long)]
+    relative_actions: bool,
     #[arg(long, default_value_t = 3000)]
     steps: usize,
     #[arg(long, default_value_t = 32)]
     batch: usize,
     /// Peak learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 3e-4)]
     lr: f64,
-    /// Learning rate at the end of the cosine decay.
+    /// Learning rate at the end of the decay.
     #[arg(long, default_value_t = 1e-5)]
     min_lr: f64,
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 1000)]
     warmup: usize,
+    /// Steps of the final cosine decay; before it the rate holds at --lr
+    /// (warmup-stable-decay, so a run can be extended). Default: all steps
+    /// after warm-up (plain cosine).
+    #[arg(long)]
+    decay_steps: Option<usize>,
     #[arg(long, default_value_t = 1e-4)]
     weight_decay: f64,
     /// Gradient clipping (global L2 norm).
     #[arg(long, default_value_t = 1.0)]
     clip: f64,
+    /// Maximum EMA decay of the saved weights (0: save the raw weights).
+    #[arg(long, default_value_t = 0.999)]
+    ema: f64,
+    /// Draw episode steps FROM..=TO this many times as often: FROM:TO:FACTOR
+    /// (e.g. 4:15:3, the memory task's decision window).
+    #[arg(long, value_parser = parse_oversample)]
+    oversample: Option<Oversample>,
+    /// Save the run's state every K steps (0: at the end only).
+    #[arg(long, default_value_t = 500)]
+    checkpoint_every: usize,
+    /// Steps per point of the loss curve (default: steps / 50).
+    #[arg(long)]
+    log_every: Option<usize>,
+    /// Threads a batch is split over (data parallel).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Train on the first N episodes only.
     #[arg(long)]
     episodes: Option<usize>,
-    /// No progress bar (logs and CI).
+    /// No progress bar or log lines (CI).
     #[arg(long)]
     quiet: bool,
 }
 
+fn parse_oversample(s: &str) -> Result<Oversample, String> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let [from, to, factor] = parts[..] else {
+        return Err(format!("{s:?}: expected FROM:TO:FACTOR, e.g. 4:15:3"));
+    };
+    let num = |x: &str| x.parse::<usize>().map_err(|e| format!("{x:?}: {e}"));
+    Ok(Oversample {
+        from: num(from)?,
+        to: num(to)?,
+        factor: factor.parse().map_err(|e| format!("{factor:?}: {e}"))?,
+    })
+}
+
+/// Training parallelises over the rows of a batch (`--threads`); candle's
+/// own pool must then stay out of the way: on this model's small tensors
+/// its workers spend most of a step spinning at barriers (measured: 0.57 s
+/// vs 0.10 s per step of batch 32 on 2 cores). Called before the first
+/// candle op, unless the user chose a pool size.
+pub fn kernels_single_threaded() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 pub fn run(a: TrainArgs) -> Result<()> {
+    kernels_single_threaded();
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let quiet = a.quiet;
+    let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut display = Display::new(quiet, interactive);
+    let report = if let Some(dir) = &a.resume {
+        let overrides = ResumeOverrides {
+            steps: value_if_given("steps", a.steps),
+            decay_steps: a.decay_steps,
+            checkpoint_every: value_if_given("checkpoint-every", a.checkpoint_every),
+        };
+        resume(dir, &overrides, &command, &mut |s| display.step(s))
+            .with_context(|| format!("resuming the run in {}", dir.display()))?
+    } else {
+        let opts = options(a)?;
+        train(&opts, &command, &mut |s| display.step(s))
+            .with_context(|| format!("training on {}", opts.data.display()))?
+    };
+    display.finish();
+    print_summary(&report);
+    Ok(())
+}
+
+/// `Some(value)` when the flag was on the command line (a resumed run keeps
+/// its own value otherwise).
+fn value_if_given(flag: &str, value: usize) -> Option<usize> {
+    let long = format!("--{flag}");
+    std::env::args()
+        .any(|x| x == long || x.starts_with(&format!("{long}=")))
+        .then_some(value)
+}
+
+fn options(a: TrainArgs) -> Result<TrainOptions> {
+    let (Some(data), Some(out)) = (a.data, a.out) else {
+        bail!("--data and --out are needed to start a run");
+    };
     let mut history = history_from_arg(&a.history)?;
     if let Some(l) = a.execute_steps {
         history.execute_steps = l;
     }
-    let opts = TrainOptions {
-        data: a.data,
-        out: a.out,
+    history.relative_actions |= a.relative_actions;
+    Ok(TrainOptions {
+        data,
+        out,
         preset: a.preset,
+        dims: DimsOverride {
+            image_size: a.image_size,
+            patch_size: a.patch_size,
+            depth: a.depth,
+        },
         history,
         chunk: a.chunk,
         steps: a.steps,
@@ -71,58 +180,94 @@ pub fn run(a: TrainArgs) -> Result<()> {
         lr: a.lr,
         min_lr: a.min_lr,
         warmup: a.warmup,
+        decay_steps: a.decay_steps,
         weight_decay: a.weight_decay,
         clip: a.clip,
         seed: a.seed,
         episodes: a.episodes,
-    };
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
-    // Without a terminal (logs, CI) the bar is hidden: print a line every
-    // 5 % instead, unless --quiet.
-    let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let bar = if a.quiet || !interactive {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(opts.steps as u64)
-    };
-    let log_every = (opts.steps / 20).max(1);
-    let log_lines = !a.quiet && !interactive;
-    let started = std::time::Instant::now();
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let mut ema: Option<f64> = None;
-    let report = train(&opts, &command, &mut |step, loss, lr| {
-        let e = ema.map_or(loss, |m| 0.98 * m + 0.02 * loss);
-        ema = Some(e);
-        bar.set_position(step as u64 + 1);
-        bar.set_message(format!("loss {e:.4} lr {lr:.2e}"));
-        if log_lines && (step + 1) % log_every == 0 {
+        ema_decay: a.ema,
+        oversample: a.oversample,
+        checkpoint_every: a.checkpoint_every,
+        log_every: a.log_every.unwrap_or((a.steps / 50).max(1)),
+        threads: a.threads,
+    })
+}
+
+/// A progress bar on a terminal; otherwise a line every 5 % (with rate
+/// and ETA) unless quiet.
+struct Display {
+    bar: ProgressBar,
+    lines: bool,
+    started: Instant,
+    first: Option<usize>,
+    smoothed: Option<f64>,
+}
+
+impl Display {
+    fn new(quiet: bool, interactive: bool) -> Self {
+        let bar = if quiet || !interactive {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(0)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        Self {
+            bar,
+            lines: !quiet && !interactive,
+            started: Instant::now(),
+            first: None,
+            smoothed: None,
+        }
+    }
+
+    fn step(&mut self, s: &StepInfo) -> ControlFlow<()> {
+        let first = *self.first.get_or_insert(s.step);
+        let e = self.smoothed.map_or(s.loss, |m| 0.98 * m + 0.02 * s.loss);
+        self.smoothed = Some(e);
+        self.bar.set_length(s.steps as u64);
+        self.bar.set_position(s.step as u64 + 1);
+        self.bar.set_message(format!("loss {e:.4} lr {:.2e}", s.lr));
+        let every = (s.steps / 20).max(1);
+        if self.lines && (s.step + 1) % every == 0 {
+            let elapsed = self.started.elapsed().as_secs_f64();
+            let per_step = elapsed / (s.step + 1 - first) as f64;
             eprintln!(
-                "step {}/{}: loss {e:.4} lr {lr:.2e} ({:.0} s)",
-                step + 1,
-                opts.steps,
-                started.elapsed().as_secs_f64()
+                "step {}/{}: loss {e:.4} lr {:.2e} ({:.3} s/step, {:.0} s elapsed, ETA {:.0} s)",
+                s.step + 1,
+                s.steps,
+                s.lr,
+                per_step,
+                elapsed,
+                per_step * (s.steps - s.step - 1) as f64
             );
         }
-    })
-    .with_context(|| format!("training on {}", opts.data.display()))?;
-    bar.finish_and_clear();
+        ControlFlow::Continue(())
+    }
+
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
+
+fn print_summary(report: &TrainReport) {
     println!(
         "{}",
         serde_json::json!({
-            "out": opts.out,
+            "out": report.options.out,
             "env": report.env,
             "episodes": report.episodes,
             "samples": report.samples,
             "parameters": report.parameters,
+            "steps": report.steps_done,
             "seconds": report.seconds,
+            "samples_per_second": report.samples_per_second,
             "first_loss": report.first_loss,
             "final_loss": report.final_loss,
         })
     );
-    Ok(())
 }

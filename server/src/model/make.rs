@@ -18,7 +18,10 @@ use std::collections::HashMap;
 use std::path::Path;
 
 /// Model sizes for generated checkpoints.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// Tests: a forward pass in milliseconds.
     Tiny,

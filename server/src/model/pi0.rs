@@ -537,6 +537,17 @@ impl Pi0Model {
         actions: &Tensor,
         times: &[f32],
     ) -> Result<Tensor> {
+        self.flow_loss_rows(rows, actions, times)?.mean_all()
+    }
+
+    /// [`Self::flow_loss`] per row, `[B]` (the trainer reports the loss by
+    /// episode step; rows are equally sized, so their mean is the loss).
+    pub fn flow_loss_rows(
+        &self,
+        rows: &[PreparedRow],
+        actions: &Tensor,
+        times: &[f32],
+    ) -> Result<Tensor> {
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
@@ -584,6 +595,6 @@ impl Pi0Model {
         let v = apply(&self.action_out_proj, &hidden)?;
         let ad = self.spec.action_dim;
         let err = (v - u)?.narrow(D::Minus1, 0, ad)?;
-        err.sqr()?.mean_all()?.to_dtype(DType::F32)
+        err.sqr()?.mean((1, 2))?.to_dtype(DType::F32)
     }
 }

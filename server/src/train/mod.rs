@@ -3,14 +3,20 @@
 //!
 //! The recipe is the paper's, scaled down: pi0's loss (PI0_LEROBOT.md §9,
 //! [`Pi0Model::flow_loss`]), flow times from Beta(1.5, 1), AdamW (0.9,
-//! 0.95), warm-up then cosine decay, gradient clipping at 1. Inputs come
-//! from replaying the episodes through the serving session code
-//! ([`samples`]); the output is a LeRobot-layout checkpoint that
-//! `fibvla serve --checkpoint` loads, plus `training.json`.
+//! 0.95) with warm-up, a stable phase and cosine decay, gradient clipping at
+//! 1, an EMA of the weights (what the checkpoint stores). Inputs come from
+//! replaying the episodes through the serving session code ([`samples`]);
+//! the output is a LeRobot-layout checkpoint that `fibvla serve
+//! --checkpoint` loads, plus `training.json`.
+//!
+//! A run saves its whole state every `checkpoint_every` steps
+//! ([`state`]) and [`resume`] continues it: N steps in one go and N/2 +
+//! resume + N/2 give the same weights bit for bit.
 
 pub mod episodes;
 pub mod optim;
 pub mod samples;
+pub mod state;
 
 use crate::engine::session::SessionContext;
 use crate::engine::EngineConfig;
@@ -18,12 +24,15 @@ use crate::model::flow::{gaussian, sample_time};
 use crate::model::make::{options_manifest, random_weights, write_metadata, MakeOptions, Preset};
 use crate::model::normalize::write_stats;
 use crate::model::weights::Weights;
-use crate::model::{HistoryConfig, Kernels, LoadedCheckpoint, ModelError, Pi0Model};
+use crate::model::{HistoryConfig, Kernels, LoadedCheckpoint, ModelError, ModelSpec, Pi0Model};
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use optim::{AdamParams, AdamW, Ema};
 use rand::{Rng, SeedableRng};
-use serde::Serialize;
+use samples::Sample;
+use serde::{Deserialize, Serialize};
+use state::{RunMeta, RunState};
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -48,13 +57,33 @@ pub enum TrainError {
     Io { path: String, why: String },
 }
 
+/// Episode steps `[from, to]` drawn `factor` times as often as the others
+/// (e.g. the decision window of the memory task).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Oversample {
+    pub from: usize,
+    pub to: usize,
+    pub factor: f64,
+}
+
+/// Size changes on top of the preset (the memory rungs' larger input and
+/// deeper streams).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DimsOverride {
+    pub image_size: Option<usize>,
+    pub patch_size: Option<usize>,
+    /// Layers of both Gemma streams (pi0 pairs them layer by layer).
+    pub depth: Option<usize>,
+}
+
 /// What to train.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
     pub data: PathBuf,
     pub out: PathBuf,
-    #[serde(skip)]
     pub preset: Preset,
+    #[serde(default)]
+    pub dims: DimsOverride,
     pub history: HistoryConfig,
     pub chunk: usize,
     pub steps: usize,
@@ -62,11 +91,44 @@ pub struct TrainOptions {
     pub lr: f64,
     pub min_lr: f64,
     pub warmup: usize,
+    /// Steps of the final cosine decay (None: every step after warm-up).
+    pub decay_steps: Option<usize>,
     pub weight_decay: f64,
     pub clip: f64,
     pub seed: u64,
     /// Use only the first N episodes (all when `None`).
     pub episodes: Option<usize>,
+    /// Maximum EMA decay of the saved weights (0: no EMA, save the raw ones).
+    pub ema_decay: f64,
+    pub oversample: Option<Oversample>,
+    /// Save the run's state (and the checkpoint) every K steps (0: at the end only).
+    pub checkpoint_every: usize,
+    /// Steps per point of the loss curve.
+    pub log_every: usize,
+    /// Rows of a batch are split over this many threads (data parallel).
+    pub threads: usize,
+}
+
+/// Width in episode steps of one loss bucket.
+pub const BUCKET_STEPS: usize = 4;
+
+/// One point of the loss curve: the mean over the steps since the previous
+/// point, overall and per episode-step bucket (`[4k, 4k + 4)`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub step: usize,
+    pub loss: f64,
+    pub bucket_loss: Vec<Option<f64>>,
+    pub bucket_rows: Vec<u32>,
+}
+
+/// The loss of one episode-step bucket.
+#[derive(Debug, Clone, Serialize)]
+pub struct BucketLoss {
+    pub from_step: usize,
+    pub to_step: usize,
+    pub loss: Option<f64>,
+    pub rows: u64,
 }
 
 /// What a run measured; written to `training.json` beside the weights.
@@ -76,13 +138,19 @@ pub struct TrainReport {
     pub episodes: usize,
     pub samples: usize,
     pub parameters: usize,
+    /// Training seconds over all sittings of the run.
     pub seconds: f64,
+    /// This sitting's training throughput (rows per second).
+    pub samples_per_second: f64,
     pub replay_seconds: f64,
+    pub steps_done: usize,
     /// Mean loss over the first and the last 5 % of steps.
     pub first_loss: f64,
     pub final_loss: f64,
-    /// (step, mean loss over the preceding interval).
-    pub curve: Vec<(usize, f64)>,
+    /// Loss by episode step over the last 10 % of steps.
+    pub final_bucket_loss: Vec<BucketLoss>,
+    pub weights: &'static str,
+    pub curve: Vec<CurvePoint>,
     pub options: TrainOptions,
     pub command: String,
 }
@@ -109,51 +177,324 @@ impl TrainOptions {
         if self.clip <= 0.0 {
             return bad("clip must be positive");
         }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return bad("ema decay must be in [0, 1)");
+        }
+        if self.threads == 0 || self.threads > self.batch {
+            return bad("need 1 <= threads <= batch");
+        }
+        if self.log_every == 0 {
+            return bad("log_every must be at least 1");
+        }
+        if let Some(o) = self.oversample {
+            if !(o.factor.is_finite() && o.factor > 0.0) || o.from > o.to {
+                return bad("oversample needs from <= to and a positive factor");
+            }
+        }
         Ok(())
+    }
+
+    /// The step the final decay starts at.
+    fn decay_start(&self) -> usize {
+        match self.decay_steps {
+            Some(d) => self.steps.saturating_sub(d).max(self.warmup),
+            None => self.warmup,
+        }
     }
 }
 
-/// Progress callback: (step, loss, learning rate).
-pub type Progress<'a> = &'a mut dyn FnMut(usize, f64, f64);
+/// One step's figures, for progress display.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInfo {
+    /// 0-based step just taken.
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f64,
+    pub lr: f64,
+}
 
-/// Trains and writes the checkpoint to `opts.out`.
+/// Progress callback, after every step; `Break` stops the run there (its
+/// state saved, so [`resume`] continues it).
+pub type Progress<'a> = &'a mut dyn FnMut(&StepInfo) -> ControlFlow<()>;
+
+/// The random stream of one step: the data order and every draw are a
+/// function of `(seed, step)`, so a resumed run needs only the step.
+fn step_rng(seed: u64, step: usize) -> rand::rngs::StdRng {
+    let mut z = seed ^ 0x0074_7261_696e ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    // splitmix64 finaliser: neighbouring steps get unrelated seeds.
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    rand::rngs::StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// Trains from scratch and writes the checkpoint to `opts.out`.
 pub fn train(
     opts: &TrainOptions,
     command: &str,
     progress: Progress,
 ) -> Result<TrainReport, TrainError> {
     opts.validate()?;
-    let started = Instant::now();
-    let meta = episodes::read_meta(&opts.data)?;
-    let take = opts
-        .episodes
-        .unwrap_or(meta.episodes.len())
-        .min(meta.episodes.len());
-    let eps: Vec<_> = meta.episodes[..take]
-        .iter()
-        .map(|e| episodes::read_episode(&opts.data, &meta, e))
-        .collect::<Result<_, _>>()?;
-
-    // The checkpoint's files first: training reads its spec, tokenizer and
-    // normaliser back from them exactly as `fibvla serve` will.
+    if state::dir(&opts.out).exists() {
+        return Err(TrainError::Option(format!(
+            "{} holds a run already: continue it with --resume, or choose another --out",
+            opts.out.display()
+        )));
+    }
+    let data = Dataset::load(opts)?;
     let mut make = MakeOptions::new(opts.preset, opts.seed);
-    make.cameras = meta.cameras.iter().map(|c| c.name.clone()).collect();
-    make.state_dim = meta.state_dim;
-    make.action_dim = meta.action_dim;
+    if let Some(s) = opts.dims.image_size {
+        make.dims.image_size = s;
+    }
+    if let Some(p) = opts.dims.patch_size {
+        make.dims.vision.patch_size = p;
+    }
+    if let Some(d) = opts.dims.depth {
+        make.dims.vlm.depth = d;
+        make.dims.expert.depth = d;
+    }
+    make.cameras = data.meta.cameras.iter().map(|c| c.name.clone()).collect();
+    make.state_dim = data.meta.state_dim;
+    make.action_dim = data.meta.action_dim;
     make.chunk = opts.chunk;
     make.history = opts.history.clone();
+    // The checkpoint's files first: training reads its spec, tokenizer and
+    // normaliser back from them exactly as `fibvla serve` will.
     write_metadata(&make, &opts.out)?;
+    let relative = opts.history.relative_actions;
+    let targets = data
+        .episodes
+        .iter()
+        .flat_map(|e| (0..e.len()).flat_map(move |t| samples::targets(e, t, opts.chunk, relative)));
+    let targets: Vec<Vec<f32>> = targets.collect();
     write_stats(
         &opts.out,
-        &samples::mean_std(eps.iter().flat_map(|e| e.states.iter()), meta.state_dim),
-        &samples::mean_std(eps.iter().flat_map(|e| e.actions.iter()), meta.action_dim),
+        &samples::mean_std(
+            data.episodes.iter().flat_map(|e| e.states.iter()),
+            data.meta.state_dim,
+        ),
+        &samples::mean_std(targets.iter(), data.meta.action_dim),
     )?;
+    let init = random_weights(
+        &options_manifest(&make)?,
+        &make.dims,
+        opts.seed,
+        &Device::Cpu,
+    )?;
+    let mut names: Vec<String> = init.keys().cloned().collect();
+    names.sort();
+    let mut theta = Vec::with_capacity(names.len());
+    let mut shapes = Vec::with_capacity(names.len());
+    for n in &names {
+        theta.push(init[n].flatten_all()?.to_vec1::<f32>()?);
+        shapes.push(init[n].dims().to_vec());
+    }
+    let sizes: Vec<usize> = theta.iter().map(Vec::len).collect();
+    let run = RunState {
+        meta: RunMeta {
+            options: opts.clone(),
+            step: 0,
+            adam_t: 0,
+            ema_updates: 0,
+            losses: Vec::with_capacity(opts.steps),
+            curve: Vec::new(),
+            interval: Vec::new(),
+            seconds: 0.0,
+        },
+        adam: AdamW::new(
+            AdamParams {
+                weight_decay: opts.weight_decay,
+                ..AdamParams::default()
+            },
+            &sizes,
+        ),
+        ema: (opts.ema_decay > 0.0).then(|| Ema::new(opts.ema_decay, &theta)),
+        names,
+        shapes,
+        theta,
+    };
+    write_weights(&run, &opts.out)?;
+    run_steps(run, data, command, progress)
+}
+
+/// What `--resume` may change: a longer run (its decay moved with it) and
+/// how often it saves.
+#[derive(Debug, Clone, Default)]
+pub struct ResumeOverrides {
+    pub steps: Option<usize>,
+    pub decay_steps: Option<usize>,
+    pub checkpoint_every: Option<usize>,
+}
+
+/// Continues the run saved in `out` (see [`state`]).
+pub fn resume(
+    out: &Path,
+    overrides: &ResumeOverrides,
+    command: &str,
+    progress: Progress,
+) -> Result<TrainReport, TrainError> {
+    let mut run = RunState::load(out)?;
+    let o = &mut run.meta.options;
+    // The directory may have moved since the run started.
+    o.out = out.to_path_buf();
+    if let Some(s) = overrides.steps {
+        o.steps = s;
+    }
+    if let Some(d) = overrides.decay_steps {
+        o.decay_steps = Some(d);
+    }
+    if let Some(k) = overrides.checkpoint_every {
+        o.checkpoint_every = k;
+    }
+    o.validate()?;
+    if run.meta.step > o.steps {
+        return Err(TrainError::Option(format!(
+            "the run is at step {}, past --steps {}",
+            run.meta.step, o.steps
+        )));
+    }
+    let data = Dataset::load(o)?;
+    run_steps(run, data, command, progress)
+}
+
+/// The episodes of a run, read once.
+struct Dataset {
+    meta: episodes::DatasetMeta,
+    episodes: Vec<episodes::Episode>,
+}
+
+impl Dataset {
+    fn load(opts: &TrainOptions) -> Result<Self, TrainError> {
+        let meta = episodes::read_meta(&opts.data)?;
+        let take = opts
+            .episodes
+            .unwrap_or(meta.episodes.len())
+            .min(meta.episodes.len());
+        let episodes = meta.episodes[..take]
+            .iter()
+            .map(|e| episodes::read_episode(&opts.data, &meta, e))
+            .collect::<Result<_, _>>()?;
+        Ok(Self { meta, episodes })
+    }
+}
+
+/// Writes what `fibvla serve` loads: the EMA weights when there are any.
+fn write_weights(run: &RunState, out: &Path) -> Result<(), TrainError> {
+    let weights = run.ema.as_ref().map_or(&run.theta, |e| &e.weights);
+    let mut map = HashMap::new();
+    for ((n, w), shape) in run.names.iter().zip(weights).zip(&run.shapes) {
+        map.insert(
+            n.clone(),
+            Tensor::from_slice(w, shape.as_slice(), &Device::Cpu)?,
+        );
+    }
+    let path = out.join(crate::model::config::WEIGHTS_FILE);
+    candle_core::safetensors::save(&map, &path).map_err(|e| io(&path, e))
+}
+
+/// Draws sample indices with the oversampling weights.
+struct Sampler {
+    cumulative: Vec<f64>,
+}
+
+impl Sampler {
+    fn new(data: &[Sample], oversample: Option<Oversample>) -> Self {
+        let mut total = 0.0;
+        let cumulative = data
+            .iter()
+            .map(|s| {
+                total += match oversample {
+                    Some(o) if (o.from..=o.to).contains(&s.step) => o.factor,
+                    _ => 1.0,
+                };
+                total
+            })
+            .collect();
+        Self { cumulative }
+    }
+
+    fn draw(&self, rng: &mut impl Rng) -> usize {
+        let total = *self.cumulative.last().unwrap_or(&0.0);
+        let u = rng.random::<f64>() * total;
+        self.cumulative
+            .partition_point(|&c| c <= u)
+            .min(self.cumulative.len() - 1)
+    }
+}
+
+/// One batch, as the step's random stream draws it.
+struct Batch {
+    rows: Vec<crate::model::PreparedRow>,
+    targets: Vec<f32>,
+    times: Vec<f32>,
+    steps: Vec<usize>,
+}
+
+fn draw_batch(
+    data: &[Sample],
+    sampler: &Sampler,
+    rng: &mut impl Rng,
+    batch: usize,
+    noise_len: usize,
+) -> Batch {
+    let mut b = Batch {
+        rows: Vec::with_capacity(batch),
+        targets: Vec::with_capacity(batch * noise_len),
+        times: Vec::with_capacity(batch),
+        steps: Vec::with_capacity(batch),
+    };
+    for _ in 0..batch {
+        let s = &data[sampler.draw(rng)];
+        let mut row = s.row.clone();
+        row.noise = gaussian(rng.random(), noise_len);
+        b.rows.push(row);
+        b.targets.extend_from_slice(&s.actions);
+        b.times.push(sample_time(rng, 1.5, 0.999, 0.001));
+        b.steps.push(s.step);
+    }
+    b
+}
+
+/// Forward and backward over `rows[range]` on its own thread: the per-row
+/// losses and the gradient of `sum(loss_rows) / batch` per variable.
+fn part_gradients(
+    model: &Pi0Model,
+    vars: &[Var],
+    b: &Batch,
+    range: std::ops::Range<usize>,
+    spec: &ModelSpec,
+) -> Result<(Vec<f32>, Vec<Vec<f32>>), TrainError> {
+    let n = range.len();
+    let (h, pad) = (spec.chunk, spec.action_pad);
+    let per = h * pad;
+    let actions = Tensor::from_slice(
+        &b.targets[range.start * per..range.end * per],
+        (n, h, pad),
+        model.device(),
+    )?;
+    let rows = model.flow_loss_rows(&b.rows[range.clone()], &actions, &b.times[range])?;
+    let loss = (rows.sum_all()? / b.rows.len() as f64)?;
+    let grads = loss.backward()?;
+    let mut out = Vec::with_capacity(vars.len());
+    for v in vars {
+        out.push(match grads.get(v.as_tensor()) {
+            Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+            None => vec![0.0; v.elem_count()],
+        });
+    }
+    Ok((rows.to_vec1::<f32>()?, out))
+}
+
+fn run_steps(
+    mut run: RunState,
+    data: Dataset,
+    command: &str,
+    progress: Progress,
+) -> Result<TrainReport, TrainError> {
+    let opts = run.meta.options.clone();
     let device = Device::Cpu;
-    let init = random_weights(&options_manifest(&make)?, &make.dims, opts.seed, &device)?;
-    let weights_path = opts.out.join(crate::model::config::WEIGHTS_FILE);
-    candle_core::safetensors::save(&init, &weights_path)?;
     let ckpt = LoadedCheckpoint::load(&opts.out, &device, Kernels::Autograd)?;
     let spec = ckpt.model.spec().clone();
+    drop(ckpt.model);
     let limits = EngineConfig {
         cache: false,
         ..EngineConfig::default()
@@ -168,43 +509,44 @@ pub fn train(
     .map_err(ModelError::from)?;
 
     let replay_started = Instant::now();
-    let mut data = Vec::new();
-    for (i, e) in eps.iter().enumerate() {
-        data.extend(samples::replay(i, e, &ctx, opts.history.execute_steps)?);
+    let mut samples = Vec::new();
+    for (i, e) in data.episodes.iter().enumerate() {
+        samples.extend(samples::replay(i, e, &ctx, opts.history.execute_steps)?);
     }
     let replay_seconds = replay_started.elapsed().as_secs_f64();
-    drop(eps);
+    let (env, episodes) = (data.meta.env.clone(), data.episodes.len());
+    drop(data);
+    let sampler = Sampler::new(&samples, opts.oversample);
+    let buckets = samples.iter().map(|s| s.step).max().unwrap_or(0) / BUCKET_STEPS + 1;
+    let parameters = run.theta.iter().map(Vec::len).sum();
+    let noise_len = spec.chunk * spec.action_pad;
+    let decay_start = opts.decay_start();
 
-    let mut names: Vec<String> = init.keys().cloned().collect();
-    names.sort();
-    let vars: Vec<Var> = names
-        .iter()
-        .map(|n| Var::from_tensor(&init[n]))
-        .collect::<Result<_, _>>()?;
-    let parameters = vars.iter().map(|v| v.elem_count()).sum();
-    let mut opt = AdamW::new(
-        vars.clone(),
-        ParamsAdamW {
-            lr: opts.lr,
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: opts.weight_decay,
-        },
-    )?;
-
-    let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed ^ 0x0074_7261_696e);
-    let (chunk, pad) = (spec.chunk, spec.action_pad);
-    let mut losses = Vec::with_capacity(opts.steps);
-    let mut curve = Vec::new();
-    let every = (opts.steps / 50).max(1);
-    for step in 0..opts.steps {
-        let lr = optim::learning_rate(step, opts.warmup, opts.steps, opts.lr, opts.min_lr);
-        opt.set_learning_rate(lr);
+    let started = Instant::now();
+    let first = run.meta.step;
+    let mut interval = std::mem::take(&mut run.meta.interval);
+    interval.resize(buckets, (0.0, 0));
+    for step in first..opts.steps {
+        let lr = optim::learning_rate(
+            step,
+            opts.warmup,
+            decay_start,
+            opts.steps,
+            opts.lr,
+            opts.min_lr,
+        );
+        let mut rng = step_rng(opts.seed, step);
+        let batch = draw_batch(&samples, &sampler, &mut rng, opts.batch, noise_len);
+        let vars: Vec<Var> = run
+            .theta
+            .iter()
+            .zip(&run.shapes)
+            .map(|(w, s)| Var::from_slice(w, s.as_slice(), &device))
+            .collect::<Result<_, _>>()?;
         // The model is rebuilt from the variables each step: construction
         // derives tensors (patch-kernel splits) that must see new values.
         let w = Weights::from_map(
-            names
+            run.names
                 .iter()
                 .cloned()
                 .zip(vars.iter().map(|v| v.as_tensor().clone()))
@@ -212,60 +554,379 @@ pub fn train(
         );
         let model = Pi0Model::new(spec.clone(), &w, Kernels::Autograd, &device)
             .map_err(ModelError::from)?;
-        let mut rows = Vec::with_capacity(opts.batch);
-        let mut targets = Vec::with_capacity(opts.batch * chunk * pad);
-        let mut times = Vec::with_capacity(opts.batch);
-        for _ in 0..opts.batch {
-            let s = &data[rng.random_range(0..data.len())];
-            let mut row = s.row.clone();
-            row.noise = gaussian(rng.random(), chunk * pad);
-            rows.push(row);
-            targets.extend_from_slice(&s.actions);
-            times.push(sample_time(&mut rng, 1.5, 0.999, 0.001));
+        let parts = split(opts.batch, opts.threads);
+        let results: Vec<Result<_, TrainError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = parts
+                .iter()
+                .map(|r| {
+                    let (model, vars, batch, spec) = (&model, &vars, &batch, &spec);
+                    let r = r.clone();
+                    scope.spawn(move || part_gradients(model, vars, batch, r, spec))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(TrainError::Option("a training thread panicked".into()))
+                    })
+                })
+                .collect()
+        });
+        let mut row_losses = Vec::with_capacity(opts.batch);
+        let mut grads: Option<Vec<Vec<f32>>> = None;
+        for r in results {
+            let (losses, g) = r?;
+            row_losses.extend(losses);
+            match &mut grads {
+                None => grads = Some(g),
+                Some(acc) => {
+                    for (a, b) in acc.iter_mut().zip(&g) {
+                        for (x, y) in a.iter_mut().zip(b) {
+                            *x += y;
+                        }
+                    }
+                }
+            }
         }
-        let actions = Tensor::from_vec(targets, (opts.batch, chunk, pad), &device)?;
-        let loss = model.flow_loss(&rows, &actions, &times)?;
-        let value = loss.to_scalar::<f32>()? as f64;
+        let mut grads = grads.unwrap_or_default();
+        let value = row_losses.iter().map(|&l| l as f64).sum::<f64>() / opts.batch as f64;
         if !value.is_finite() {
             return Err(TrainError::Option(format!(
                 "the loss became {value} at step {step}; lower --lr"
             )));
         }
-        let mut grads = loss.backward()?;
-        optim::clip_grad_norm(&vars, &mut grads, opts.clip)?;
-        opt.step(&grads)?;
-        losses.push(value);
-        if (step + 1) % every == 0 || step + 1 == opts.steps {
-            let from = curve.last().map_or(0, |&(s, _)| s);
-            let window = &losses[from..];
-            curve.push((step + 1, window.iter().sum::<f64>() / window.len() as f64));
+        optim::clip_grad_norm(&mut grads, opts.clip);
+        run.adam.step(&mut run.theta, &grads, lr);
+        if let Some(e) = &mut run.ema {
+            e.update(&run.theta);
         }
-        progress(step, value, lr);
+        run.meta.losses.push(value);
+        for (&l, &t) in row_losses.iter().zip(&batch.steps) {
+            let b = &mut interval[t / BUCKET_STEPS];
+            b.0 += l as f64;
+            b.1 += 1;
+        }
+        let done = step + 1;
+        if done % opts.log_every == 0 || done == opts.steps {
+            let from = run.meta.curve.last().map_or(0, |p| p.step).min(done - 1);
+            let window = &run.meta.losses[from..];
+            run.meta.curve.push(CurvePoint {
+                step: done,
+                loss: window.iter().sum::<f64>() / window.len() as f64,
+                bucket_loss: interval
+                    .iter()
+                    .map(|&(s, n)| (n > 0).then(|| s / n as f64))
+                    .collect(),
+                bucket_rows: interval.iter().map(|b| b.1).collect(),
+            });
+            interval.iter_mut().for_each(|b| *b = (0.0, 0));
+        }
+        run.meta.step = done;
+        let stop = progress(&StepInfo {
+            step,
+            steps: opts.steps,
+            loss: value,
+            lr,
+        })
+        .is_break();
+        let save = opts.checkpoint_every > 0 && done % opts.checkpoint_every == 0;
+        if save || stop || done == opts.steps {
+            run.meta.adam_t = run.adam.t;
+            run.meta.ema_updates = run.ema.as_ref().map_or(0, |e| e.updates);
+            run.meta.interval = interval.clone();
+            let seconds = run.meta.seconds;
+            run.meta.seconds += started.elapsed().as_secs_f64();
+            run.save(&opts.out)?;
+            write_weights(&run, &opts.out)?;
+            let sitting = started.elapsed().as_secs_f64();
+            let report = report(
+                &run,
+                &opts,
+                Summary {
+                    env: &env,
+                    episodes,
+                    samples: samples.len(),
+                    parameters,
+                    replay_seconds,
+                    samples_per_second: (done - first) as f64 * opts.batch as f64
+                        / sitting.max(1e-9),
+                    command,
+                },
+            );
+            write_report(&report, &opts.out)?;
+            run.meta.seconds = seconds;
+            if stop || done == opts.steps {
+                return Ok(report);
+            }
+        }
     }
+    // Resumed at its last step already: nothing to take, report as saved.
+    let report = report(
+        &run,
+        &opts,
+        Summary {
+            env: &env,
+            episodes,
+            samples: samples.len(),
+            parameters,
+            replay_seconds,
+            samples_per_second: 0.0,
+            command,
+        },
+    );
+    write_report(&report, &opts.out)?;
+    Ok(report)
+}
 
-    let trained: HashMap<String, Tensor> = names
-        .iter()
-        .cloned()
-        .zip(vars.iter().map(|v| v.as_tensor().detach()))
-        .collect();
-    candle_core::safetensors::save(&trained, &weights_path)?;
-    let tail = (opts.steps / 20).max(1);
+/// `n` rows in `k` contiguous parts of (nearly) equal size.
+fn split(n: usize, k: usize) -> Vec<std::ops::Range<usize>> {
+    (0..k).map(|i| i * n / k..(i + 1) * n / k).collect()
+}
+
+struct Summary<'a> {
+    env: &'a str,
+    episodes: usize,
+    samples: usize,
+    parameters: usize,
+    replay_seconds: f64,
+    samples_per_second: f64,
+    command: &'a str,
+}
+
+fn report(run: &RunState, opts: &TrainOptions, s: Summary) -> TrainReport {
+    let losses = &run.meta.losses;
     let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len().max(1) as f64;
-    let report = TrainReport {
-        env: meta.env.clone(),
-        episodes: take,
-        samples: data.len(),
-        parameters,
-        seconds: started.elapsed().as_secs_f64(),
-        replay_seconds,
+    let tail = (losses.len() / 20).max(1);
+    // Loss by bucket over the curve points of the last 10 % of steps.
+    let since = losses.len().saturating_sub((losses.len() / 10).max(1));
+    let buckets = run.meta.curve.first().map_or(0, |p| p.bucket_rows.len());
+    let mut acc = vec![(0f64, 0u64); buckets];
+    for p in run.meta.curve.iter().filter(|p| p.step > since) {
+        for (a, (l, &n)) in acc.iter_mut().zip(p.bucket_loss.iter().zip(&p.bucket_rows)) {
+            if let Some(l) = l {
+                a.0 += l * n as f64;
+                a.1 += n as u64;
+            }
+        }
+    }
+    TrainReport {
+        env: s.env.to_string(),
+        episodes: s.episodes,
+        samples: s.samples,
+        parameters: s.parameters,
+        seconds: run.meta.seconds,
+        samples_per_second: s.samples_per_second,
+        replay_seconds: s.replay_seconds,
+        steps_done: run.meta.step,
         first_loss: mean(&losses[..tail.min(losses.len())]),
         final_loss: mean(&losses[losses.len().saturating_sub(tail)..]),
-        curve,
+        final_bucket_loss: acc
+            .iter()
+            .enumerate()
+            .map(|(i, &(sum, n))| BucketLoss {
+                from_step: i * BUCKET_STEPS,
+                to_step: (i + 1) * BUCKET_STEPS - 1,
+                loss: (n > 0).then(|| sum / n as f64),
+                rows: n,
+            })
+            .collect(),
+        weights: if run.ema.is_some() { "ema" } else { "raw" },
+        curve: run.meta.curve.clone(),
         options: opts.clone(),
-        command: command.to_string(),
-    };
-    let path = opts.out.join("training.json");
-    let text = serde_json::to_string_pretty(&report).map_err(|e| io(&path, e))?;
-    std::fs::write(&path, text + "\n").map_err(|e| io(&path, e))?;
-    Ok(report)
+        command: s.command.to_string(),
+    }
+}
+
+fn write_report(report: &TrainReport, out: &Path) -> Result<(), TrainError> {
+    let path = out.join("training.json");
+    let text = serde_json::to_string_pretty(report).map_err(|e| io(&path, e))?;
+    std::fs::write(&path, text + "\n").map_err(|e| io(&path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::HistoryConfig;
+    use std::collections::HashMap;
+
+    /// A dataset in format version 1 (docs/episodes.md): `n` episodes of
+    /// `len` steps, one 32 px camera with a moving bright square, 2-D state
+    /// and action.
+    fn dataset(dir: &Path, n: usize, len: usize) {
+        let mut entries = Vec::new();
+        for e in 0..n {
+            let mut frames = vec![28u8; len * 32 * 32 * 3];
+            let (mut states, mut actions) = (Vec::new(), Vec::new());
+            for t in 0..len {
+                let x = (e * 5 + t * 3) % 28;
+                for y in 10..14 {
+                    for dx in 0..4 {
+                        let at = ((t * 32 + y) * 32 + x + dx) * 3;
+                        frames[at..at + 3].copy_from_slice(&[250, 250, 170]);
+                    }
+                }
+                states.extend([t as f32 * 0.1, e as f32 * 0.2]);
+                actions.extend([t as f32 * 0.1 + 0.05, e as f32 * 0.2 - 0.1]);
+            }
+            let dev = Device::Cpu;
+            let map: HashMap<String, Tensor> = [
+                (
+                    "observation.images.top".to_string(),
+                    Tensor::from_vec(frames, (len, 32, 32, 3), &dev).unwrap(),
+                ),
+                (
+                    "observation.state".into(),
+                    Tensor::from_vec(states, (len, 2), &dev).unwrap(),
+                ),
+                (
+                    "action".into(),
+                    Tensor::from_vec(actions, (len, 2), &dev).unwrap(),
+                ),
+            ]
+            .into_iter()
+            .collect();
+            let file = format!("episode_{e:06}.safetensors");
+            candle_core::safetensors::save(&map, dir.join(&file)).unwrap();
+            entries.push(serde_json::json!({"file": file, "seed": e, "length": len,
+                "success": true, "instruction": "touch the place that was marked"}));
+        }
+        let meta = serde_json::json!({
+            "format_version": 1, "env": "test", "cameras": [{"name": "top", "width": 32, "height": 32}],
+            "width": 32, "height": 32, "state_dim": 2, "action_dim": 2, "fps": 10.0,
+            "max_steps": len, "episode_count": n, "instructions": ["touch the place that was marked"],
+            "seed": 0, "noise_std": 0.0, "env_options": {}, "episodes": entries,
+        });
+        std::fs::write(dir.join("meta.json"), meta.to_string()).unwrap();
+    }
+
+    fn options(data: &Path, out: &Path, steps: usize) -> TrainOptions {
+        let mut history = HistoryConfig::preset("fibvla").unwrap();
+        history.relative_actions = true;
+        TrainOptions {
+            data: data.to_path_buf(),
+            out: out.to_path_buf(),
+            preset: Preset::Tiny,
+            dims: DimsOverride::default(),
+            history,
+            chunk: 4,
+            steps,
+            batch: 4,
+            lr: 1e-3,
+            min_lr: 1e-5,
+            warmup: 2,
+            decay_steps: Some(3),
+            weight_decay: 1e-4,
+            clip: 1.0,
+            seed: 7,
+            episodes: None,
+            ema_decay: 0.99,
+            oversample: Some(Oversample {
+                from: 3,
+                to: 6,
+                factor: 3.0,
+            }),
+            checkpoint_every: 0,
+            log_every: 2,
+            threads: 2,
+        }
+    }
+
+    fn bytes(dir: &Path, file: &str) -> Vec<u8> {
+        std::fs::read(dir.join(file)).unwrap()
+    }
+
+    /// N steps in one run equal N/2 steps, a stop, a resume and N/2 more:
+    /// weights, EMA, AdamW moments and the loss curve, bit for bit.
+    #[test]
+    fn a_resumed_run_equals_an_uninterrupted_one() {
+        let data = tempfile::tempdir().unwrap();
+        dataset(data.path(), 3, 12);
+        let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let whole = train(&options(data.path(), a.path(), 6), "t", &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        assert_eq!(whole.steps_done, 6);
+        let half = train(&options(data.path(), b.path(), 6), "t", &mut |s| {
+            if s.step + 1 == 3 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        })
+        .unwrap();
+        assert_eq!(half.steps_done, 3);
+        assert_ne!(
+            bytes(a.path(), "model.safetensors"),
+            bytes(b.path(), "model.safetensors"),
+            "half a run differs from a whole one"
+        );
+        let resumed = resume(b.path(), &ResumeOverrides::default(), "t", &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        assert_eq!(resumed.steps_done, 6);
+        for f in ["model.safetensors", "train-state/tensors.safetensors"] {
+            assert!(bytes(a.path(), f) == bytes(b.path(), f), "{f} differs");
+        }
+        let loss = |r: &TrainReport| r.curve.iter().map(|p| p.loss).collect::<Vec<_>>();
+        assert_eq!(loss(&whole), loss(&resumed));
+        assert_eq!(whole.final_loss, resumed.final_loss);
+        // Starting again over a run is refused rather than overwriting it.
+        let again = train(&options(data.path(), a.path(), 6), "t", &mut |_| {
+            ControlFlow::Continue(())
+        });
+        assert!(matches!(again, Err(TrainError::Option(m)) if m.contains("--resume")));
+    }
+
+    /// The checkpoint records relative actions, its action statistics are
+    /// those of the differences, and the per-bucket loss covers the steps.
+    #[test]
+    fn relative_actions_are_recorded_and_normalised_as_differences() {
+        let data = tempfile::tempdir().unwrap();
+        dataset(data.path(), 2, 10);
+        let out = tempfile::tempdir().unwrap();
+        let r = train(&options(data.path(), out.path(), 2), "t", &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        let ckpt = LoadedCheckpoint::load(out.path(), &Device::Cpu, Kernels::Fast).unwrap();
+        assert!(ckpt.model.spec().config.history.relative_actions);
+        // a − s is (0.05 + 0.1·min(j, 9 − t)... ) in dim 0 and −0.1 in dim 1.
+        let mut a = vec![0.0f32, -0.1];
+        ckpt.normalizer.action.normalize(&mut a);
+        assert!(
+            a[1].abs() < 1e-3,
+            "dim 1 is constant −0.1: normalises to 0, got {}",
+            a[1]
+        );
+        assert_eq!(r.final_bucket_loss.len(), 3, "steps 0..9 in buckets of 4");
+        assert!(r.final_bucket_loss.iter().all(|b| b.rows > 0));
+        assert_eq!(r.weights, "ema");
+    }
+
+    #[test]
+    fn oversampling_draws_the_window_by_its_factor() {
+        let steps: Vec<usize> = (0..20).collect();
+        let cumulative: Vec<f64> = steps
+            .iter()
+            .scan(0.0, |acc, &t| {
+                *acc += if (5..=9).contains(&t) { 4.0 } else { 1.0 };
+                Some(*acc)
+            })
+            .collect();
+        let sampler = Sampler { cumulative };
+        let mut rng = step_rng(1, 0);
+        let n = 40_000;
+        let inside = (0..n)
+            .filter(|_| (5..=9).contains(&sampler.draw(&mut rng)))
+            .count();
+        // 5 steps × 4 of 15 + 20 = 20/35 of the draws.
+        let want = n as f64 * 20.0 / 35.0;
+        assert!(
+            (inside as f64 - want).abs() < 0.03 * n as f64,
+            "{inside} vs {want}"
+        );
+    }
 }

@@ -10,6 +10,7 @@ use crate::engine::session::{Session, SessionContext};
 use crate::engine::{ImageInput, Observation, OpenSession};
 use crate::imaging::ImageFormat;
 use crate::model::normalize::Stats;
+use crate::model::relative::to_relative;
 use crate::model::PreparedRow;
 use bytes::Bytes;
 
@@ -20,6 +21,24 @@ pub struct Sample {
     /// `chunk × action_pad` normalised target actions (zero padded dims;
     /// past the episode's end the last action is held).
     pub actions: Vec<f32>,
+    /// The episode step the row was prepared at (sampling weights, loss by
+    /// step).
+    pub step: usize,
+}
+
+/// The unnormalised targets at step `t`: the expert's actions
+/// `t .. t + chunk` (the last one held past the end), relative to the state
+/// at `t` when `relative`.
+pub fn targets(episode: &Episode, t: usize, chunk: usize, relative: bool) -> Vec<Vec<f32>> {
+    (0..chunk)
+        .map(|j| {
+            let mut a = episode.actions[(t + j).min(episode.len() - 1)].clone();
+            if relative {
+                to_relative(&mut a, &episode.states[t]);
+            }
+            a
+        })
+        .collect()
 }
 
 /// MEAN_STD statistics of a set of rows (std floored so a constant
@@ -97,14 +116,17 @@ pub fn replay(
                 why: "a forced request prepared nothing".into(),
             })?;
         let mut actions = vec![0f32; chunk * pad];
-        for j in 0..chunk {
-            let mut a = episode.actions[(t + j).min(episode.len() - 1)].clone();
+        for (j, mut a) in targets(episode, t, chunk, ctx.relative_actions)
+            .into_iter()
+            .enumerate()
+        {
             ctx.normalizer.action.normalize(&mut a);
             actions[j * pad..j * pad + a.len()].copy_from_slice(&a);
         }
         out.push(Sample {
             row: request.row,
             actions,
+            step: t,
         });
     }
     Ok(out)
