@@ -10,6 +10,7 @@ mod history;
 mod memory;
 mod model;
 mod serve;
+mod train;
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
@@ -32,6 +33,9 @@ pub enum BenchCommand {
     /// Resident memory with idle and active sessions, and bytes held per
     /// session against the retention rule's prediction.
     Memory(memory::MemoryArgs),
+    /// Training throughput (rows per second) on a recorded dataset, per
+    /// thread count.
+    Train(train::TrainArgs),
 }
 
 pub fn run(command: BenchCommand) -> Result<()> {
@@ -40,6 +44,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
         BenchCommand::History(a) => history::run(a),
         BenchCommand::Serve(a) => serve::run(a),
         BenchCommand::Memory(a) => memory::run(a),
+        BenchCommand::Train(a) => train::run(a),
     }
 }
 
