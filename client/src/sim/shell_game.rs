@@ -40,7 +40,8 @@ pub struct ShellGameConfig {
     pub camera: CameraConfig,
     pub arm: ArmConfig,
     /// The cue is drawn in frames `[0, cue_steps)`. 4 (default): a short
-    /// cue, so frame 4 is the first frame without it.
+    /// cue, so frame 4 is the first frame without it. Past `decide_step`
+    /// (up to `max_steps`: always visible) no memory is needed.
     pub cue_steps: usize,
     /// The expert's first cue-dependent action. 12 (default): a dense
     /// 8-frame history at step 12 reaches back only to frame 12 − 8 = 4, the
@@ -95,11 +96,13 @@ impl ShellGameConfig {
     pub fn validate(&self) -> Result<(), String> {
         self.camera.validate()?;
         self.arm.validate()?;
+        // A cue that outlasts the decision (cue_steps > decide_step) makes
+        // the task memoryless: the easy rungs of the training ladder.
         if !(1 <= self.cue_steps
-            && self.cue_steps <= self.decide_step
+            && self.cue_steps <= self.max_steps
             && self.decide_step < self.max_steps)
         {
-            return Err("need 1 <= cue_steps <= decide_step < max_steps".into());
+            return Err("need 1 <= cue_steps <= max_steps and decide_step < max_steps".into());
         }
         let radii = [
             self.control_hz,
@@ -489,9 +492,17 @@ mod tests {
         let mut l = layout_for_seed(env.config(), 0);
         l.cue = 3;
         assert!(env.reset_with_layout(l).is_err());
+        // The ladder's memoryless rungs: a cue visible up to the end.
+        for cue_steps in [13, 36] {
+            let cfg = ShellGameConfig {
+                cue_steps,
+                ..Default::default()
+            };
+            assert!(ShellGameEnv::new(cfg).is_ok(), "cue_steps {cue_steps}");
+        }
         for bad in [
             ShellGameConfig {
-                decide_step: 2,
+                cue_steps: 37,
                 ..Default::default()
             },
             ShellGameConfig {
