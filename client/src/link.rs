@@ -24,6 +24,9 @@ pub enum LinkError {
     Closed,
 }
 
+// The gRPC variant is the larger; a link lives once per client, so the size
+// difference costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
 pub enum Link {
     Grpc(GrpcLink),
     Zenoh(ZenohLink),

@@ -17,8 +17,12 @@ use tokio::task::JoinSet;
 pub enum ServeError {
     #[error("configuration: {0}")]
     Config(String),
+    // Boxed: a model error is large, and every serve function returns this.
     #[error("loading the model from {path}: {source}")]
-    Model { path: String, source: ModelError },
+    Model {
+        path: String,
+        source: Box<ModelError>,
+    },
     #[error("starting the engine: {0}")]
     Engine(#[from] EngineError),
     #[error("cannot listen on {what} {addr}: {source}")]
@@ -59,7 +63,7 @@ pub fn load_checkpoint(
 ) -> Result<LoadedCheckpoint, ServeError> {
     LoadedCheckpoint::load(dir, device, Kernels::Fast).map_err(|source| ServeError::Model {
         path: dir.display().to_string(),
-        source,
+        source: Box::new(source),
     })
 }
 
@@ -96,11 +100,10 @@ fn stopped(rx: &watch::Receiver<bool>) -> impl std::future::Future<Output = ()> 
     }
 }
 
-fn tls(
-    what: &'static str,
-    cert: &str,
-    key: &str,
-) -> Result<Option<(Vec<u8>, Vec<u8>)>, ServeError> {
+/// A certificate chain and its private key, PEM.
+type PemPair = (Vec<u8>, Vec<u8>);
+
+fn tls(what: &'static str, cert: &str, key: &str) -> Result<Option<PemPair>, ServeError> {
     if cert.is_empty() {
         return Ok(None);
     }

@@ -138,7 +138,7 @@ impl RunState {
             m,
             v,
         };
-        let ema = with_ema.then(|| Ema {
+        let ema = with_ema.then_some(Ema {
             max_decay: meta.options.ema_decay,
             updates: meta.ema_updates,
             weights: ema,
