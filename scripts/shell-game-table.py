@@ -1,13 +1,24 @@
 #!/usr/bin/env python3
 """Prints the README's shell-game table from models/shell-game/*/
-(training.json written by `fibvla train`, eval.json by `fibvla-sim eval --json`)."""
+(training.json written by `fibvla train`, probe.json by `fibvla-sim probe
+--json`, eval.json by `fibvla-sim eval --json`)."""
 import json
 import pathlib
 import sys
 
 root = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "models/shell-game")
+
+
+def pct(rate, ci=None):
+    s = f"{rate * 100:.1f} %"
+    if ci:
+        s += f" [{ci[0] * 100:.1f}, {ci[1] * 100:.1f}]"
+    return s
+
+
 rows = []
 for variant, label in [("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
+                       ("fibvla-8k", "FibVLA at the controls' budget"),
                        ("wo-cte", "w/o CTE (state history only)"),
                        ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
                        ("pi0", "pi0 (no history)")]:
@@ -18,11 +29,17 @@ for variant, label in [("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
     except FileNotFoundError as err:
         print(f"missing {err.filename}", file=sys.stderr)
         continue
-    lo, hi = e["success_ci95"]
+    probe = d / "probe.json"
+    p = json.loads(probe.read_text()) if probe.exists() else None
+    probe_cells = (
+        f"{pct(p['decision_nearest_cued'])} | {pct(p['swap_follow_rate'])} "
+        f"(shift {p['swap_shift_median']:.3f}) | {pct(p['hold_within_cued'])}"
+        if p else "– | – | –")
     rows.append(
-        f"| `{variant}` | {label} | **{e['success_rate'] * 100:.1f} %** [{lo * 100:.1f}, {hi * 100:.1f}] "
-        f"| {e['successes']}/{e['episodes']} | {t['seconds'] / 60:.1f} min | {t['final_loss']:.3f} "
-        f"| {e['server_latency_ms']['p50']:.1f} / {e['server_latency_ms']['p99']:.1f} ms |")
-print("| variant | history | success (95 % CI) | episodes | training time | final loss | server latency p50 / p99 |")
-print("| --- | --- | --- | --- | --- | --- | --- |")
+        f"| `{variant}` | {label} | **{pct(e['success_rate'], e['success_ci95'])}** "
+        f"| {e['successes']}/{e['episodes']} | {probe_cells} "
+        f"| {t['steps_done']} | {t['seconds'] / 60:.0f} min | {t['final_loss']:.3f} |")
+print("| variant | history | success (95 % CI) | episodes | probe: decision = cued "
+      "| cue-swap follow (median shift) | hold at t = 30 | steps | training time | final loss |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 print("\n".join(rows))

@@ -1,37 +1,72 @@
 #!/usr/bin/env bash
-# Reproduces the shell-game table of the README (issue 8): records expert
-# demonstrations, trains the four variants with the same data, budget and
-# seed, and evaluates each closed-loop through a real `fibvla serve` over
-# gRPC on episodes with seeds unseen in training.
+# Reproduces the shell-game table of the README (issue 14): records expert
+# demonstrations, trains the four variants with the same data, recipe,
+# budget and seed, gates each with the open-loop probe, and evaluates each
+# closed-loop through a real `fibvla serve` over gRPC on seeds unseen in
+# training.
 #
-#   scripts/shell-game.sh                 # everything (release build)
-#   STEPS=200 EVAL=20 scripts/shell-game.sh   # a quick look
+#   scripts/shell-game.sh                        # the real task (rung L5), 8000 steps
+#   STEPS=16000 scripts/shell-game.sh            # continue every variant to 16000
+#   RUNG=L1 scripts/shell-game.sh                # a rung of the ladder
+#   STEPS=2000 EVAL=40 scripts/shell-game.sh     # a quick look
 #   VARIANTS="fibvla pi0" scripts/shell-game.sh
 #
-# Writes models/shell-game/<variant>/ (checkpoint + training.json) and
-# models/shell-game/<variant>/eval.json.
+# Long runs save their state every CKPT_EVERY steps; running the script
+# again continues each unfinished run (`fibvla train --resume`), and a
+# larger STEPS extends finished ones (the rate holds at its peak until the
+# last DECAY steps, so extending changes no step already taken).
+#
+# Writes $OUT/<variant>/ (checkpoint, training.json, probe.json, eval.json).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 
-EPISODES="${EPISODES:-400}"   # training demonstrations
-NOISE="${NOISE:-0.08}"        # DART noise on executed actions while recording
-STEPS="${STEPS:-3500}"
+RUNG="${RUNG:-L5}"
+EPISODES="${EPISODES:-1000}"  # training demonstrations
+NOISE="${NOISE:-0.03}"        # DART noise on executed actions while recording
+STEPS="${STEPS:-8000}"
+DECAY="${DECAY:-1600}"
+WARMUP="${WARMUP:-1000}"
 BATCH="${BATCH:-32}"
-LR="${LR:-1e-3}"
+LR="${LR:-5e-4}"
+EMA="${EMA:-0.999}"
 SEED="${SEED:-0}"
+THREADS="${THREADS:-2}"
+CKPT_EVERY="${CKPT_EVERY:-500}"
 EVAL="${EVAL:-200}"           # evaluation episodes per variant
+PROBE="${PROBE:-120}"         # probe episodes per variant
 EVAL_SEED="${EVAL_SEED:-1000000}"
 VARIANTS="${VARIANTS:-fibvla pi0 wo-cte wo-sampling}"
-DATA="${DATA:-$root/target/shell-game-data}"
-OUT="${OUT:-$root/models/shell-game}"
+# The model and recipe every variant shares: the tiny preset (32 px;
+# MODEL_ARGS="--image-size 64 --depth 3" is the larger input the diagnosis
+# names, about 5x the cost per step), relative actions, the decision window
+# drawn 3x as often.
+MODEL_ARGS="${MODEL_ARGS:-}"
+RECIPE_ARGS="${RECIPE_ARGS:---relative-actions --oversample 4:15:3}"
+
+# The ladder (docs/environments.md): how long the cue stays visible.
+case "$RUNG" in
+  L0) ENV_CONFIG='{}'; EPISODES="${L0_EPISODES:-16}"; EVAL_SEED=0; EVAL="$EPISODES"; PROBE="$EPISODES" ;;
+  L1) ENV_CONFIG='{"cue_steps": 36}' ;;
+  L2) ENV_CONFIG='{"cue_steps": 13}' ;;
+  L3) ENV_CONFIG='{"cue_steps": 10}' ;;
+  L4) ENV_CONFIG='{"cue_steps": 6}' ;;
+  L5) ENV_CONFIG='{}' ;;
+  *) echo "RUNG must be one of L0..L5" >&2; exit 2 ;;
+esac
+DATA="${DATA:-$root/target/shell-game-data-$RUNG-n$NOISE-e$EPISODES}"
+if [ "$RUNG" = L5 ]; then
+  OUT="${OUT:-$root/models/shell-game}"
+else
+  OUT="${OUT:-$root/target/shell-game-$RUNG}"
+fi
 
 cargo build --release --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
 bin="$root/target/release"
 
 if [ ! -f "$DATA/meta.json" ]; then
-  "$bin/fibvla-sim" record --env shell-game --episodes "$EPISODES" --seed "$SEED" \
-    --noise-std "$NOISE" --out "$DATA" --overwrite
+  "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes "$EPISODES" \
+    --seed "$SEED" --noise-std "$NOISE" --out "$DATA" --overwrite
 fi
 
 # The history preset of each variant (server/src/model/config.rs).
@@ -43,9 +78,20 @@ preset() {
 }
 
 for v in $VARIANTS; do
-  "$bin/fibvla" train --data "$DATA" --out "$OUT/$v" --history "$(preset "$v")" \
-    --execute-steps 3 --chunk 10 --steps "$STEPS" --batch "$BATCH" --lr "$LR" --seed "$SEED"
-  "$bin/fibvla-sim" eval --checkpoint "$OUT/$v" --fibvla "$bin/fibvla" --env shell-game \
-    --episodes "$EVAL" --seed "$EVAL_SEED" --json > "$OUT/$v/eval.json"
-  python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], 'success', r['success_rate'], r['success_ci95'], 'p50', r['latency_ms']['p50'], 'ms')" "$OUT/$v/eval.json" "$v"
+  dir="$OUT/$v"
+  if [ -f "$dir/train-state/state.json" ]; then
+    "$bin/fibvla" train --resume "$dir" --steps "$STEPS" --decay-steps "$DECAY"
+  else
+    rm -rf "$dir"
+    # shellcheck disable=SC2086
+    "$bin/fibvla" train --data "$DATA" --out "$dir" --history "$(preset "$v")" \
+      --execute-steps 3 --chunk 10 --steps "$STEPS" --decay-steps "$DECAY" --warmup "$WARMUP" \
+      --batch "$BATCH" --lr "$LR" --ema "$EMA" --threads "$THREADS" --seed "$SEED" \
+      --checkpoint-every "$CKPT_EVERY" $MODEL_ARGS $RECIPE_ARGS
+  fi
+  "$bin/fibvla-sim" probe --checkpoint "$dir" --fibvla "$bin/fibvla" --env-config "$ENV_CONFIG" \
+    --episodes "$PROBE" --seed "$EVAL_SEED" --json > "$dir/probe.json"
+  "$bin/fibvla-sim" eval --checkpoint "$dir" --fibvla "$bin/fibvla" --env shell-game \
+    --env-config "$ENV_CONFIG" --episodes "$EVAL" --seed "$EVAL_SEED" --json > "$dir/eval.json"
+  python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], 'success', r['success_rate'], r['success_ci95'])" "$dir/eval.json" "$v"
 done
