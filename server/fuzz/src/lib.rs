@@ -39,6 +39,8 @@ fn context() -> &'static SessionContext {
         max_step_gap: 10_000,
         max_prompt_bytes: 4096,
         vocab_size: 1024,
+        // Also runs the relative-action origin lookup on every request.
+        relative_actions: true,
     })
 }
 
