@@ -524,6 +524,16 @@ fn run_steps(
 
     let started = Instant::now();
     let first = run.meta.step;
+    let sample_count = samples.len();
+    let summary = |rows: f64| Summary {
+        env: &env,
+        episodes,
+        samples: sample_count,
+        parameters,
+        replay_seconds,
+        samples_per_second: rows,
+        command,
+    };
     let mut interval = std::mem::take(&mut run.meta.interval);
     interval.resize(buckets, (0.0, 0));
     for step in first..opts.steps {
@@ -632,51 +642,40 @@ fn run_steps(
         .is_break();
         let save = opts.checkpoint_every > 0 && done % opts.checkpoint_every == 0;
         if save || stop || done == opts.steps {
-            run.meta.adam_t = run.adam.t;
-            run.meta.ema_updates = run.ema.as_ref().map_or(0, |e| e.updates);
             run.meta.interval = interval.clone();
-            let seconds = run.meta.seconds;
-            run.meta.seconds += started.elapsed().as_secs_f64();
-            run.save(&opts.out)?;
-            write_weights(&run, &opts.out)?;
-            let sitting = started.elapsed().as_secs_f64();
-            let report = report(
-                &run,
-                &opts,
-                Summary {
-                    env: &env,
-                    episodes,
-                    samples: samples.len(),
-                    parameters,
-                    replay_seconds,
-                    samples_per_second: (done - first) as f64 * opts.batch as f64
-                        / sitting.max(1e-9),
-                    command,
-                },
-            );
-            write_report(&report, &opts.out)?;
-            run.meta.seconds = seconds;
+            let rate = (done - first) as f64 * opts.batch as f64;
+            let report = checkpoint(&mut run, &opts, summary(rate), started)?;
             if stop || done == opts.steps {
                 return Ok(report);
             }
         }
     }
     // Resumed at its last step already: nothing to take, report as saved.
-    let report = report(
-        &run,
-        &opts,
-        Summary {
-            env: &env,
-            episodes,
-            samples: samples.len(),
-            parameters,
-            replay_seconds,
-            samples_per_second: 0.0,
-            command,
-        },
-    );
-    write_report(&report, &opts.out)?;
-    Ok(report)
+    checkpoint(&mut run, &opts, summary(0.0), started)
+}
+
+/// Saves the run state, the checkpoint's weights and `training.json`.
+/// `s.samples_per_second` holds the rows trained this sitting, divided here.
+fn checkpoint(
+    run: &mut RunState,
+    opts: &TrainOptions,
+    mut s: Summary,
+    started: Instant,
+) -> Result<TrainReport, TrainError> {
+    run.meta.adam_t = run.adam.t;
+    run.meta.ema_updates = run.ema.as_ref().map_or(0, |e| e.updates);
+    let sitting = started.elapsed().as_secs_f64();
+    // Saved with this sitting's time added; kept without it, since the
+    // next save adds the whole sitting again.
+    let before = run.meta.seconds;
+    run.meta.seconds += sitting;
+    run.save(&opts.out)?;
+    write_weights(run, &opts.out)?;
+    s.samples_per_second /= sitting.max(1e-9);
+    let r = report(run, opts, s);
+    run.meta.seconds = before;
+    write_report(&r, &opts.out)?;
+    Ok(r)
 }
 
 /// `n` rows in `k` contiguous parts of (nearly) equal size.
