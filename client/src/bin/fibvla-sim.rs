@@ -62,6 +62,13 @@ struct EpisodeArgs {
     seed: u64,
     #[arg(long)]
     max_steps: Option<usize>,
+    #[command(flatten)]
+    sim: SimArgs,
+}
+
+/// What every command that plays episodes against a server shares.
+#[derive(Debug, Args, Clone)]
+struct SimArgs {
     /// Image side rendered by the environment.
     #[arg(long)]
     image_size: Option<u32>,
@@ -94,8 +101,9 @@ struct RunArgs {
     episodes: EpisodeArgs,
 }
 
+/// A checkpoint, served by a child `fibvla serve` unless a server is named.
 #[derive(Debug, Args)]
-struct EvalArgs {
+struct ServedArgs {
     /// The checkpoint to serve.
     #[arg(long)]
     checkpoint: PathBuf,
@@ -105,6 +113,12 @@ struct EvalArgs {
     /// The `fibvla` binary (default: next to this one, else on PATH).
     #[arg(long)]
     fibvla: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    served: ServedArgs,
     #[command(flatten)]
     episodes: EpisodeArgs,
 }
@@ -135,15 +149,8 @@ struct RecordArgs {
 
 #[derive(Debug, Args)]
 struct ProbeArgs {
-    /// The checkpoint to serve.
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Use this running server instead of starting one.
-    #[arg(long)]
-    server: Option<String>,
-    /// The `fibvla` binary (default: next to this one, else on PATH).
-    #[arg(long)]
-    fibvla: Option<PathBuf>,
+    #[command(flatten)]
+    served: ServedArgs,
     #[arg(long, default_value_t = 120)]
     episodes: usize,
     /// Episode i uses seed + i (use seeds unseen in training).
@@ -152,20 +159,8 @@ struct ProbeArgs {
     /// The step whose chunk must stay at the cued place.
     #[arg(long, default_value_t = 30)]
     hold_step: u64,
-    #[arg(long)]
-    image_size: Option<u32>,
-    /// A partial shell-game config, e.g. '{"cue_steps": 10}', or @FILE.
-    #[arg(long, value_name = "JSON|@FILE")]
-    env_config: Option<String>,
-    /// Seconds to wait for a due chunk.
-    #[arg(long, default_value_t = 30.0)]
-    chunk_timeout: f64,
-    /// Print one JSON object (the report) instead of text.
-    #[arg(long)]
-    json: bool,
-    /// A progress bar on stderr.
-    #[arg(long)]
-    progress: bool,
+    #[command(flatten)]
+    sim: SimArgs,
 }
 
 /// `--env-config`: inline JSON or `@path`; must be an object (the env
@@ -204,7 +199,7 @@ fn seconds(s: f64) -> Result<Duration> {
 
 impl EpisodeArgs {
     fn env_options(&self) -> Result<EnvOptions> {
-        env_options(self.image_size, self.env_config.as_deref())
+        env_options(self.sim.image_size, self.sim.env_config.as_deref())
     }
 
     /// The first episode's instruction, to open the session with (each
@@ -237,9 +232,9 @@ async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
         episodes: args.episodes,
         seed: args.seed,
         max_steps: args.max_steps,
-        chunk_timeout: seconds(args.chunk_timeout)?,
+        chunk_timeout: seconds(args.sim.chunk_timeout)?,
     };
-    let pb = bar(args.episodes, args.progress);
+    let pb = bar(args.episodes, args.sim.progress);
     pb.set_prefix(args.env.clone());
     let (mut done, mut ok) = (0usize, 0usize);
     let report = run_episodes(link, env.as_mut(), &opts, |e| {
@@ -439,16 +434,20 @@ async fn main() -> Result<()> {
             .await?;
             let report = run_against(&mut link, &a.episodes).await;
             link.close().await;
-            print(&report?, a.episodes.json)?;
+            print(&report?, a.episodes.sim.json)?;
         }
         Cmd::Eval(a) => {
             // Fail on a bad --env-config before starting a server.
             let instruction = a.episodes.first_instruction()?;
-            let (_served, url) = server_for(&a.checkpoint, a.server.as_deref(), a.fibvla)?;
+            let (_served, url) = server_for(
+                &a.served.checkpoint,
+                a.served.server.as_deref(),
+                a.served.fibvla,
+            )?;
             let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
             let report = run_against(&mut link, &a.episodes).await;
             link.close().await;
-            print(&report?, a.episodes.json)?;
+            print(&report?, a.episodes.sim.json)?;
         }
         Cmd::Record(a) => {
             let opts = RecordOptions {
@@ -478,24 +477,29 @@ async fn main() -> Result<()> {
             );
         }
         Cmd::Probe(a) => {
-            let mut env = make_shell_game(&env_options(a.image_size, a.env_config.as_deref())?)?;
+            let mut env =
+                make_shell_game(&env_options(a.sim.image_size, a.sim.env_config.as_deref())?)?;
             let opts = ProbeOptions {
                 episodes: a.episodes,
                 seed: a.seed,
                 hold_step: a.hold_step,
-                chunk_timeout: seconds(a.chunk_timeout)?,
+                chunk_timeout: seconds(a.sim.chunk_timeout)?,
             };
-            let (_served, url) = server_for(&a.checkpoint, a.server.as_deref(), a.fibvla)?;
+            let (_served, url) = server_for(
+                &a.served.checkpoint,
+                a.served.server.as_deref(),
+                a.served.fibvla,
+            )?;
             let instruction = env.spec().instruction;
             let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
-            let pb = bar(a.episodes, a.progress);
+            let pb = bar(a.episodes, a.sim.progress);
             pb.set_prefix("probe");
             let report = probe(&mut link, &mut env, &opts, |_| pb.inc(1)).await;
             pb.finish_and_clear();
             link.close().await;
             let mut report = report?;
-            report.checkpoint = Some(a.checkpoint.display().to_string());
-            print_probe(&report, a.json)?;
+            report.checkpoint = Some(a.served.checkpoint.display().to_string());
+            print_probe(&report, a.sim.json)?;
         }
     }
     Ok(())
