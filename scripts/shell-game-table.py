@@ -17,12 +17,16 @@ def pct(rate, ci=None):
 
 
 rows = []
-for variant, label in [("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
-                       ("fibvla-8k", "FibVLA at the controls' budget"),
-                       ("wo-cte", "w/o CTE (state history only)"),
-                       ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
-                       ("pi0", "pi0 (no history)")]:
+variants = [("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
+            ("wo-cte", "w/o CTE (state history only)"),
+            ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
+            ("pi0", "pi0 (no history)")]
+# Each variant, then its earlier checkpoints (`<variant>-8k`) where kept.
+for variant, label in [v for name, label in variants
+                       for v in [(name, label), (f"{name}-8k", f"{label}, at 8 k steps")]]:
     d = root / variant
+    if not d.exists():
+        continue
     try:
         t = json.loads((d / "training.json").read_text())
         e = json.loads((d / "eval.json").read_text())
