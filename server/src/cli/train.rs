@@ -50,8 +50,9 @@ pub struct TrainArgs {
     /// the server adds the state back).
     #[arg(long)]
     relative_actions: bool,
-    #[arg(long, default_value_t = 3000)]
-    steps: usize,
+    /// Steps in all [default: 3000; a resumed run keeps its own unless given].
+    #[arg(long)]
+    steps: Option<usize>,
     #[arg(long, default_value_t = 32)]
     batch: usize,
     /// Peak learning rate.
@@ -79,9 +80,10 @@ pub struct TrainArgs {
     /// (e.g. 4:15:3, the memory task's decision window).
     #[arg(long, value_parser = parse_oversample)]
     oversample: Option<Oversample>,
-    /// Save the run's state every K steps (0: at the end only).
-    #[arg(long, default_value_t = 500)]
-    checkpoint_every: usize,
+    /// Save the run's state every K steps, 0: at the end only [default: 500;
+    /// a resumed run keeps its own unless given].
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
     /// Steps per point of the loss curve (default: steps / 50).
     #[arg(long)]
     log_every: Option<usize>,
@@ -130,9 +132,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let mut display = Display::new(quiet, interactive);
     let report = if let Some(dir) = &a.resume {
         let overrides = ResumeOverrides {
-            steps: value_if_given("steps", a.steps),
+            steps: a.steps,
             decay_steps: a.decay_steps,
-            checkpoint_every: value_if_given("checkpoint-every", a.checkpoint_every),
+            checkpoint_every: a.checkpoint_every,
         };
         resume(dir, &overrides, &command, &mut |s| display.step(s))
             .with_context(|| format!("resuming the run in {}", dir.display()))?
@@ -146,15 +148,6 @@ pub fn run(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// `Some(value)` when the flag was on the command line (a resumed run keeps
-/// its own value otherwise).
-fn value_if_given(flag: &str, value: usize) -> Option<usize> {
-    let long = format!("--{flag}");
-    std::env::args()
-        .any(|x| x == long || x.starts_with(&format!("{long}=")))
-        .then_some(value)
-}
-
 fn options(a: TrainArgs) -> Result<TrainOptions> {
     let (Some(data), Some(out)) = (a.data, a.out) else {
         bail!("--data and --out are needed to start a run");
@@ -164,6 +157,7 @@ fn options(a: TrainArgs) -> Result<TrainOptions> {
         history.execute_steps = l;
     }
     history.relative_actions |= a.relative_actions;
+    let steps = a.steps.unwrap_or(3000);
     Ok(TrainOptions {
         data,
         out,
@@ -175,7 +169,7 @@ fn options(a: TrainArgs) -> Result<TrainOptions> {
         },
         history,
         chunk: a.chunk,
-        steps: a.steps,
+        steps,
         batch: a.batch,
         lr: a.lr,
         min_lr: a.min_lr,
@@ -187,8 +181,8 @@ fn options(a: TrainArgs) -> Result<TrainOptions> {
         episodes: a.episodes,
         ema_decay: a.ema,
         oversample: a.oversample,
-        checkpoint_every: a.checkpoint_every,
-        log_every: a.log_every.unwrap_or((a.steps / 50).max(1)),
+        checkpoint_every: a.checkpoint_every.unwrap_or(500),
+        log_every: a.log_every.unwrap_or((steps / 50).max(1)),
         threads: a.threads,
     })
 }

@@ -695,15 +695,14 @@ impl Session {
         } else {
             &offsets[..1]
         };
-        let action_origin = match ctx.relative_actions {
-            true => Some(
-                self.states
-                    .resolve_offset(t, 0)
-                    .ok_or_else(|| EngineError::Internal("no state stored".into()))?
-                    .1
-                    .clone(),
-            ),
-            false => None,
+        let action_origin = if ctx.relative_actions {
+            let (_, s) = self
+                .states
+                .resolve_offset(t, 0)
+                .ok_or_else(|| EngineError::Internal("no state stored".into()))?;
+            Some(s.clone())
+        } else {
+            None
         };
         let mut states = Vec::with_capacity(state_offsets.len());
         for &k in state_offsets {

@@ -76,6 +76,21 @@ pub struct DimsOverride {
     pub depth: Option<usize>,
 }
 
+impl DimsOverride {
+    pub fn apply(&self, dims: &mut crate::model::ModelDims) {
+        if let Some(s) = self.image_size {
+            dims.image_size = s;
+        }
+        if let Some(p) = self.patch_size {
+            dims.vision.patch_size = p;
+        }
+        if let Some(d) = self.depth {
+            dims.vlm.depth = d;
+            dims.expert.depth = d;
+        }
+    }
+}
+
 /// What to train.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
@@ -242,16 +257,7 @@ pub fn train(
     }
     let data = Dataset::load(opts)?;
     let mut make = MakeOptions::new(opts.preset, opts.seed);
-    if let Some(s) = opts.dims.image_size {
-        make.dims.image_size = s;
-    }
-    if let Some(p) = opts.dims.patch_size {
-        make.dims.vision.patch_size = p;
-    }
-    if let Some(d) = opts.dims.depth {
-        make.dims.vlm.depth = d;
-        make.dims.expert.depth = d;
-    }
+    opts.dims.apply(&mut make.dims);
     make.cameras = data.meta.cameras.iter().map(|c| c.name.clone()).collect();
     make.state_dim = data.meta.state_dim;
     make.action_dim = data.meta.action_dim;
