@@ -93,8 +93,9 @@ for t in "${TARGETS[@]}"; do
     CRASHES[$t]="$crashes"
     if [ "$crashes" -ne 0 ]; then
         status=1
-        echo "!! $t: exit $rc; last lines of $log:"
-        tail -n 40 "$log"
+        echo "!! $t: exit $rc; the panic (if any) and the last lines of $log:"
+        grep -m 1 -A 4 "panicked at" "$log" || true
+        tail -n 25 "$log"
         find "$artifacts" -type f | sort | sed 's/^/!! artifact: /'
     fi
 done

@@ -128,6 +128,29 @@ fn check_size(width: u32, height: u32) -> Result<(), ImageError> {
     Ok(())
 }
 
+/// Runs a third-party codec on client bytes. The codecs assert on some
+/// malformed inputs instead of returning an error (zune-jpeg 0.5.15, the
+/// newest release, panics in its upsampler on a corrupt JPEG our fuzzer
+/// found: `server/fuzz/seeds/image_decode/jpeg_upsampler_assert`); here such
+/// a panic fails this one image with a decode error and touches nothing
+/// else (the closure owns its decoder; `bytes` is only read).
+fn contain_decoder_panic<T>(
+    format: ImageFormat,
+    decode: impl FnOnce() -> Result<T, ImageError>,
+) -> Result<T, ImageError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(decode)).unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(ImageError::Decode {
+            format: format.name(),
+            reason: format!("malformed data made the decoder fail ({what})"),
+        })
+    })
+}
+
 /// Decodes client bytes to planar floats in [0, 1]. `width`/`height` are
 /// required for raw pixels and, when non-zero, checked for encoded images.
 pub fn decode(
@@ -167,13 +190,15 @@ pub fn decode(
                 format: format.name(),
                 reason: e.to_string(),
             };
-            let mut reader = image::ImageReader::with_format(Cursor::new(bytes), img_format);
-            let mut limits = image::Limits::default();
-            limits.max_image_width = Some(MAX_IMAGE_SIDE);
-            limits.max_image_height = Some(MAX_IMAGE_SIDE);
-            limits.max_alloc = Some(512 * 1024 * 1024);
-            reader.limits(limits);
-            let decoded = reader.decode().map_err(decode_err)?.to_rgb8();
+            let decoded = contain_decoder_panic(format, || {
+                let mut reader = image::ImageReader::with_format(Cursor::new(bytes), img_format);
+                let mut limits = image::Limits::default();
+                limits.max_image_width = Some(MAX_IMAGE_SIDE);
+                limits.max_image_height = Some(MAX_IMAGE_SIDE);
+                limits.max_alloc = Some(512 * 1024 * 1024);
+                reader.limits(limits);
+                reader.decode().map(|img| img.to_rgb8()).map_err(decode_err)
+            })?;
             let (w, h) = decoded.dimensions();
             check_size(w, h)?;
             if (width != 0 || height != 0) && (width != w || height != h) {
@@ -344,6 +369,21 @@ mod tests {
             decode(ImageFormat::Png, &png, 6, 4),
             Err(ImageError::SizeMismatch { .. })
         ));
+    }
+
+    /// A corrupt JPEG on which zune-jpeg asserts: the fuzz target's input
+    /// layout, `[format, width u16, height u16, bytes...]`.
+    #[test]
+    fn a_decoder_that_panics_fails_only_its_image() {
+        let input = include_bytes!("../fuzz/seeds/image_decode/jpeg_upsampler_assert");
+        let err = decode(ImageFormat::Jpeg, &input[5..], 0, 0).unwrap_err();
+        assert!(
+            matches!(&err, ImageError::Decode { format: "jpeg", reason } if reason.contains("malformed")),
+            "{err}"
+        );
+        // The next image decodes as usual.
+        let png = encode_png(&gradient(3, 2));
+        assert!(decode(ImageFormat::Png, &png, 3, 2).is_ok());
     }
 
     #[test]

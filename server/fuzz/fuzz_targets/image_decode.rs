@@ -10,7 +10,7 @@ use fibvla::imaging::{self, ImageFormat};
 use fibvla_fuzz::{check_image, IMAGE_SIZE};
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
+fuzz_target!(init: fibvla_fuzz::let_codec_panics_reach_their_containment(), |data: &[u8]| {
     let Some((head, bytes)) = data.split_first_chunk::<5>() else {
         return;
     };

@@ -22,7 +22,7 @@ fn key_map() -> &'static KeyMap {
     })
 }
 
-fuzz_target!(|data: &[u8]| {
+fuzz_target!(init: fibvla_fuzz::let_codec_panics_reach_their_containment(), |data: &[u8]| {
     let frame = Bytes::copy_from_slice(data);
     let Ok(parsed) = observation::parse(&frame, key_map(), STATE_DIM) else {
         return;

@@ -8,7 +8,7 @@ use fibvla_proto::v1 as pb;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 
-fuzz_target!(|data: &[u8]| {
+fuzz_target!(init: fibvla_fuzz::let_codec_panics_reach_their_containment(), |data: &[u8]| {
     let Ok(msg) = pb::Observation::decode(data) else {
         return;
     };

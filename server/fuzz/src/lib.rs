@@ -90,3 +90,26 @@ pub fn check_image(img: &PlanarImage) {
     assert_eq!(img.data.len(), 3 * img.width * img.height);
     assert!(img.data.iter().all(|v| (0.0..=1.0).contains(v)));
 }
+
+/// Source paths of the third-party image codecs. `imaging::decode` contains
+/// their panics (some assert on malformed input instead of returning an
+/// error) and turns them into decode errors.
+const CODEC_SOURCES: [&str; 4] = ["/zune-jpeg-", "/zune-core-", "/png-", "/image-0."];
+
+/// libFuzzer's panic hook aborts at the panic, before any `catch_unwind`
+/// can act, so a codec panic that `imaging::decode` contains would still
+/// count as a crash. This hook (the targets' `init`) lets panics raised in
+/// the codecs' sources unwind to that containment; every other panic still
+/// aborts through libFuzzer's hook, and a codec panic that escapes
+/// containment aborts in libFuzzer's own `catch_unwind`.
+pub fn let_codec_panics_reach_their_containment() {
+    let fuzzer_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let in_codec = info
+            .location()
+            .is_some_and(|l| CODEC_SOURCES.iter().any(|c| l.file().contains(c)));
+        if !in_codec {
+            fuzzer_hook(info);
+        }
+    }));
+}
