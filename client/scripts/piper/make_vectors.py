@@ -9,7 +9,7 @@ virtual environment that has the pinned SDK (see requirements.txt next to it):
     .venv-piper/bin/pip install -r client/scripts/piper/requirements.txt
     .venv-piper/bin/python client/scripts/piper/make_vectors.py
 
-How (the method of PROTOCOL_piper.md, "Verified by running"):
+How:
   * TX: C_PiperInterface_V2 is attached to python-can's in-process `virtual` bus;
     a second `virtual` bus on the same channel captures what each public API call
     puts on the wire. Calls the SDK refuses (ValueError / struct.error) are
@@ -216,7 +216,8 @@ def rx_getter(piper, can_id):
     raise KeyError(hex(can_id))
 
 
-# (id, data hex). The first ten are PROTOCOL_piper.md section 7.
+# (id, data hex). The first ten are the hand-transcribed RX vectors of
+# client/src/piper/vectors.rs (`research_file_rx_vectors`).
 RX_CASES = [
     (0x2A1, "0100010000000201"),
     (0x2A2, "0000DEA8FFFFFB2E"),

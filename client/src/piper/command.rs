@@ -1,4 +1,4 @@
-//! Host → arm frames (PROTOCOL_piper.md §3): typed values in SDK integer
+//! Host → arm frames of piper_sdk's V2 protocol: typed values in SDK integer
 //! units, `encode` to a frame, `decode` back, and `validate` with the same
 //! range checks piper_sdk applies before it sends anything.
 
@@ -234,7 +234,8 @@ pub const DISABLE_FLAG: u8 = 0x01;
 /// `motor_num` that addresses all six joint motors.
 pub const ALL_MOTORS: u8 = 7;
 
-/// Every host → arm frame of PROTOCOL_piper.md §3, one variant per CAN id.
+/// Every host → arm frame piper_sdk's V2 protocol defines, one variant per
+/// CAN id.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Command {
     MotionCtrl1(MotionCtrl1),
@@ -766,7 +767,8 @@ mod tests {
 
     #[test]
     fn mit_vectors_of_the_research_file() {
-        // PROTOCOL_piper.md §6 (also in sdk_vectors.json).
+        // The frames piper_sdk 0.6.2 sent for these calls (also in
+        // sdk_vectors.json).
         let a = JointMitCtrl::from_floats(1, 0.5, 0.0, 10.0, 0.8, 0.0).unwrap();
         assert_eq!(Command::JointMit(a).encode(), frame("15A#851E7FF0519477F6"));
         let b = JointMitCtrl::from_floats(6, -1.0, 2.0, 50.0, 1.0, 3.0).unwrap();

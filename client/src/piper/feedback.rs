@@ -1,4 +1,4 @@
-//! Arm → host frames (PROTOCOL_piper.md §4). `decode` mirrors piper_sdk's
+//! Arm → host frames of piper_sdk's V2 protocol. `decode` mirrors piper_sdk's
 //! `DecodeMessage` (signedness included); `encode` exists for the simulator.
 
 use serde_json::{json, Map, Value};
@@ -125,7 +125,8 @@ pub struct MotorAngleLimitMaxSpd {
     pub max_joint_spd: u16,
 }
 
-/// Every arm → host frame of PROTOCOL_piper.md §4, one variant per CAN id.
+/// Every arm → host frame piper_sdk's V2 protocol defines, one variant per
+/// CAN id.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Feedback {
     Status(ArmStatus),

@@ -35,7 +35,8 @@ mod tests {
 
     #[test]
     fn demo_conversion_matches_the_research_vectors() {
-        // PROTOCOL_piper.md §6: rad 0.2, -0.2, 0.3, 0.5 → 11459, -11459, 17189, 28648.
+        // rad 0.2, -0.2, 0.3, 0.5 → 11459, -11459, 17189, 28648: the
+        // `joint-ctrl` arguments of the SDK's TX vectors (vectors.rs).
         assert_eq!(rad_to_joint_units(0.2), 11459);
         assert_eq!(rad_to_joint_units(-0.2), -11459);
         assert_eq!(rad_to_joint_units(0.3), 17189);

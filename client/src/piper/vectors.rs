@@ -182,8 +182,9 @@ fn forward_kinematics_matches_the_sdk() {
     }
 }
 
-/// PROTOCOL_piper.md §6, transcribed by hand from the research file (which
-/// recorded piper_sdk's output): each SDK call and the frames it sent.
+/// piper_sdk 0.6.2's output from an earlier, independent recording (on
+/// python-can's `virtual` bus), transcribed by hand: each SDK call and the
+/// frames it sent.
 const RESEARCH_TX: &[(&str, &[&str], &[&str])] = &[
     ("enable-arm", &["7"], &["471#0702000000000000"]),
     ("disable-arm", &["7"], &["471#0701000000000000"]),
@@ -334,7 +335,8 @@ fn research_file_tx_vectors() {
     }
 }
 
-/// PROTOCOL_piper.md §7: injected frame → values the SDK's reader decoded.
+/// The same recording's RX side: injected frame → values the SDK's reader
+/// decoded.
 #[test]
 fn research_file_rx_vectors() {
     let cases: &[(&str, Value)] = &[

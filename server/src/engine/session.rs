@@ -740,7 +740,7 @@ impl Session {
 
     /// Drops what no future request can use: raw frames outside the
     /// history window, prepared data no later aligned request samples
-    /// (SPEC §2.2's retention rule), pixels of frames that are nobody's
+    /// ([`Schedule::last_needed`]), pixels of frames that are nobody's
     /// current frame, and motion masks of dropped frames.
     fn evict(&mut self, now: u64, ctx: &SessionContext) {
         let Some(schedule) = self.schedule.clone() else {

@@ -3,7 +3,8 @@
 
 use rand::{Rng, SeedableRng};
 
-/// pi0's sinusoidal embedding of the flow time `t` (PI0_LEROBOT.md §5):
+/// pi0's sinusoidal embedding of the flow time `t`, as LeRobot's
+/// `create_sinusoidal_pos_embedding` computes it:
 /// `width/2` sines then `width/2` cosines of `t · 2π / period_i`, with
 /// periods log-spaced from `min_period` to `max_period`. Computed in f64 as
 /// LeRobot does (the arguments reach ~1600 rad; f32 would lose ~1e-4).

@@ -1,6 +1,7 @@
 //! A Gemma decoder whose layers expose their halves, so two weight sets (the
-//! VLM and the action expert) can share one attention per layer
-//! (PI0_LEROBOT.md §7), and whose K/V per layer are ours to cache.
+//! VLM and the action expert) can share one attention per layer (each
+//! stream's Q/K/V concatenated, as LeRobot's joint forward does), and whose
+//! K/V per layer are ours to cache.
 //!
 //! Because prefix tokens never attend to the suffix, the joint forward of
 //! pi0 splits exactly into passes: the VLM over the prefix (its K/V

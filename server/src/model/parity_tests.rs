@@ -1,7 +1,8 @@
 //! Parity with LeRobot 0.6.1's pi0 on a tiny random model. The fixtures were
 //! produced by LeRobot itself (`tests/reference/make_fixtures.py`); the
-//! tolerances are PI0_LEROBOT.md §12's: the smallest real porting bug tried
-//! (a float32 time embedding) moves the actions by 4e-5–7e-5.
+//! tolerance `TOL` is below what the smallest real porting bug tried (a
+//! float32 time embedding) does to the actions, 4e-5–7e-5, and well above
+//! the f32 noise of a correct port (~1e-6).
 
 use super::flow::time_embedding;
 use super::lerobot::rows_from_batch;

@@ -1,6 +1,5 @@
-//! pi0 as LeRobot implements it (PI0_LEROBOT.md §4–§9), with FibVLA's
-//! temporal extensions (SPEC §2.4): state-history tokens and the hindsight
-//! image fused into the vision input.
+//! pi0 as LeRobot implements it, with FibVLA's temporal extensions:
+//! state-history tokens and the hindsight image fused into the vision input.
 //!
 //! Inference per request: vision over every present image slot, one VLM
 //! pass over the prefix (its K/V cached), one expert pass over the state
@@ -526,7 +525,7 @@ impl Pi0Model {
         Ok((x, timing))
     }
 
-    /// pi0's flow-matching loss (PI0_LEROBOT.md §9) for target actions
+    /// pi0's flow-matching loss (LeRobot's training target) for target actions
     /// `[B, chunk, 32]` (normalised, zero-padded), noise and times given:
     /// mean of `(v − (ε − a))²` over the first `action_dim` dims. The suffix
     /// (state tokens, then action tokens) runs as one pass in which state

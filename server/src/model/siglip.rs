@@ -1,4 +1,5 @@
-//! The SigLIP vision tower and PaliGemma's projector (PI0_LEROBOT.md §3.1).
+//! The SigLIP vision tower (HF `SiglipVisionModel`, no pooling head) and
+//! PaliGemma's projector to the Gemma width.
 //!
 //! Our own implementation rather than candle-transformers' `siglip`: the
 //! patch embedding must take the hindsight image as extra channels whose

@@ -1,6 +1,7 @@
-//! Prompt tokenisation as LeRobot does it for pi0 (PI0_LEROBOT.md §10.4):
-//! the task with a trailing "\n", BOS prepended by the tokenizer, truncated
-//! to `tokenizer_max_length`. Padding is not materialised: padded tokens
+//! Prompt tokenisation as LeRobot does it for pi0, for parity with LeRobot
+//! checkpoints (no text cleaning, unlike openpi): the task with a
+//! trailing "\n", BOS prepended by the tokenizer, truncated to
+//! `tokenizer_max_length`. Padding is not materialised: padded tokens
 //! never influence the actions.
 
 use std::path::Path;

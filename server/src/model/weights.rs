@@ -1,5 +1,5 @@
 //! Parameter names, the expected manifest for given dims, and loading a
-//! LeRobot `model.safetensors` by its own names (PI0_LEROBOT.md §11).
+//! LeRobot `model.safetensors` by its own parameter names.
 
 use super::config::{Fusion, HistoryConfig, ModelDims};
 use candle_core::{DType, Device, Tensor};
@@ -67,7 +67,7 @@ pub fn patch_channels(history: &HistoryConfig) -> usize {
     }
 }
 
-/// Every parameter the model reads, with its shape (PI0_LEROBOT.md §11.2),
+/// Every parameter the model reads, by its LeRobot name and with its shape,
 /// plus the FibVLA extensions the history config enables. `pad` is
 /// max_state_dim / max_action_dim (32).
 pub fn manifest(

@@ -1,4 +1,4 @@
-//! Channel-wise temporal encoding (SPEC §2.3): sampled frames → a
+//! Channel-wise temporal encoding (CTE): sampled frames → a
 //! motion-history "hindsight" image whose R, G, B channels are the Near, Mid
 //! and Far ranges of the past.
 //!

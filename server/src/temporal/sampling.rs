@@ -1,4 +1,4 @@
-//! Logarithmic hindsight sampling (SPEC §2.1): which past steps the model sees.
+//! Logarithmic hindsight sampling: which past steps the model sees.
 //!
 //! A sampling set `K = {k_1 < … < k_N}` holds positive offsets into the past;
 //! `K' = {0} ∪ K` adds the current step. The schemes are the paper's method

@@ -1,4 +1,4 @@
-//! Fibonacci recurrent inference (SPEC §2.2): when chunks are due, which
+//! Fibonacci recurrent inference: when chunks are due, which
 //! frames each request samples, what an earlier request already computed,
 //! and how long a frame must be kept.
 //!
@@ -182,8 +182,8 @@ impl Schedule {
     /// next frame arrives (sparse clients), and the episode's first frame also
     /// stands for every step before it. `hold_until = None` means no newer
     /// frame yet: it may be needed indefinitely. `None` means no aligned
-    /// request will sample it; with a frame at every step this is SPEC's rule
-    /// `τ + max{k ∈ K' : (τ + k − t_0) mod L = 0}`.
+    /// request will sample it; with a frame at every step this reduces to
+    /// `τ + max{k ∈ K' : (τ + k − t_0) mod L = 0}` for the frame at τ.
     pub fn last_needed(&self, frame_step: u64, hold_until: Option<u64>) -> Option<u64> {
         let Some(hold_until) = hold_until else {
             return Some(u64::MAX);

@@ -1,7 +1,7 @@
 //! openpi's websocket policy protocol: a drop-in for openpi's
 //! `serve_policy.py`, so an unmodified `openpi_client.WebsocketClientPolicy`
-//! (LIBERO, ALOHA, … examples) talks to this server. Byte-level reference:
-//! PROTOCOL_openpi.md; user guide: docs/openpi.md.
+//! (LIBERO, ALOHA, … examples) talks to this server. User guide and module
+//! map: docs/openpi.md.
 //!
 //! Each connection is one engine session with server-side step numbers, so
 //! the history holds the (sparse) frames a client sends at the steps they

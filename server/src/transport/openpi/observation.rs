@@ -217,7 +217,8 @@ fn image(frame: &Bytes, key: &str, camera: &str, v: &Value) -> Result<ImageInput
 mod tests {
     use super::*;
 
-    /// The observation openpi-client sent in PROTOCOL_openpi.md §8.
+    /// An observation recorded from openpi-client's `WebsocketClientPolicy`
+    /// (two 2×2 RGB uint8 images, an f32 state, a prompt).
     pub const RECORDED_OBS: &str = concat!(
         "84b16f62736572766174696f6e2f696d61676584c40b5f5f6e6461727261795f5fc3c40464617461c40c000102030405060708090a0bc4056474797065a37c75",
         "31c405736861706593020203b76f62736572766174696f6e2f77726973745f696d61676584c40b5f5f6e6461727261795f5fc3c40464617461c40c0000000000",

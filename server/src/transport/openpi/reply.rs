@@ -139,7 +139,9 @@ mod tests {
             .collect()
     }
 
-    /// openpi's server reply recorded in PROTOCOL_openpi.md §8, byte for byte.
+    /// A reply recorded from openpi's own `WebsocketPolicyServer` (dummy
+    /// policy): ours, for the same actions and timings, matches it byte for
+    /// byte.
     #[test]
     fn reply_matches_recorded_openpi_bytes() {
         let recorded = hex(concat!(
