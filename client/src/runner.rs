@@ -8,7 +8,7 @@
 
 use crate::action_queue::ActionQueue;
 use crate::link::{Link, LinkError};
-use crate::sim::{Environment, Frame};
+use crate::sim::{Environment, Frame, GoalGap};
 use fibvla_proto::v1 as pb;
 use serde::Serialize;
 use std::time::{Duration, Instant};
@@ -42,6 +42,9 @@ pub struct EpisodeReport {
     pub steps: usize,
     pub success: bool,
     pub chunks: usize,
+    /// Where the episode ended against its goal (envs that have one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub final_gap: Option<GoalGap>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -89,7 +92,41 @@ pub struct RunReport {
     pub server_latency_ms: Percentiles,
     pub control_loop_hz: f64,
     pub wall_s: f64,
+    /// How the failed episodes missed (envs with a goal).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub misses: Option<MissSummary>,
     pub per_episode: Vec<EpisodeReport>,
+}
+
+/// The failed episodes by kind: aimed at another target, or at the right
+/// one and ended outside it.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct MissSummary {
+    pub wrong_target: usize,
+    pub right_target_outside: usize,
+    /// Median final distance to the goal of the right-target misses.
+    pub right_target_median_distance: Option<f32>,
+}
+
+impl MissSummary {
+    fn of(episodes: &[EpisodeReport]) -> Option<Self> {
+        let misses: Vec<GoalGap> = episodes
+            .iter()
+            .filter(|e| !e.success)
+            .map(|e| e.final_gap)
+            .collect::<Option<_>>()?;
+        let mut short: Vec<f32> = misses
+            .iter()
+            .filter(|g| g.nearest_is_goal)
+            .map(|g| g.distance)
+            .collect();
+        short.sort_by(f32::total_cmp);
+        Some(Self {
+            wrong_target: misses.len() - short.len(),
+            right_target_outside: short.len(),
+            right_target_median_distance: short.get(short.len() / 2).copied(),
+        })
+    }
 }
 
 /// The Wilson score interval for `k` successes in `n` trials at 95 %.
@@ -211,6 +248,7 @@ pub async fn run_episodes(
             steps,
             success,
             chunks,
+            final_gap: env.goal_gap(),
         };
         on_episode(&report);
         per_episode.push(report);
@@ -230,6 +268,7 @@ pub async fn run_episodes(
         server_latency_ms: Percentiles::of(&server_ms),
         control_loop_hz: steps_total as f64 / wall.max(1e-9),
         wall_s: wall,
+        misses: MissSummary::of(&per_episode),
         per_episode,
     })
 }
@@ -462,6 +501,38 @@ mod tests {
             assert_eq!(seen[0].step, 0);
             assert_eq!(seen[0].prompt.as_ref(), Some(want), "episode {i}");
             assert!(seen[1..].iter().all(|o| o.prompt.is_none()), "episode {i}");
+        }
+    }
+
+    #[test]
+    fn misses_are_told_apart_by_where_they_ended() {
+        let ep = |success, gap: Option<(f32, bool)>| EpisodeReport {
+            seed: 0,
+            steps: 1,
+            success,
+            chunks: 1,
+            final_gap: gap.map(|(distance, nearest_is_goal)| GoalGap {
+                distance,
+                nearest_is_goal,
+            }),
+        };
+        let eps = [
+            ep(true, Some((0.01, true))),
+            ep(false, Some((0.9, false))),
+            ep(false, Some((0.3, true))),
+            ep(false, Some((0.2, true))),
+            ep(false, Some((0.25, true))),
+        ];
+        let m = MissSummary::of(&eps).unwrap();
+        assert_eq!((m.wrong_target, m.right_target_outside), (1, 3));
+        assert_eq!(m.right_target_median_distance, Some(0.25));
+        // An env without a goal reports no summary rather than a wrong one.
+        assert_eq!(MissSummary::of(&[ep(false, None)]), None);
+        // The real envs say where their goal is.
+        for name in ["reach", "shell-game"] {
+            let env = make_env(name, &EnvOptions::default()).unwrap();
+            let gap = env.goal_gap().unwrap();
+            assert!(gap.distance > 0.0, "{name}");
         }
     }
 

@@ -9,7 +9,7 @@ use fibvla_client::probe::{probe, ProbeOptions, ProbeReport};
 use fibvla_client::runner::{run_episodes, RunOptions, RunReport};
 use fibvla_client::sim::{
     env_names, make_env, make_shell_game, record_episodes_with, EnvOptions, Environment,
-    RecordOptions,
+    PushOptions, RecordOptions,
 };
 use fibvla_proto::v1 as pb;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -137,6 +137,15 @@ struct RecordArgs {
     /// stay the expert's).
     #[arg(long, default_value_t = 0.0)]
     noise_std: f32,
+    /// Chance per step that a push starts: an offset added to the executed
+    /// actions for --push-steps steps (recorded actions stay the expert's).
+    #[arg(long, default_value_t = 0.0)]
+    push_prob: f32,
+    /// Std of a push's offset, per action dim.
+    #[arg(long, default_value_t = 0.25)]
+    push_std: f32,
+    #[arg(long, default_value_t = 2)]
+    push_steps: usize,
     #[arg(long)]
     image_size: Option<u32>,
     /// A partial env config, e.g. '{"cue_steps": 10}', or @FILE holding one
@@ -266,6 +275,15 @@ fn print(report: &RunReport, json: bool) -> Result<()> {
             report.latency_ms.p99,
             report.control_loop_hz
         );
+        if let Some(m) = &report.misses {
+            let median = m
+                .right_target_median_distance
+                .map_or(String::new(), |d| format!(" (median distance {d:.2})"));
+            println!(
+                "misses: {} at another target, {} at the right one but outside it{median}",
+                m.wrong_target, m.right_target_outside
+            );
+        }
     }
     Ok(())
 }
@@ -453,6 +471,11 @@ async fn main() -> Result<()> {
             let opts = RecordOptions {
                 env: env_options(a.image_size, a.env_config.as_deref())?,
                 noise_std: a.noise_std,
+                push: PushOptions {
+                    prob: a.push_prob,
+                    std: a.push_std,
+                    steps: a.push_steps,
+                },
                 overwrite: a.overwrite,
             };
             let pb = bar(a.episodes, true);

@@ -1,5 +1,6 @@
 //! The plug-in API every simulator implements.
 
+use super::geom::Vec2;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -88,6 +89,33 @@ pub trait Environment: Send {
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, EnvError>;
     /// The scripted expert's action for the current observation.
     fn expert_action(&self) -> Vec<f32>;
+    /// How far the episode is from its goal now, for evaluation reports
+    /// (privileged, like `expert_action`); `None` where there is no goal.
+    fn goal_gap(&self) -> Option<GoalGap> {
+        None
+    }
+}
+
+/// Where an episode stands against its goal: what tells a policy that chose
+/// the wrong target from one that aimed right and fell short.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GoalGap {
+    /// End-effector distance to the goal, in workspace units.
+    pub distance: f32,
+    /// Whether the goal is the nearest of the candidate targets.
+    pub nearest_is_goal: bool,
+}
+
+impl GoalGap {
+    /// The gap of an end-effector at `ee` to `targets[goal]`.
+    pub fn among(ee: Vec2, targets: &[Vec2], goal: usize) -> Option<Self> {
+        let nearest = (0..targets.len())
+            .min_by(|&a, &b| ee.dist(targets[a]).total_cmp(&ee.dist(targets[b])))?;
+        Some(Self {
+            distance: ee.dist(*targets.get(goal)?),
+            nearest_is_goal: nearest == goal,
+        })
+    }
 }
 
 /// Checks length and finiteness: the common part of every `step`.

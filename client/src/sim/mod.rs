@@ -19,10 +19,13 @@ pub mod rng;
 pub mod scene;
 pub mod shell_game;
 
-pub use env::{check_action, CameraSpec, EnvError, EnvSpec, Environment, Frame, StepOutcome};
+pub use env::{
+    check_action, CameraSpec, EnvError, EnvSpec, Environment, Frame, GoalGap, StepOutcome,
+};
 pub use episodes::{
     read_episode, read_meta, record_episode, record_episodes, record_episodes_with, write_episode,
-    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, RecordOptions, RecordSummary,
+    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, PushOptions, RecordOptions,
+    RecordSummary,
 };
 pub use reach::{ReachConfig, ReachEnv};
 pub use registry::{env_names, make_env, make_shell_game, EnvOptions};

@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::arm::{Arm, ArmConfig};
-use super::env::{check_action, EnvError, EnvSpec, Environment, Frame, StepOutcome};
+use super::env::{check_action, EnvError, EnvSpec, Environment, Frame, GoalGap, StepOutcome};
 use super::geom::{Rect, Vec2};
 use super::layout::{sample_separated, spread_is_feasible};
 use super::rng::SimRng;
@@ -195,6 +195,10 @@ impl Environment for ReachEnv {
             done: self.done,
             success,
         })
+    }
+
+    fn goal_gap(&self) -> Option<GoalGap> {
+        GoalGap::among(self.arm.ee, &self.targets, self.goal)
     }
 
     fn expert_action(&self) -> Vec<f32> {

@@ -10,7 +10,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::arm::{Arm, ArmConfig};
-use super::env::{check_action, EnvError, EnvSpec, Environment, Frame, StepOutcome};
+use super::env::{check_action, EnvError, EnvSpec, Environment, Frame, GoalGap, StepOutcome};
 use super::geom::{Rect, Vec2};
 use super::layout::{sample_separated, spread_is_feasible};
 use super::rng::SimRng;
@@ -310,6 +310,10 @@ impl Environment for ShellGameEnv {
         };
         let p = self.cfg.arm.step_point(self.arm.ee, goal);
         vec![p.x, p.y]
+    }
+
+    fn goal_gap(&self) -> Option<GoalGap> {
+        GoalGap::among(self.arm.ee, &self.layout.places, self.layout.cue)
     }
 }
 

@@ -4,8 +4,8 @@ use std::path::Path;
 
 use super::format::{episode_file_name, write_episode};
 use super::{
-    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, RecordOptions, RecordSummary,
-    FORMAT_VERSION, META_FILE,
+    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, PushOptions, RecordOptions,
+    RecordSummary, FORMAT_VERSION, META_FILE,
 };
 use crate::sim::env::{EnvSpec, Environment, Frame};
 use crate::sim::registry::make_env;
@@ -13,6 +13,47 @@ use crate::sim::rng::SimRng;
 
 /// The noise stream of an episode's seed (envs use streams 1 and 2).
 const NOISE_STREAM: u64 = 100;
+/// The push stream: its own, so that turning pushes on leaves the noise
+/// draws (and datasets recorded without pushes) as they were.
+const PUSH_STREAM: u64 = 101;
+
+/// The push under way in an episode, if any.
+struct Pusher {
+    opts: PushOptions,
+    rng: SimRng,
+    offset: Vec<f32>,
+    left: usize,
+}
+
+impl Pusher {
+    fn new(opts: PushOptions, seed: u64, action_dim: usize) -> Self {
+        Self {
+            opts,
+            rng: SimRng::derive(seed, PUSH_STREAM),
+            offset: vec![0.0; action_dim],
+            left: 0,
+        }
+    }
+
+    /// Adds this step's push (if one is under way or starts now) to `action`.
+    fn apply(&mut self, action: &mut [f32]) {
+        if self.opts.prob <= 0.0 {
+            return;
+        }
+        if self.left == 0 && self.rng.unit() < self.opts.prob {
+            for o in &mut self.offset {
+                *o = self.opts.std * self.rng.normal();
+            }
+            self.left = self.opts.steps;
+        }
+        if self.left > 0 {
+            self.left -= 1;
+            for (a, o) in action.iter_mut().zip(&self.offset) {
+                *a += o;
+            }
+        }
+    }
+}
 
 fn contract(spec: &EnvSpec, reason: String) -> EpisodeError {
     EpisodeError::EnvContract {
@@ -47,19 +88,26 @@ fn push_frame(
     Ok(())
 }
 
-/// Runs one expert episode in memory. With `noise_std > 0` the executed
-/// action is the expert's plus Gaussian noise (deterministic given `seed`),
-/// while the recorded action is the clean one.
-pub fn record_episode(
-    env: &mut dyn Environment,
-    seed: u64,
-    noise_std: f32,
-) -> Result<Episode, EpisodeError> {
+fn check_noise(noise_std: f32, push: &PushOptions) -> Result<(), EpisodeError> {
     if !noise_std.is_finite() || noise_std < 0.0 {
         return Err(EpisodeError::InvalidOptions(format!(
             "noise_std {noise_std} must be finite and >= 0"
         )));
     }
+    push.validate()
+}
+
+/// Runs one expert episode in memory. With `noise_std > 0` the executed
+/// action is the expert's plus Gaussian noise, and `push` adds its pushes
+/// (both deterministic given `seed`), while the recorded action is the
+/// clean one.
+pub fn record_episode(
+    env: &mut dyn Environment,
+    seed: u64,
+    noise_std: f32,
+    push: &PushOptions,
+) -> Result<Episode, EpisodeError> {
+    check_noise(noise_std, push)?;
     let mut frame = env.reset(seed);
     // After reset: the instruction may be per-episode.
     let spec = env.spec();
@@ -70,6 +118,7 @@ pub fn record_episode(
         ));
     }
     let mut noise = SimRng::derive(seed, NOISE_STREAM);
+    let mut pusher = Pusher::new(*push, seed, spec.action_dim);
     let mut images = vec![Vec::new(); spec.cameras.len()];
     let (mut state, mut action) = (Vec::new(), Vec::new());
     let mut len = 0;
@@ -84,7 +133,7 @@ pub fn record_episode(
                 "expert action has the wrong length or is not finite".into(),
             ));
         }
-        let executed: Vec<f32> = if noise_std > 0.0 {
+        let mut executed: Vec<f32> = if noise_std > 0.0 {
             clean
                 .iter()
                 .map(|a| a + noise_std * noise.normal())
@@ -92,6 +141,7 @@ pub fn record_episode(
         } else {
             clean.clone()
         };
+        pusher.apply(&mut executed);
         action.extend_from_slice(&clean);
         len += 1;
         let out = env.step(&executed)?;
@@ -191,12 +241,7 @@ pub fn record_episodes_with(
             "record at least one episode".into(),
         ));
     }
-    if !opts.noise_std.is_finite() || opts.noise_std < 0.0 {
-        return Err(EpisodeError::InvalidOptions(format!(
-            "noise_std {} must be finite and >= 0",
-            opts.noise_std
-        )));
-    }
+    check_noise(opts.noise_std, &opts.push)?;
     prepare_dir(out_dir, opts.overwrite)?;
     let spec = env.spec();
     let mut entries = Vec::with_capacity(n);
@@ -204,7 +249,7 @@ pub fn record_episodes_with(
     let mut frames = 0;
     for i in 0..n {
         let ep_seed = seed.wrapping_add(i as u64);
-        let ep = record_episode(env, ep_seed, opts.noise_std)?;
+        let ep = record_episode(env, ep_seed, opts.noise_std, &opts.push)?;
         let file = episode_file_name(i);
         write_episode(&out_dir.join(&file), &ep)?;
         if !instructions.contains(&ep.instruction) {
@@ -235,6 +280,7 @@ pub fn record_episodes_with(
         instructions,
         seed,
         noise_std: opts.noise_std,
+        push: opts.push,
         env_options: opts.env.clone(),
         episodes: entries,
     };
@@ -325,7 +371,7 @@ mod tests {
         for (i, entry) in meta.episodes.iter().enumerate() {
             assert_eq!(entry.seed, 40 + i as u64);
             let read = read_episode(&dir.path().join(&entry.file)).unwrap();
-            let fresh = record_episode(&mut env, entry.seed, 0.0).unwrap();
+            let fresh = record_episode(&mut env, entry.seed, 0.0, &PushOptions::default()).unwrap();
             assert_eq!(read, fresh);
             assert_eq!(read.cameras.len(), 2);
             assert_eq!(read.cameras[0].data.len(), 36 * 64 * 64 * 3);
@@ -335,7 +381,7 @@ mod tests {
     #[test]
     fn clean_actions_lead_the_state_by_one_step() {
         let mut env = make_env("reach", &EnvOptions::default()).unwrap();
-        let ep = record_episode(env.as_mut(), 8, 0.0).unwrap();
+        let ep = record_episode(env.as_mut(), 8, 0.0, &PushOptions::default()).unwrap();
         assert!(ep.success);
         for t in 0..ep.len - 1 {
             let next = ep.state_at(t + 1).unwrap();
@@ -348,9 +394,12 @@ mod tests {
     #[test]
     fn noise_perturbs_the_states_but_not_the_expert_labels() {
         let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
-        let clean = record_episode(env.as_mut(), 3, 0.0).unwrap();
-        let noisy = record_episode(env.as_mut(), 3, 0.05).unwrap();
-        assert_eq!(noisy, record_episode(env.as_mut(), 3, 0.05).unwrap());
+        let clean = record_episode(env.as_mut(), 3, 0.0, &PushOptions::default()).unwrap();
+        let noisy = record_episode(env.as_mut(), 3, 0.05, &PushOptions::default()).unwrap();
+        assert_eq!(
+            noisy,
+            record_episode(env.as_mut(), 3, 0.05, &PushOptions::default()).unwrap()
+        );
         assert_ne!(clean.state, noisy.state);
         // Every recorded action is the expert's clean choice at the state it
         // saw: one bounded step toward its goal, so never farther than the
@@ -360,6 +409,54 @@ mod tests {
             assert!((s[0] - a[0]).hypot(s[1] - a[1]) <= 0.16 * 1.001, "t {t}");
         }
         assert!(noisy.success, "the expert recovers from small noise");
+    }
+
+    #[test]
+    fn pushes_throw_the_arm_off_course_and_the_labels_bring_it_back() {
+        let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
+        let off = PushOptions::default();
+        let push = PushOptions {
+            prob: 0.1,
+            std: 0.3,
+            steps: 2,
+        };
+        let noisy = record_episode(env.as_mut(), 3, 0.03, &off).unwrap();
+        let pushed = record_episode(env.as_mut(), 3, 0.03, &push).unwrap();
+        assert_eq!(
+            pushed,
+            record_episode(env.as_mut(), 3, 0.03, &push).unwrap()
+        );
+        // Off means off: the noise stream is untouched by the push stream.
+        let zero = PushOptions { prob: 0.0, ..push };
+        assert_eq!(noisy, record_episode(env.as_mut(), 3, 0.03, &zero).unwrap());
+        // Somewhere the arm moved far from where its clean action led.
+        let jump = (0..pushed.len - 1)
+            .map(|t| {
+                let (a, next) = (
+                    pushed.action_at(t).unwrap(),
+                    pushed.state_at(t + 1).unwrap(),
+                );
+                (a[0] - next[0]).hypot(a[1] - next[1])
+            })
+            .fold(0.0f32, f32::max);
+        assert!(jump > 0.1, "largest departure {jump}");
+        for t in 0..pushed.len {
+            let (s, a) = (pushed.state_at(t).unwrap(), pushed.action_at(t).unwrap());
+            assert!((s[0] - a[0]).hypot(s[1] - a[1]) <= 0.16 * 1.001, "t {t}");
+        }
+        for bad in [
+            PushOptions { prob: 1.5, ..push },
+            PushOptions {
+                std: f32::NAN,
+                ..push
+            },
+            PushOptions { steps: 0, ..push },
+        ] {
+            assert!(matches!(
+                record_episode(env.as_mut(), 3, 0.0, &bad),
+                Err(EpisodeError::InvalidOptions(_))
+            ));
+        }
     }
 
     #[test]
