@@ -11,13 +11,16 @@ use fibvla::train::{
 use indicatif::{ProgressBar, ProgressStyle};
 use std::ops::ControlFlow;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Continue the run saved in this output directory (its options are
-    /// kept; --steps, --decay-steps and --checkpoint-every may change).
-    #[arg(long, conflicts_with_all = ["data", "out"])]
+    /// kept; --steps, --decay-steps, --checkpoint-every and --data, a
+    /// curriculum's next dataset, may change).
+    #[arg(long, conflicts_with = "out")]
     resume: Option<PathBuf>,
     /// A dataset recorded by `fibvla-sim record` (docs/episodes.md).
     #[arg(long, required_unless_present = "resume")]
@@ -124,23 +127,60 @@ pub fn kernels_single_threaded() {
     }
 }
 
+/// Set once SIGINT or SIGTERM arrives: the run then stops after the step
+/// under way and saves its state, so a stopped run loses no step to
+/// `--resume` (a kill between checkpoints would lose up to K of them).
+fn stop_on_signal() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let set = flag.clone();
+    std::thread::spawn(move || {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        rt.block_on(async {
+            use tokio::signal::unix::{signal, SignalKind};
+            let Ok(mut term) = signal(SignalKind::terminate()) else {
+                return;
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            eprintln!("stopping after this step and saving the run (continue it with --resume)");
+            set.store(true, Ordering::Relaxed);
+        });
+    });
+    flag
+}
+
 pub fn run(a: TrainArgs) -> Result<()> {
     kernels_single_threaded();
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let quiet = a.quiet;
     let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut display = Display::new(quiet, interactive);
+    let stop = stop_on_signal();
+    let mut progress = |s: &StepInfo| {
+        if stop.load(Ordering::Relaxed) {
+            return ControlFlow::Break(());
+        }
+        display.step(s)
+    };
     let report = if let Some(dir) = &a.resume {
         let overrides = ResumeOverrides {
+            data: a.data.clone(),
             steps: a.steps,
             decay_steps: a.decay_steps,
             checkpoint_every: a.checkpoint_every,
         };
-        resume(dir, &overrides, &command, &mut |s| display.step(s))
+        resume(dir, &overrides, &command, &mut progress)
             .with_context(|| format!("resuming the run in {}", dir.display()))?
     } else {
         let opts = options(a)?;
-        train(&opts, &command, &mut |s| display.step(s))
+        train(&opts, &command, &mut progress)
             .with_context(|| format!("training on {}", opts.data.display()))?
     };
     display.finish();
@@ -227,7 +267,7 @@ impl Display {
         self.bar.set_position(s.step as u64 + 1);
         self.bar.set_message(format!("loss {e:.4} lr {:.2e}", s.lr));
         let every = (s.steps / 20).max(1);
-        if self.lines && (s.step + 1) % every == 0 {
+        if self.lines && (s.step + 1).is_multiple_of(every) {
             let elapsed = self.started.elapsed().as_secs_f64();
             let per_step = elapsed / (s.step + 1 - first) as f64;
             eprintln!(

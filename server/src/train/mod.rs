@@ -1,8 +1,8 @@
 //! `fibvla train`: flow-matching training of a FibVLA / pi0 checkpoint on
 //! recorded episodes (docs/episodes.md), on candle's autograd.
 //!
-//! The recipe is the paper's, scaled down: pi0's loss (PI0_LEROBOT.md §9,
-//! [`Pi0Model::flow_loss`]), flow times from Beta(1.5, 1), AdamW (0.9,
+//! The recipe is the paper's, scaled down: pi0's loss
+//! ([`Pi0Model::flow_loss`]), flow times from Beta(1.5, 1), AdamW (0.9,
 //! 0.95) with warm-up, a stable phase and cosine decay, gradient clipping at
 //! 1, an EMA of the weights (what the checkpoint stores). Inputs come from
 //! replaying the episodes through the serving session code ([`samples`]);
@@ -322,10 +322,13 @@ pub fn train(
     run_steps(run, data, command, progress)
 }
 
-/// What `--resume` may change: a longer run (its decay moved with it) and
-/// how often it saves.
+/// What `--resume` may change: a longer run (its decay moved with it), how
+/// often it saves, and the dataset of the steps still to come (a
+/// curriculum's next stage: same cameras and dims; the action statistics
+/// stay the run's own, fixed in its checkpoint).
 #[derive(Debug, Clone, Default)]
 pub struct ResumeOverrides {
+    pub data: Option<PathBuf>,
     pub steps: Option<usize>,
     pub decay_steps: Option<usize>,
     pub checkpoint_every: Option<usize>,
@@ -342,6 +345,9 @@ pub fn resume(
     let o = &mut run.meta.options;
     // The directory may have moved since the run started.
     o.out = out.to_path_buf();
+    if let Some(d) = &overrides.data {
+        o.data = d.clone();
+    }
     if let Some(s) = overrides.steps {
         o.steps = s;
     }
@@ -759,6 +765,10 @@ mod tests {
     /// `len` steps, one 32 px camera with a moving bright square, 2-D state
     /// and action.
     fn dataset(dir: &Path, n: usize, len: usize) {
+        dataset_with_state(dir, n, len, 2);
+    }
+
+    fn dataset_with_state(dir: &Path, n: usize, len: usize, state_dim: usize) {
         let mut entries = Vec::new();
         for e in 0..n {
             let mut frames = vec![28u8; len * 32 * 32 * 3];
@@ -772,6 +782,7 @@ mod tests {
                     }
                 }
                 states.extend([t as f32 * 0.1, e as f32 * 0.2]);
+                states.extend((2..state_dim).map(|_| 0.5));
                 actions.extend([t as f32 * 0.1 + 0.05, e as f32 * 0.2 - 0.1]);
             }
             let dev = Device::Cpu;
@@ -782,7 +793,7 @@ mod tests {
                 ),
                 (
                     "observation.state".into(),
-                    Tensor::from_vec(states, (len, 2), &dev).unwrap(),
+                    Tensor::from_vec(states, (len, state_dim), &dev).unwrap(),
                 ),
                 (
                     "action".into(),
@@ -798,7 +809,7 @@ mod tests {
         }
         let meta = serde_json::json!({
             "format_version": 1, "env": "test", "cameras": [{"name": "top", "width": 32, "height": 32}],
-            "width": 32, "height": 32, "state_dim": 2, "action_dim": 2, "fps": 10.0,
+            "width": 32, "height": 32, "state_dim": state_dim, "action_dim": 2, "fps": 10.0,
             "max_steps": len, "episode_count": n, "instructions": ["touch the place that was marked"],
             "seed": 0, "noise_std": 0.0, "env_options": {}, "episodes": entries,
         });
@@ -883,6 +894,49 @@ mod tests {
             ControlFlow::Continue(())
         });
         assert!(matches!(again, Err(TrainError::Option(m)) if m.contains("--resume")));
+    }
+
+    /// A resumed run may go on with another dataset (a curriculum's next
+    /// stage); one the model cannot read is refused with the reason.
+    #[test]
+    fn a_resumed_run_can_continue_on_the_next_dataset() {
+        let (first, next, other) = (
+            tempfile::tempdir().unwrap(),
+            tempfile::tempdir().unwrap(),
+            tempfile::tempdir().unwrap(),
+        );
+        dataset(first.path(), 2, 10);
+        dataset(next.path(), 3, 12);
+        dataset_with_state(other.path(), 2, 10, 3);
+        let out = tempfile::tempdir().unwrap();
+        let mut opts = options(first.path(), out.path(), 5);
+        opts.checkpoint_every = 3;
+        let stop_at_3 = &mut |s: &StepInfo| {
+            if s.step + 1 == 3 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        };
+        train(&opts, "t", stop_at_3).unwrap();
+        let go = &mut |_: &StepInfo| ControlFlow::Continue(());
+        let wrong = ResumeOverrides {
+            data: Some(other.path().to_path_buf()),
+            ..ResumeOverrides::default()
+        };
+        let err = resume(out.path(), &wrong, "t", go).unwrap_err();
+        assert!(err.to_string().contains("state"), "{err}");
+        let overrides = ResumeOverrides {
+            data: Some(next.path().to_path_buf()),
+            ..ResumeOverrides::default()
+        };
+        let report = resume(out.path(), &overrides, "t", go).unwrap();
+        assert_eq!((report.steps_done, report.episodes), (5, 3));
+        let saved: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.path().join("training.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(saved["options"]["data"], next.path().to_str().unwrap());
     }
 
     /// The checkpoint records relative actions, its action statistics are
