@@ -66,6 +66,21 @@ async fn endpoints_metrics_and_dashboard_while_a_session_streams() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert!(!id.is_empty(), "the streaming session never showed up");
+    // A request is counted when it is made, a chunk when the model answers:
+    // on a loaded machine the second chunk can lag the second request.
+    let chunks_total = |text: &str| -> f64 {
+        text.lines()
+            .filter(|l| l.starts_with("fibvla_chunks_total"))
+            .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+            .sum()
+    };
+    for _ in 0..200 {
+        let (_, _, body) = http_get(&format!("{base}/metrics")).await;
+        if chunks_total(&String::from_utf8_lossy(&body)) >= 2.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     assert_eq!(http_get(&format!("{base}/healthz")).await.0, 200);
     assert_eq!(http_get(&format!("{base}/readyz")).await.0, 200);
     let (s, ct, png) = http_get(&format!(
