@@ -44,7 +44,7 @@ struct Args {
 }
 
 fn report(json: bool, c: &pb::ActionChunk, rtt_ms: f64) {
-    let t = c.timing.clone().unwrap_or_default();
+    let t = c.timing.unwrap_or_default();
     if json {
         println!(
             "{}",
