@@ -34,6 +34,15 @@ pub struct RunOptions {
     /// Cap on steps per episode (default: the environment's).
     pub max_steps: Option<usize>,
     pub chunk_timeout: Duration,
+    /// Keep each episode's states and executed actions in its report.
+    pub trace: bool,
+}
+
+/// One step of a traced episode: the state the policy saw, the action taken.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TraceStep {
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -45,6 +54,9 @@ pub struct EpisodeReport {
     /// Where the episode ended against its goal (envs that have one).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub final_gap: Option<GoalGap>,
+    /// With `RunOptions::trace`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trace: Option<Vec<TraceStep>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -199,6 +211,7 @@ pub async fn run_episodes(
         let mut queue = ActionQueue::new(spec.action_dim);
         let mut due = 0u64;
         let (mut success, mut chunks, mut steps) = (false, 0, 0);
+        let mut trace = opts.trace.then(Vec::new);
         for t in 0..max_steps as u64 {
             // The t = 0 prompt replaces the session's instruction for this episode.
             let prompt = (t == 0).then(|| instruction.clone());
@@ -232,6 +245,12 @@ pub async fn run_episodes(
                 step: t,
                 message: "no chunk covers this step".into(),
             })?;
+            if let Some(trace) = &mut trace {
+                trace.push(TraceStep {
+                    state: frame.state.clone(),
+                    action: action.to_vec(),
+                });
+            }
             let out = env.step(action)?;
             steps += 1;
             frame = out.frame;
@@ -249,6 +268,7 @@ pub async fn run_episodes(
             success,
             chunks,
             final_gap: env.goal_gap(),
+            trace,
         };
         on_episode(&report);
         per_episode.push(report);
@@ -490,11 +510,18 @@ mod tests {
             seed,
             max_steps: Some(4),
             chunk_timeout: Duration::from_secs(10),
+            trace: true,
         };
-        run_episodes(&mut link, env.as_mut(), &opts, |_| {})
+        let report = run_episodes(&mut link, env.as_mut(), &opts, |_| {})
             .await
             .unwrap();
         link.close().await;
+        // The trace holds what was executed: the scripted server answers 0.
+        let trace = report.per_episode[0].trace.as_ref().unwrap();
+        assert_eq!(trace.len(), 4);
+        assert!(trace
+            .iter()
+            .all(|s| s.action == [0.0, 0.0] && s.state.len() == 4));
         let streams = server.streams();
         assert_eq!(streams.len(), episodes);
         for (i, (seen, want)) in streams.iter().zip(&expected).enumerate() {
@@ -511,6 +538,7 @@ mod tests {
             steps: 1,
             success,
             chunks: 1,
+            trace: None,
             final_gap: gap.map(|(distance, nearest_is_goal)| GoalGap {
                 distance,
                 nearest_is_goal,

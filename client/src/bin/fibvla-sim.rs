@@ -62,6 +62,9 @@ struct EpisodeArgs {
     seed: u64,
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Put each episode's states and executed actions in the JSON report.
+    #[arg(long)]
+    trace: bool,
     #[command(flatten)]
     sim: SimArgs,
 }
@@ -242,6 +245,7 @@ async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
         seed: args.seed,
         max_steps: args.max_steps,
         chunk_timeout: seconds(args.sim.chunk_timeout)?,
+        trace: args.trace,
     };
     let pb = bar(args.episodes, args.sim.progress);
     pb.set_prefix(args.env.clone());
