@@ -149,6 +149,12 @@ struct RecordArgs {
     push_std: f32,
     #[arg(long, default_value_t = 2)]
     push_steps: usize,
+    /// Chance per step that a hold starts: the previous executed action is
+    /// repeated for --hold-steps steps (the arm stands still).
+    #[arg(long, default_value_t = 0.0)]
+    hold_prob: f32,
+    #[arg(long, default_value_t = 4)]
+    hold_steps: usize,
     #[arg(long)]
     image_size: Option<u32>,
     /// A partial env config, e.g. '{"cue_steps": 10}', or @FILE holding one
@@ -479,6 +485,8 @@ async fn main() -> Result<()> {
                     prob: a.push_prob,
                     std: a.push_std,
                     steps: a.push_steps,
+                    hold_prob: a.hold_prob,
+                    hold_steps: a.hold_steps,
                 },
                 overwrite: a.overwrite,
             };

@@ -131,12 +131,20 @@ pub struct RecordOptions {
 /// throws it far off at any time, holds included, so the data shows the
 /// expert coming back from where a drifting policy ends up. Recorded
 /// actions stay the clean ones. `prob` 0 (default) disables pushes.
+///
+/// A hold (chance `hold_prob` per step) repeats the previous executed
+/// action for `hold_steps` steps: the arm stands still wherever it is, so
+/// the data also shows the expert setting off again from a standstill short
+/// of its goal, the state a policy that stopped early is in (its history
+/// says "not moving", which in clean data only ever means "arrived").
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PushOptions {
     pub prob: f32,
     pub std: f32,
     pub steps: usize,
+    pub hold_prob: f32,
+    pub hold_steps: usize,
 }
 
 impl PushOptions {
@@ -156,6 +164,17 @@ impl PushOptions {
         if self.prob > 0.0 && self.steps == 0 {
             return Err(EpisodeError::InvalidOptions(
                 "push steps must be >= 1 when pushes are on".into(),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.hold_prob) {
+            return Err(EpisodeError::InvalidOptions(format!(
+                "hold prob {} must be within [0, 1]",
+                self.hold_prob
+            )));
+        }
+        if self.hold_prob > 0.0 && self.hold_steps == 0 {
+            return Err(EpisodeError::InvalidOptions(
+                "hold steps must be >= 1 when holds are on".into(),
             ));
         }
         Ok(())

@@ -17,12 +17,14 @@ const NOISE_STREAM: u64 = 100;
 /// draws (and datasets recorded without pushes) as they were.
 const PUSH_STREAM: u64 = 101;
 
-/// The push under way in an episode, if any.
+/// The push or hold under way in an episode, if any.
 struct Pusher {
     opts: PushOptions,
     rng: SimRng,
     offset: Vec<f32>,
     left: usize,
+    held: usize,
+    last: Option<Vec<f32>>,
 }
 
 impl Pusher {
@@ -32,12 +34,37 @@ impl Pusher {
             rng: SimRng::derive(seed, PUSH_STREAM),
             offset: vec![0.0; action_dim],
             left: 0,
+            held: 0,
+            last: None,
         }
     }
 
-    /// Adds this step's push (if one is under way or starts now) to `action`.
+    /// Turns this step's `action` into what is executed: the previous one
+    /// again during a hold, plus the offset during a push.
     fn apply(&mut self, action: &mut [f32]) {
-        if self.opts.prob <= 0.0 {
+        self.hold(action);
+        self.push(action);
+        self.last = Some(action.to_vec());
+    }
+
+    fn hold(&mut self, action: &mut [f32]) {
+        if self.opts.hold_prob <= 0.0 {
+            return;
+        }
+        let idle = self.left == 0 && self.held == 0;
+        if idle && self.rng.unit() < self.opts.hold_prob {
+            self.held = self.opts.hold_steps;
+        }
+        if self.held > 0 {
+            self.held -= 1;
+            if let Some(last) = &self.last {
+                action.copy_from_slice(last);
+            }
+        }
+    }
+
+    fn push(&mut self, action: &mut [f32]) {
+        if self.opts.prob <= 0.0 || self.held > 0 {
             return;
         }
         if self.left == 0 && self.rng.unit() < self.opts.prob {
@@ -419,6 +446,7 @@ mod tests {
             prob: 0.1,
             std: 0.3,
             steps: 2,
+            ..PushOptions::default()
         };
         let noisy = record_episode(env.as_mut(), 3, 0.03, &off).unwrap();
         let pushed = record_episode(env.as_mut(), 3, 0.03, &push).unwrap();
@@ -457,6 +485,36 @@ mod tests {
                 Err(EpisodeError::InvalidOptions(_))
             ));
         }
+    }
+
+    #[test]
+    fn holds_stop_the_arm_short_and_the_labels_set_it_off_again() {
+        let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
+        let hold = PushOptions {
+            hold_prob: 0.2,
+            hold_steps: 4,
+            ..PushOptions::default()
+        };
+        let ep = record_episode(env.as_mut(), 5, 0.0, &hold).unwrap();
+        assert_eq!(ep, record_episode(env.as_mut(), 5, 0.0, &hold).unwrap());
+        // Some step stands still although its clean action moves on.
+        let stalled = (0..ep.len - 1).any(|t| {
+            let (s, next, a) = (
+                ep.state_at(t).unwrap(),
+                ep.state_at(t + 1).unwrap(),
+                ep.action_at(t).unwrap(),
+            );
+            (s[0] - next[0]).hypot(s[1] - next[1]) < 1e-6 && (s[0] - a[0]).hypot(s[1] - a[1]) > 0.05
+        });
+        assert!(stalled, "no hold short of the goal");
+        let bad = PushOptions {
+            hold_steps: 0,
+            ..hold
+        };
+        assert!(matches!(
+            record_episode(env.as_mut(), 5, 0.0, &bad),
+            Err(EpisodeError::InvalidOptions(_))
+        ));
     }
 
     #[test]
