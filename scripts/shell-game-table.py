@@ -17,7 +17,8 @@ def pct(rate, ci=None):
 
 
 rows = []
-variants = [("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
+variants = [("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds (controls: not yet)"),
+            ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),
             ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
             ("pi0", "pi0 (no history)")]

@@ -10,8 +10,9 @@
 #   RUNG=L1 scripts/shell-game.sh                # a rung of the ladder
 #   STEPS=2000 EVAL=40 scripts/shell-game.sh     # a quick look
 #   VARIANTS="fibvla pi0" scripts/shell-game.sh
-#   PUSH=0.05 MODEL_ARGS="--image-size 64" OUT=target/sg-64 STEPS=13000 DECAY=2000 \
-#     scripts/shell-game.sh                      # the next recipe: pushes, 64 px (~3x the cost)
+#   NOISE=0 PUSH=0.05 HOLD=0.04 OUT=target/sg-ph scripts/shell-game.sh
+#                                                # the next recipe: no DART, pushes and holds
+#   MODEL_ARGS="--image-size 64" ...             # 64 px (~3x the cost per step)
 #
 # Long runs save their state every CKPT_EVERY steps; running the script
 # again continues each unfinished run (`fibvla train --resume`), and a
@@ -27,6 +28,7 @@ RUNG="${RUNG:-L5}"
 EPISODES="${EPISODES:-1000}"  # training demonstrations
 NOISE="${NOISE:-0.03}"        # DART noise on executed actions while recording
 PUSH="${PUSH:-0}"             # chance per step of a push while recording (docs/episodes.md)
+HOLD="${HOLD:-0}"             # chance per step of a 4-step hold while recording
 STEPS="${STEPS:-8000}"
 DECAY="${DECAY:-1600}"
 WARMUP="${WARMUP:-1000}"
@@ -57,7 +59,7 @@ case "$RUNG" in
   L5) ENV_CONFIG='{}' ;;
   *) echo "RUNG must be one of L0..L5" >&2; exit 2 ;;
 esac
-DATA="${DATA:-$root/target/shell-game-data-$RUNG-n$NOISE-p$PUSH-e$EPISODES}"
+DATA="${DATA:-$root/target/shell-game-data-$RUNG-n$NOISE-p$PUSH-h$HOLD-e$EPISODES}"
 if [ "$RUNG" = L5 ]; then
   OUT="${OUT:-$root/models/shell-game}"
 else
@@ -70,6 +72,7 @@ bin="$root/target/release"
 if [ ! -f "$DATA/meta.json" ]; then
   "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes "$EPISODES" \
     --seed "$SEED" --noise-std "$NOISE" --push-prob "$PUSH" --push-std 0.25 --push-steps 2 \
+    --hold-prob "$HOLD" --hold-steps 4 \
     --out "$DATA" --overwrite
 fi
 
