@@ -26,7 +26,7 @@ python3 -c "import json,sys; r=json.load(open(sys.argv[1])); assert r['steps'] =
 # The next stage of a curriculum: recordings with pushes and holds.
 "$bin/fibvla-sim" record --env shell-game --episodes 3 --seed 10 --push-prob 0.2 --hold-prob 0.2 \
   --out "$work/data2"
-python3 -c "import json,sys; m=json.load(open(sys.argv[1])); assert m['push']['hold_prob'] == 0.2, m['push']" \
+python3 -c "import json,sys; m=json.load(open(sys.argv[1])); assert m['perturbations']['hold_prob'] == 0.2, m['perturbations']" \
   "$work/data2/meta.json"
 "$bin/fibvla" train --resume "$work/ckpt" --data "$work/data2" --steps 8 --quiet | tee "$work/stage2.json"
 python3 -c "import json,sys; r=json.load(open(sys.argv[1])); assert r['steps'] == 8 and r['episodes'] == 3, r" \

@@ -9,7 +9,7 @@ use fibvla_client::probe::{probe, ProbeOptions, ProbeReport};
 use fibvla_client::runner::{run_episodes, RunOptions, RunReport};
 use fibvla_client::sim::{
     env_names, make_env, make_shell_game, record_episodes_with, EnvOptions, Environment,
-    PushOptions, RecordOptions,
+    Perturbations, RecordOptions,
 };
 use fibvla_proto::v1 as pb;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -481,10 +481,10 @@ async fn main() -> Result<()> {
             let opts = RecordOptions {
                 env: env_options(a.image_size, a.env_config.as_deref())?,
                 noise_std: a.noise_std,
-                push: PushOptions {
-                    prob: a.push_prob,
-                    std: a.push_std,
-                    steps: a.push_steps,
+                perturbations: Perturbations {
+                    push_prob: a.push_prob,
+                    push_std: a.push_std,
+                    push_steps: a.push_steps,
                     hold_prob: a.hold_prob,
                     hold_steps: a.hold_steps,
                 },

@@ -93,9 +93,9 @@ pub struct DatasetMeta {
     /// Episode `i` was recorded with seed `seed + i` (wrapping).
     pub seed: u64,
     pub noise_std: f32,
-    /// Pushes while recording (absent in older datasets: none).
+    /// Pushes and holds while recording (absent in older datasets: none).
     #[serde(default)]
-    pub push: PushOptions,
+    pub perturbations: Perturbations,
     /// The options the environment was built with, to re-record exactly.
     pub env_options: EnvOptions,
     pub episodes: Vec<EpisodeEntry>,
@@ -119,18 +119,18 @@ pub struct RecordOptions {
     /// expert then demonstrates recovery from its own drift. Recorded
     /// actions stay the expert's clean ones. 0 disables it.
     pub noise_std: f32,
-    pub push: PushOptions,
+    pub perturbations: Perturbations,
     /// Replace an existing dataset in the output directory.
     pub overwrite: bool,
 }
 
 /// Rare large perturbations of the executed actions while recording: with
-/// chance `prob` per step (when none is under way) a push starts, an
-/// offset drawn once (std `std` per action dim) and added for `steps`
-/// steps. DART's small noise keeps the arm near the expert's course; a push
+/// chance `push_prob` per step (when none is under way) a push starts, an
+/// offset drawn once (std `push_std` per action dim) and added for
+/// `push_steps` steps. DART's small noise keeps the arm near the expert's course; a push
 /// throws it far off at any time, holds included, so the data shows the
 /// expert coming back from where a drifting policy ends up. Recorded
-/// actions stay the clean ones. `prob` 0 (default) disables pushes.
+/// actions stay the clean ones. `push_prob` 0 (default) disables pushes.
 ///
 /// A hold (chance `hold_prob` per step) repeats the previous executed
 /// action for `hold_steps` steps: the arm stands still wherever it is, so
@@ -139,29 +139,29 @@ pub struct RecordOptions {
 /// says "not moving", which in clean data only ever means "arrived").
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct PushOptions {
-    pub prob: f32,
-    pub std: f32,
-    pub steps: usize,
+pub struct Perturbations {
+    pub push_prob: f32,
+    pub push_std: f32,
+    pub push_steps: usize,
     pub hold_prob: f32,
     pub hold_steps: usize,
 }
 
-impl PushOptions {
+impl Perturbations {
     pub fn validate(&self) -> Result<(), EpisodeError> {
-        if !(0.0..=1.0).contains(&self.prob) {
+        if !(0.0..=1.0).contains(&self.push_prob) {
             return Err(EpisodeError::InvalidOptions(format!(
                 "push prob {} must be within [0, 1]",
-                self.prob
+                self.push_prob
             )));
         }
-        if !self.std.is_finite() || self.std < 0.0 {
+        if !self.push_std.is_finite() || self.push_std < 0.0 {
             return Err(EpisodeError::InvalidOptions(format!(
                 "push std {} must be finite and >= 0",
-                self.std
+                self.push_std
             )));
         }
-        if self.prob > 0.0 && self.steps == 0 {
+        if self.push_prob > 0.0 && self.push_steps == 0 {
             return Err(EpisodeError::InvalidOptions(
                 "push steps must be >= 1 when pushes are on".into(),
             ));

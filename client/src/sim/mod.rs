@@ -24,7 +24,7 @@ pub use env::{
 };
 pub use episodes::{
     read_episode, read_meta, record_episode, record_episodes, record_episodes_with, write_episode,
-    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, PushOptions, RecordOptions,
+    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, Perturbations, RecordOptions,
     RecordSummary,
 };
 pub use reach::{ReachConfig, ReachEnv};

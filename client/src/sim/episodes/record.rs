@@ -4,7 +4,7 @@ use std::path::Path;
 
 use super::format::{episode_file_name, write_episode};
 use super::{
-    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, PushOptions, RecordOptions,
+    CameraFrames, DatasetMeta, Episode, EpisodeEntry, EpisodeError, Perturbations, RecordOptions,
     RecordSummary, FORMAT_VERSION, META_FILE,
 };
 use crate::sim::env::{EnvSpec, Environment, Frame};
@@ -18,8 +18,8 @@ const NOISE_STREAM: u64 = 100;
 const PUSH_STREAM: u64 = 101;
 
 /// The push or hold under way in an episode, if any.
-struct Pusher {
-    opts: PushOptions,
+struct Perturber {
+    opts: Perturbations,
     rng: SimRng,
     offset: Vec<f32>,
     left: usize,
@@ -27,8 +27,8 @@ struct Pusher {
     last: Option<Vec<f32>>,
 }
 
-impl Pusher {
-    fn new(opts: PushOptions, seed: u64, action_dim: usize) -> Self {
+impl Perturber {
+    fn new(opts: Perturbations, seed: u64, action_dim: usize) -> Self {
         Self {
             opts,
             rng: SimRng::derive(seed, PUSH_STREAM),
@@ -64,14 +64,14 @@ impl Pusher {
     }
 
     fn push(&mut self, action: &mut [f32]) {
-        if self.opts.prob <= 0.0 || self.held > 0 {
+        if self.opts.push_prob <= 0.0 || self.held > 0 {
             return;
         }
-        if self.left == 0 && self.rng.unit() < self.opts.prob {
+        if self.left == 0 && self.rng.unit() < self.opts.push_prob {
             for o in &mut self.offset {
-                *o = self.opts.std * self.rng.normal();
+                *o = self.opts.push_std * self.rng.normal();
             }
-            self.left = self.opts.steps;
+            self.left = self.opts.push_steps;
         }
         if self.left > 0 {
             self.left -= 1;
@@ -115,7 +115,7 @@ fn push_frame(
     Ok(())
 }
 
-fn check_noise(noise_std: f32, push: &PushOptions) -> Result<(), EpisodeError> {
+fn check_noise(noise_std: f32, push: &Perturbations) -> Result<(), EpisodeError> {
     if !noise_std.is_finite() || noise_std < 0.0 {
         return Err(EpisodeError::InvalidOptions(format!(
             "noise_std {noise_std} must be finite and >= 0"
@@ -132,7 +132,7 @@ pub fn record_episode(
     env: &mut dyn Environment,
     seed: u64,
     noise_std: f32,
-    push: &PushOptions,
+    push: &Perturbations,
 ) -> Result<Episode, EpisodeError> {
     check_noise(noise_std, push)?;
     let mut frame = env.reset(seed);
@@ -145,7 +145,7 @@ pub fn record_episode(
         ));
     }
     let mut noise = SimRng::derive(seed, NOISE_STREAM);
-    let mut pusher = Pusher::new(*push, seed, spec.action_dim);
+    let mut perturber = Perturber::new(*push, seed, spec.action_dim);
     let mut images = vec![Vec::new(); spec.cameras.len()];
     let (mut state, mut action) = (Vec::new(), Vec::new());
     let mut len = 0;
@@ -168,7 +168,7 @@ pub fn record_episode(
         } else {
             clean.clone()
         };
-        pusher.apply(&mut executed);
+        perturber.apply(&mut executed);
         action.extend_from_slice(&clean);
         len += 1;
         let out = env.step(&executed)?;
@@ -268,7 +268,7 @@ pub fn record_episodes_with(
             "record at least one episode".into(),
         ));
     }
-    check_noise(opts.noise_std, &opts.push)?;
+    check_noise(opts.noise_std, &opts.perturbations)?;
     prepare_dir(out_dir, opts.overwrite)?;
     let spec = env.spec();
     let mut entries = Vec::with_capacity(n);
@@ -276,7 +276,7 @@ pub fn record_episodes_with(
     let mut frames = 0;
     for i in 0..n {
         let ep_seed = seed.wrapping_add(i as u64);
-        let ep = record_episode(env, ep_seed, opts.noise_std, &opts.push)?;
+        let ep = record_episode(env, ep_seed, opts.noise_std, &opts.perturbations)?;
         let file = episode_file_name(i);
         write_episode(&out_dir.join(&file), &ep)?;
         if !instructions.contains(&ep.instruction) {
@@ -307,7 +307,7 @@ pub fn record_episodes_with(
         instructions,
         seed,
         noise_std: opts.noise_std,
-        push: opts.push,
+        perturbations: opts.perturbations,
         env_options: opts.env.clone(),
         episodes: entries,
     };
@@ -398,7 +398,8 @@ mod tests {
         for (i, entry) in meta.episodes.iter().enumerate() {
             assert_eq!(entry.seed, 40 + i as u64);
             let read = read_episode(&dir.path().join(&entry.file)).unwrap();
-            let fresh = record_episode(&mut env, entry.seed, 0.0, &PushOptions::default()).unwrap();
+            let fresh =
+                record_episode(&mut env, entry.seed, 0.0, &Perturbations::default()).unwrap();
             assert_eq!(read, fresh);
             assert_eq!(read.cameras.len(), 2);
             assert_eq!(read.cameras[0].data.len(), 36 * 64 * 64 * 3);
@@ -408,7 +409,7 @@ mod tests {
     #[test]
     fn clean_actions_lead_the_state_by_one_step() {
         let mut env = make_env("reach", &EnvOptions::default()).unwrap();
-        let ep = record_episode(env.as_mut(), 8, 0.0, &PushOptions::default()).unwrap();
+        let ep = record_episode(env.as_mut(), 8, 0.0, &Perturbations::default()).unwrap();
         assert!(ep.success);
         for t in 0..ep.len - 1 {
             let next = ep.state_at(t + 1).unwrap();
@@ -421,11 +422,11 @@ mod tests {
     #[test]
     fn noise_perturbs_the_states_but_not_the_expert_labels() {
         let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
-        let clean = record_episode(env.as_mut(), 3, 0.0, &PushOptions::default()).unwrap();
-        let noisy = record_episode(env.as_mut(), 3, 0.05, &PushOptions::default()).unwrap();
+        let clean = record_episode(env.as_mut(), 3, 0.0, &Perturbations::default()).unwrap();
+        let noisy = record_episode(env.as_mut(), 3, 0.05, &Perturbations::default()).unwrap();
         assert_eq!(
             noisy,
-            record_episode(env.as_mut(), 3, 0.05, &PushOptions::default()).unwrap()
+            record_episode(env.as_mut(), 3, 0.05, &Perturbations::default()).unwrap()
         );
         assert_ne!(clean.state, noisy.state);
         // Every recorded action is the expert's clean choice at the state it
@@ -441,12 +442,12 @@ mod tests {
     #[test]
     fn pushes_throw_the_arm_off_course_and_the_labels_bring_it_back() {
         let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
-        let off = PushOptions::default();
-        let push = PushOptions {
-            prob: 0.1,
-            std: 0.3,
-            steps: 2,
-            ..PushOptions::default()
+        let off = Perturbations::default();
+        let push = Perturbations {
+            push_prob: 0.1,
+            push_std: 0.3,
+            push_steps: 2,
+            ..Perturbations::default()
         };
         let noisy = record_episode(env.as_mut(), 3, 0.03, &off).unwrap();
         let pushed = record_episode(env.as_mut(), 3, 0.03, &push).unwrap();
@@ -455,7 +456,10 @@ mod tests {
             record_episode(env.as_mut(), 3, 0.03, &push).unwrap()
         );
         // Off means off: the noise stream is untouched by the push stream.
-        let zero = PushOptions { prob: 0.0, ..push };
+        let zero = Perturbations {
+            push_prob: 0.0,
+            ..push
+        };
         assert_eq!(noisy, record_episode(env.as_mut(), 3, 0.03, &zero).unwrap());
         // Somewhere the arm moved far from where its clean action led.
         let jump = (0..pushed.len - 1)
@@ -473,12 +477,18 @@ mod tests {
             assert!((s[0] - a[0]).hypot(s[1] - a[1]) <= 0.16 * 1.001, "t {t}");
         }
         for bad in [
-            PushOptions { prob: 1.5, ..push },
-            PushOptions {
-                std: f32::NAN,
+            Perturbations {
+                push_prob: 1.5,
                 ..push
             },
-            PushOptions { steps: 0, ..push },
+            Perturbations {
+                push_std: f32::NAN,
+                ..push
+            },
+            Perturbations {
+                push_steps: 0,
+                ..push
+            },
         ] {
             assert!(matches!(
                 record_episode(env.as_mut(), 3, 0.0, &bad),
@@ -490,10 +500,10 @@ mod tests {
     #[test]
     fn holds_stop_the_arm_short_and_the_labels_set_it_off_again() {
         let mut env = make_env("shell-game", &EnvOptions::default()).unwrap();
-        let hold = PushOptions {
+        let hold = Perturbations {
             hold_prob: 0.2,
             hold_steps: 4,
-            ..PushOptions::default()
+            ..Perturbations::default()
         };
         let ep = record_episode(env.as_mut(), 5, 0.0, &hold).unwrap();
         assert_eq!(ep, record_episode(env.as_mut(), 5, 0.0, &hold).unwrap());
@@ -507,7 +517,7 @@ mod tests {
             (s[0] - next[0]).hypot(s[1] - next[1]) < 1e-6 && (s[0] - a[0]).hypot(s[1] - a[1]) > 0.05
         });
         assert!(stalled, "no hold short of the goal");
-        let bad = PushOptions {
+        let bad = Perturbations {
             hold_steps: 0,
             ..hold
         };
