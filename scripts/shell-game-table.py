@@ -18,6 +18,7 @@ def pct(rate, ci=None):
 
 rows = []
 variants = [("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds (controls: not yet)"),
+            ("fibvla-64", "FibVLA at 64 px, DART + pushes, from scratch (controls: not yet)"),
             ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),
             ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
