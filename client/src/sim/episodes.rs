@@ -149,36 +149,35 @@ pub struct Perturbations {
 
 impl Perturbations {
     pub fn validate(&self) -> Result<(), EpisodeError> {
-        if !(0.0..=1.0).contains(&self.push_prob) {
-            return Err(EpisodeError::InvalidOptions(format!(
-                "push prob {} must be within [0, 1]",
-                self.push_prob
-            )));
-        }
-        if !self.push_std.is_finite() || self.push_std < 0.0 {
-            return Err(EpisodeError::InvalidOptions(format!(
-                "push std {} must be finite and >= 0",
-                self.push_std
-            )));
-        }
-        if self.push_prob > 0.0 && self.push_steps == 0 {
-            return Err(EpisodeError::InvalidOptions(
-                "push steps must be >= 1 when pushes are on".into(),
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.hold_prob) {
-            return Err(EpisodeError::InvalidOptions(format!(
-                "hold prob {} must be within [0, 1]",
-                self.hold_prob
-            )));
-        }
-        if self.hold_prob > 0.0 && self.hold_steps == 0 {
-            return Err(EpisodeError::InvalidOptions(
-                "hold steps must be >= 1 when holds are on".into(),
-            ));
-        }
-        Ok(())
+        check_chance("push", self.push_prob, self.push_steps)?;
+        check_std("push std", self.push_std)?;
+        check_chance("hold", self.hold_prob, self.hold_steps)
     }
+}
+
+/// A perturbation's chance per step, and its length when it can happen.
+fn check_chance(what: &str, prob: f32, steps: usize) -> Result<(), EpisodeError> {
+    if !(0.0..=1.0).contains(&prob) {
+        return Err(EpisodeError::InvalidOptions(format!(
+            "{what} prob {prob} must be within [0, 1]"
+        )));
+    }
+    if prob > 0.0 && steps == 0 {
+        return Err(EpisodeError::InvalidOptions(format!(
+            "{what} steps must be >= 1 when {what} prob > 0"
+        )));
+    }
+    Ok(())
+}
+
+/// A noise scale: finite and not negative.
+pub(crate) fn check_std(what: &str, std: f32) -> Result<(), EpisodeError> {
+    if !std.is_finite() || std < 0.0 {
+        return Err(EpisodeError::InvalidOptions(format!(
+            "{what} {std} must be finite and >= 0"
+        )));
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, PartialEq)]

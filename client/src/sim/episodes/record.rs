@@ -24,7 +24,8 @@ struct Perturber {
     offset: Vec<f32>,
     left: usize,
     held: usize,
-    last: Option<Vec<f32>>,
+    /// The previous executed action (empty before the first step).
+    last: Vec<f32>,
 }
 
 impl Perturber {
@@ -35,7 +36,7 @@ impl Perturber {
             offset: vec![0.0; action_dim],
             left: 0,
             held: 0,
-            last: None,
+            last: Vec::with_capacity(action_dim),
         }
     }
 
@@ -44,7 +45,8 @@ impl Perturber {
     fn apply(&mut self, action: &mut [f32]) {
         self.hold(action);
         self.push(action);
-        self.last = Some(action.to_vec());
+        self.last.clear();
+        self.last.extend_from_slice(action);
     }
 
     fn hold(&mut self, action: &mut [f32]) {
@@ -57,8 +59,8 @@ impl Perturber {
         }
         if self.held > 0 {
             self.held -= 1;
-            if let Some(last) = &self.last {
-                action.copy_from_slice(last);
+            if !self.last.is_empty() {
+                action.copy_from_slice(&self.last);
             }
         }
     }
@@ -116,11 +118,7 @@ fn push_frame(
 }
 
 fn check_noise(noise_std: f32, push: &Perturbations) -> Result<(), EpisodeError> {
-    if !noise_std.is_finite() || noise_std < 0.0 {
-        return Err(EpisodeError::InvalidOptions(format!(
-            "noise_std {noise_std} must be finite and >= 0"
-        )));
-    }
+    super::check_std("noise_std", noise_std)?;
     push.validate()
 }
 
