@@ -1,0 +1,2 @@
+// Empty: its presence makes cargo resolve the [build-dependencies].
+fn main() {}
