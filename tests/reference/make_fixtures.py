@@ -487,6 +487,60 @@ def run_reference(policy, inputs):
 # --------------------------------------------------------------------------------------------
 
 
+# Real-time chunking cases: (schedule, inference_delay, execution_horizon,
+# max_guidance_weight, steps already executed of the previous chunk or None,
+# leftover length when not chunk - executed). They cover every schedule, a
+# horizon capped by a short leftover and a delay past the horizon.
+RTC_CASES = [
+    ("LINEAR", 2, 10, 10.0, 3, None),
+    ("EXP", 3, 8, 5.0, 5, None),
+    ("ONES", 0, 12, 10.0, 3, None),
+    ("ZEROS", 4, 6, 2.0, 10, None),
+    ("LINEAR", 2, 10, 10.0, 3, 6),
+    ("LINEAR", 12, 8, 10.0, 3, None),
+]
+SEED_RTC = 2024
+
+
+def make_rtc_cases(policy, inputs, actions):
+    """LeRobot's guided RTC (`predict_action_chunk(..., inference_delay=,
+    prev_chunk_left_over=, execution_horizon=)`) on the tiny model: the
+    leftover is the plain run's chunk (model space) from `executed` on, plus
+    noise so that guidance has something to pull towards."""
+    from lerobot.configs import RTCAttentionSchedule
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    batch = {k: v for k, v in inputs.items() if k.startswith("observation.")}
+    tensors, cases = {}, []
+    for i, (schedule, delay, horizon, beta, executed, length) in enumerate(RTC_CASES):
+        g = torch.Generator().manual_seed(SEED_RTC + i)
+        left = actions[:, executed:, :].clone()
+        if length is not None:
+            left = left[:, :length, :]
+        left = (left + 0.3 * torch.randn(left.shape, generator=g, dtype=torch.float32)).contiguous()
+        policy.config.rtc_config = RTCConfig(
+            prefix_attention_schedule=RTCAttentionSchedule[schedule],
+            max_guidance_weight=beta,
+            execution_horizon=horizon,
+        )
+        policy.init_rtc_processor()
+        out = policy.predict_action_chunk(
+            dict(batch),
+            noise=inputs["noise"].clone(),
+            inference_delay=delay,
+            prev_chunk_left_over=left.clone(),
+            execution_horizon=horizon,
+        )
+        tensors[f"case{i}.prev_chunk_left_over"] = left
+        tensors[f"case{i}.actions"] = out.contiguous()
+        cases.append({"schedule": schedule.lower(), "inference_delay": delay, "execution_horizon": horizon,
+                      "max_guidance_weight": beta, "leftover_steps": int(left.shape[1]),
+                      "max_abs_change_vs_plain": float((out - actions).abs().max())})
+    policy.config.rtc_config = None
+    policy.init_rtc_processor()
+    return tensors, cases
+
+
 def build_tiny_policy():
     from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
@@ -791,6 +845,19 @@ def main():
         },
     }
     (tiny / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+    # ---------------- real-time chunking (after everything above: no effect on it) ----------------
+    rtc_tensors, rtc_cases = make_rtc_cases(policy, inputs, actions)
+    save_file(rtc_tensors, str(tiny / "rtc.safetensors"))
+    (tiny / "rtc.json").write_text(json.dumps({
+        "generator": "tests/reference/make_fixtures.py (make_rtc_cases)",
+        "function": "PI0Policy.predict_action_chunk(batch, noise=inputs.noise, inference_delay=d, "
+                    "prev_chunk_left_over=caseN.prev_chunk_left_over, execution_horizon=E) with "
+                    "config.rtc_config = RTCConfig(schedule, max_guidance_weight, execution_horizon=E)",
+        "leftover": "model (normalised) space, [B, T, action_dim]: the plain run's actions from step "
+                    "`executed` on plus 0.3 * randn (torch.Generator seed SEED_RTC + case)",
+        "cases": rtc_cases,
+    }, indent=2) + "\n")
 
     print(json.dumps({"stats": meta["stats"], "checks": checks, "Np": np_, "slot_order": slot_order,
                       "manifest_count": len(manifest), "seconds": round(time.time() - t_start, 1)}, indent=2))

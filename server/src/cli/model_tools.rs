@@ -6,6 +6,7 @@ use clap::Args;
 use fibvla::model::config::{HistoryConfig, HISTORY_PRESETS};
 use fibvla::model::lerobot::rows_from_batch;
 use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
+use fibvla::model::rtc::{Leftover, PrefixSchedule, RtcParams};
 use fibvla::model::{Kernels, LoadedCheckpoint};
 use std::path::PathBuf;
 
@@ -93,6 +94,57 @@ pub struct InferArgs {
     /// Seed of the noise when the batch has none.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Real-time chunking, applied when the batch holds
+    /// `rtc.prev_chunk_left_over` f32 [B,T,A] (normalised model space, the
+    /// previous chunk from this step on): the steps that run before the
+    /// chunk arrives.
+    #[arg(long, default_value_t = 0)]
+    pub rtc_delay: usize,
+    /// Where the soft prefix mask ends (LeRobot's `execution_horizon`).
+    #[arg(long, default_value_t = RtcParams::default().execution_horizon)]
+    pub rtc_execution_horizon: usize,
+    #[arg(long, value_enum, default_value_t = RtcParams::default().schedule)]
+    pub rtc_schedule: PrefixSchedule,
+    /// β, the clip of the guidance weight.
+    #[arg(long, default_value_t = RtcParams::default().max_guidance_weight)]
+    pub rtc_max_guidance_weight: f32,
+}
+
+/// The batch's RTC leftovers, one per row, when it has them.
+fn leftovers_from_batch(
+    batch: &std::collections::HashMap<String, Tensor>,
+    rows: usize,
+    args: &InferArgs,
+) -> Result<Vec<Leftover>> {
+    let Some(t) = batch.get("rtc.prev_chunk_left_over") else {
+        return Ok(Vec::new());
+    };
+    let (b, steps, dims) = t
+        .dims3()
+        .context("rtc.prev_chunk_left_over must be [B, T, action_dim]")?;
+    if b != rows {
+        bail!("rtc.prev_chunk_left_over has {b} rows, the batch {rows}");
+    }
+    let params = RtcParams {
+        schedule: args.rtc_schedule,
+        max_guidance_weight: args.rtc_max_guidance_weight,
+        execution_horizon: args.rtc_execution_horizon,
+    };
+    (0..b)
+        .map(|i| {
+            Ok(Leftover {
+                actions: t
+                    .get(i)?
+                    .to_dtype(candle_core::DType::F32)?
+                    .flatten_all()?
+                    .to_vec1()?,
+                steps,
+                dims,
+                inference_delay: args.rtc_delay,
+                params,
+            })
+        })
+        .collect()
 }
 
 pub fn infer(args: InferArgs) -> Result<()> {
@@ -102,7 +154,9 @@ pub fn infer(args: InferArgs) -> Result<()> {
     let batch = candle_core::safetensors::load(&args.inputs, &device)
         .with_context(|| format!("reading {}", args.inputs.display()))?;
     let rows = rows_from_batch(ckpt.model.spec(), &batch, args.seed)?;
-    let (padded, timing) = ckpt.model.sample_actions(&rows, None)?;
+    let leftovers = leftovers_from_batch(&batch, rows.len(), &args)?;
+    let guides: Vec<Option<&Leftover>> = leftovers.iter().map(Some).collect();
+    let (padded, timing) = ckpt.model.sample_actions_rtc(&rows, &guides, None)?;
     let action_dim = ckpt.model.spec().action_dim;
     let actions = padded.narrow(2, 0, action_dim)?.contiguous()?;
     let out: std::collections::HashMap<String, Tensor> = [
@@ -116,6 +170,7 @@ pub fn infer(args: InferArgs) -> Result<()> {
         "{}",
         serde_json::json!({
             "batch": rows.len(),
+            "rtc": !leftovers.is_empty(),
             "output": args.output.display().to_string(),
             "vision_ms": timing.vision_ms,
             "prefix_ms": timing.prefix_ms,

@@ -26,11 +26,17 @@ pub fn time_embedding(t: f32, width: usize, min_period: f64, max_period: f64) ->
     out
 }
 
-/// The Euler grid: `t_k = 1 + k·dt` with `dt = −1/steps`, evaluated in f64
-/// and stored as f32 (1.0, 0.9, …, 1/steps). t = 1 is noise, t = 0 data.
-pub fn euler_times(steps: usize) -> Vec<f32> {
+/// The Euler grid: `t_k = 1 + k·dt` with `dt = −1/steps`, in f64 as
+/// LeRobot's loop computes it (1.0, 0.9, …, 1/steps). t = 1 is noise,
+/// t = 0 data.
+pub fn euler_grid(steps: usize) -> Vec<f64> {
     let dt = -1.0 / steps as f64;
-    (0..steps).map(|k| (1.0 + k as f64 * dt) as f32).collect()
+    (0..steps).map(|k| 1.0 + k as f64 * dt).collect()
+}
+
+/// [`euler_grid`] stored as f32, the time the network is given.
+pub fn euler_times(steps: usize) -> Vec<f32> {
+    euler_grid(steps).into_iter().map(|t| t as f32).collect()
 }
 
 /// The Euler step size as the f32 LeRobot multiplies with.

@@ -12,6 +12,7 @@ pub mod make;
 pub mod normalize;
 pub mod pi0;
 pub mod relative;
+pub mod rtc;
 pub mod siglip;
 pub mod text;
 pub mod weights;

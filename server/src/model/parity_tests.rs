@@ -256,3 +256,61 @@ fn full_size_manifest_matches_lerobot() {
     assert_eq!(ours.len(), 776);
     assert_eq!(ours, lerobot);
 }
+
+/// Real-time chunking: LeRobot's guided sampling with the previous chunk's
+/// leftover, for every schedule, a horizon capped by a short leftover and a
+/// delay past the horizon (`tests/fixtures/pi0_tiny/rtc.json`).
+#[test]
+fn rtc_actions_match_lerobot() {
+    use super::rtc::{Leftover, PrefixSchedule, RtcParams};
+    let r = run();
+    let rows = rows_from_batch(r.ckpt.model.spec(), &r.inputs, 0).unwrap();
+    let rtc = load("rtc.safetensors");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("rtc.json")).unwrap())
+            .unwrap();
+    let cases = meta["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 6);
+    let plain = &r.expected["actions"];
+    for (i, case) in cases.iter().enumerate() {
+        let schedule: PrefixSchedule = serde_json::from_value(case["schedule"].clone()).unwrap();
+        let params = RtcParams {
+            schedule,
+            max_guidance_weight: case["max_guidance_weight"].as_f64().unwrap() as f32,
+            execution_horizon: case["execution_horizon"].as_u64().unwrap() as usize,
+        };
+        let left = &rtc[&format!("case{i}.prev_chunk_left_over")];
+        let (b, steps, dims) = left.dims3().unwrap();
+        let leftovers: Vec<Leftover> = (0..b)
+            .map(|row| Leftover {
+                actions: left
+                    .get(row)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap(),
+                steps,
+                dims,
+                inference_delay: case["inference_delay"].as_u64().unwrap() as usize,
+                params,
+            })
+            .collect();
+        let guides: Vec<Option<&Leftover>> = leftovers.iter().map(Some).collect();
+        let (actions, _) = r
+            .ckpt
+            .model
+            .sample_actions_rtc(&rows, &guides, None)
+            .unwrap();
+        let actions = actions.narrow(2, 0, 7).unwrap();
+        let want = &rtc[&format!("case{i}.actions")];
+        let d = max_abs_diff(&actions, want);
+        assert!(d <= TOL, "rtc case {i} {case}: max |Δ actions| {d}");
+        // The guidance did something: the case differs from plain sampling.
+        assert!(
+            max_abs_diff(&actions, plain) > 0.1,
+            "rtc case {i} changed nothing"
+        );
+        eprintln!("rtc parity case {i}: max |Δ actions| = {d:.3e}");
+    }
+}

@@ -9,9 +9,10 @@
 //! expert pass over the action tokens attending to the cache.
 
 use super::config::{CheckpointConfig, Fusion};
-use super::flow::{euler_dt, euler_times, time_embedding};
+use super::flow::{euler_dt, euler_grid, time_embedding};
 use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
 use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
+use super::rtc::{Guidance, Leftover};
 use super::siglip::VisionTower;
 use super::weights::{
     Weights, WeightsError, EMBED_TOKENS, EXPERT, LANGUAGE, STATE_OFFSET_EMBEDDING,
@@ -467,12 +468,29 @@ impl Pi0Model {
     pub fn sample_actions(
         &self,
         rows: &[PreparedRow],
+        trace: Option<&mut Trace>,
+    ) -> Result<(Tensor, ModelTiming)> {
+        self.sample_actions_rtc(rows, &[], trace)
+    }
+
+    /// [`Self::sample_actions`] with real-time chunking: `leftovers[i]`, when
+    /// given, steers row `i` towards what is left of its previous chunk
+    /// (see [`rtc`](super::rtc)). An empty slice guides no row.
+    pub fn sample_actions_rtc(
+        &self,
+        rows: &[PreparedRow],
+        leftovers: &[Option<&Leftover>],
         mut trace: Option<&mut Trace>,
     ) -> Result<(Tensor, ModelTiming)> {
         let mut timing = ModelTiming::default();
         let start = Instant::now();
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
+        if !leftovers.is_empty() && leftovers.len() != b {
+            candle_core::bail!("{} rtc leftovers for a batch of {b} rows", leftovers.len());
+        }
+        let guidance = Guidance::new(leftovers, h, ap, &self.device)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         for (i, row) in rows.iter().enumerate() {
             if row.noise.len() != h * ap {
                 candle_core::bail!(
@@ -503,7 +521,8 @@ impl Pi0Model {
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
         let mut x = Tensor::from_vec(noise, (b, h, ap), &self.device)?;
         let dt = euler_dt(self.spec.steps) as f64;
-        for t in euler_times(self.spec.steps) {
+        for grid_t in euler_grid(self.spec.steps) {
+            let t = grid_t as f32;
             let step = Instant::now();
             let tokens = self.embed_actions(&x, &vec![t; b])?;
             let out = self.expert.forward(
@@ -515,7 +534,10 @@ impl Pi0Model {
                 true,
             )?;
             let hidden = out.hidden.expect("hidden requested");
-            let v = apply(&self.action_out_proj, &hidden)?;
+            let mut v = apply(&self.action_out_proj, &hidden)?;
+            if let Some(g) = &guidance {
+                v = g.steer(&x, &v, grid_t)?;
+            }
             x = (x + (&v * dt)?)?;
             if let Some(tr) = trace.as_deref_mut() {
                 tr.velocities.push(v);
