@@ -13,9 +13,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
 use fibvla_client::piper::bridge::{check_policy, open_request};
+use fibvla_client::piper::bus::BusConfig;
 use fibvla_client::piper::camera::{open_cameras, test_patterns};
-use fibvla_client::piper::config::BusConfig;
-use fibvla_client::piper::group::{connect, open_bus, Connected};
+use fibvla_client::piper::connect::{connect, open_bus, Connected};
 use fibvla_client::piper::sim::SimConfig;
 use fibvla_client::piper::{
     decode_any, sdk, Bridge, BridgeError, CanFrame, EndReason, GrpcLink, Pacing, PiperConfig,

@@ -16,19 +16,90 @@
 
 use std::time::Duration;
 
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::bus::{BusError, CanBus};
+use super::bus::{BusConfig, BusError, CanBus};
 use super::clock::Clock;
 use super::command::{Command, GripperCtrl, MotionCtrl2, ALL_MOTORS};
-use super::config::{ArmConfig, WatchdogConfig, ARM_DOF};
 use super::feedback::{ArmStatus, Feedback, GripperFeedback, HighSpeed, LowSpeed};
+use super::limits::ARM_DOF;
 use super::safety::{
-    Filtered, SafetyConfig, SafetyError, SafetyFilter, SafetyStats, Watchdog, WatchdogState,
+    Filtered, SafetyConfig, SafetyError, SafetyFilter, SafetyStats, Watchdog, WatchdogConfig,
+    WatchdogState,
 };
 use super::units::{
     gripper_units_to_m, joint_units_to_rad, m_to_gripper_units, rad_to_joint_units,
 };
+
+/// One `[[arm]]` in the config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmConfig {
+    pub name: String,
+    pub bus: BusConfig,
+    /// 0x151 byte 2, percent of the arm's maximum joint speed.
+    #[serde(default = "default_speed")]
+    pub speed_percent: u8,
+    /// Gripper effort sent with every 0x159, 0.001 N·m (1000 = 1 N·m, as the demos).
+    #[serde(default = "default_gripper_effort")]
+    pub gripper_effort: u16,
+    /// How long `Arm::enable`/`disable` retry before giving up.
+    #[serde(default = "default_enable_timeout_ms")]
+    pub enable_timeout_ms: u64,
+    /// Period of the `EnableArm(7)` / `DisableArm(7)` retries.
+    #[serde(default = "default_enable_retry_ms")]
+    pub enable_retry_ms: u64,
+}
+
+fn default_speed() -> u8 {
+    100
+}
+fn default_gripper_effort() -> u16 {
+    1000
+}
+fn default_enable_timeout_ms() -> u64 {
+    5000
+}
+fn default_enable_retry_ms() -> u64 {
+    10
+}
+
+impl ArmConfig {
+    pub fn new(name: &str, bus: BusConfig) -> Self {
+        Self {
+            name: name.to_string(),
+            bus,
+            speed_percent: default_speed(),
+            gripper_effort: default_gripper_effort(),
+            enable_timeout_ms: default_enable_timeout_ms(),
+            enable_retry_ms: default_enable_retry_ms(),
+        }
+    }
+
+    /// This arm's own bounds; names across arms are the config's to check.
+    pub fn validate(&self) -> Result<(), String> {
+        let name = &self.name;
+        if self.speed_percent > 100 {
+            return Err(format!(
+                "arm {name}: speed_percent = {} > 100",
+                self.speed_percent
+            ));
+        }
+        if self.gripper_effort > 5000 {
+            return Err(format!(
+                "arm {name}: gripper_effort = {} > 5000",
+                self.gripper_effort
+            ));
+        }
+        if self.enable_retry_ms == 0 || self.enable_timeout_ms < self.enable_retry_ms {
+            return Err(format!(
+                "arm {name}: need 0 < enable_retry_ms <= enable_timeout_ms"
+            ));
+        }
+        Ok(())
+    }
+}
 
 #[derive(Debug, Error)]
 pub enum ArmError {

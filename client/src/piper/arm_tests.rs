@@ -5,13 +5,12 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use super::arm::{Arm, ArmError};
-use super::bus::{CanBus, MemoryBus, MemoryHub};
+use super::arm::{Arm, ArmConfig, ArmError};
+use super::bus::{BusConfig, CanBus, MemoryBus, MemoryHub};
 use super::clock::Clock;
 use super::command::{Command, MotionCtrl1};
-use super::config::{ArmConfig, BusConfig, WatchdogConfig};
 use super::group::ArmGroup;
-use super::safety::{SafetyConfig, WatchdogState};
+use super::safety::{SafetyConfig, WatchdogConfig, WatchdogState};
 use super::sim::{SimClock, SimConfig, SimPiper};
 use super::units::JOINT_UNITS_PER_RAD;
 

@@ -10,9 +10,9 @@ use std::time::Duration;
 
 use super::bus::{BusError, CanBus};
 use super::command::{Command, ENABLE_FLAG};
-use super::config::ARM_DOF;
 use super::feedback::Feedback;
 use super::frame::CanFrame;
+use super::limits::ARM_DOF;
 use super::safety::SafetyConfig;
 use super::units::{m_to_gripper_units, rad_to_joint_units};
 

@@ -11,14 +11,14 @@ use std::time::Duration;
 
 use fibvla_proto::v1 as pb;
 
-use super::arm::Arm;
+use super::arm::{Arm, ArmConfig};
 use super::audit::{AuditBus, AuditHandle, AuditReport};
 use super::bridge::{check_policy, open_request, Bridge, BridgeError, EndReason, Pacing};
-use super::bus::{BusError, CanBus, MemoryBus, MemoryHub};
+use super::bus::{BusConfig, BusError, CanBus, MemoryBus, MemoryHub};
 use super::camera::{open_cameras, CameraConfig, ImageEncoding};
 use super::clock::Clock;
 use super::command::Command;
-use super::config::{ArmConfig, BusConfig, PiperConfig};
+use super::config::PiperConfig;
 use super::frame::CanFrame;
 use super::group::ArmGroup;
 use super::policy_link::ReconnectError;

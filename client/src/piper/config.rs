@@ -1,4 +1,8 @@
 //! `configs/piper.toml` / `configs/piper-dual.toml`: buses, speeds, safety limits.
+//!
+//! Only the aggregate: each section's type, defaults and own checks live with
+//! the module it configures, so this module points down and nothing below
+//! needs it.
 
 use std::collections::HashSet;
 use std::path::Path;
@@ -6,9 +10,12 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::arm::ArmConfig;
 use super::bridge::BridgeConfig;
+use super::bus::BusConfig;
 use super::camera::CameraConfig;
-use super::safety::SafetyConfig;
+use super::limits::ARM_DOF;
+use super::safety::{SafetyConfig, WatchdogConfig};
 use super::sim::SimConfig;
 
 #[derive(Debug, Error)]
@@ -28,15 +35,6 @@ pub enum ConfigError {
     #[error("invalid Piper config: {0}")]
     Invalid(String),
 }
-
-/// The SDK joint limits (rad): J1 ±150°, J2 0…180°, J3 −170…0°, J4 ±100°, J5 ±70°, J6 ±120°.
-pub const SDK_JOINT_MIN_DEG: [f64; 6] = [-150.0, 0.0, -170.0, -100.0, -70.0, -120.0];
-pub const SDK_JOINT_MAX_DEG: [f64; 6] = [150.0, 180.0, 0.0, 100.0, 70.0, 120.0];
-/// Gripper stroke range, m.
-pub const SDK_GRIPPER_MAX_M: f64 = 0.07;
-
-/// The state/action layout per arm: six joints (rad) then the gripper (m).
-pub const ARM_DOF: usize = 7;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -61,125 +59,8 @@ pub struct PiperConfig {
     pub cameras: Vec<CameraConfig>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ArmConfig {
-    pub name: String,
-    pub bus: BusConfig,
-    /// 0x151 byte 2, percent of the arm's maximum joint speed.
-    #[serde(default = "default_speed")]
-    pub speed_percent: u8,
-    /// Gripper effort sent with every 0x159, 0.001 N·m (1000 = 1 N·m, as the demos).
-    #[serde(default = "default_gripper_effort")]
-    pub gripper_effort: u16,
-    /// How long `Arm::enable`/`disable` retry before giving up.
-    #[serde(default = "default_enable_timeout_ms")]
-    pub enable_timeout_ms: u64,
-    /// Period of the `EnableArm(7)` / `DisableArm(7)` retries.
-    #[serde(default = "default_enable_retry_ms")]
-    pub enable_retry_ms: u64,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
-pub enum BusConfig {
-    /// Linux SocketCAN interface, already up at 1 Mbit/s.
-    Socketcan { interface: String },
-    /// A serial (slcan) USB-CAN adapter.
-    Slcan {
-        device: String,
-        #[serde(default = "default_bitrate")]
-        bitrate: u32,
-        #[serde(default = "default_serial_baud")]
-        serial_baud: u32,
-    },
-    /// The simulated arm on an in-process bus.
-    Sim,
-}
-
-impl std::str::FromStr for BusConfig {
-    type Err = ConfigError;
-
-    /// `socketcan:can0`, `slcan:/dev/ttyACM0` (optionally `@BITRATE`), `sim`.
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let bad = || {
-            ConfigError::Invalid(format!(
-                "bus {s:?}: expected socketcan:IFACE, slcan:DEVICE[@BITRATE] or sim"
-            ))
-        };
-        match s.split_once(':') {
-            Some(("socketcan", iface)) if !iface.is_empty() => Ok(BusConfig::Socketcan {
-                interface: iface.into(),
-            }),
-            Some(("slcan", rest)) if !rest.is_empty() => {
-                let (device, bitrate) = match rest.rsplit_once('@') {
-                    Some((d, b)) => (d, b.parse().map_err(|_| bad())?),
-                    None => (rest, default_bitrate()),
-                };
-                Ok(BusConfig::Slcan {
-                    device: device.into(),
-                    bitrate,
-                    serial_baud: default_serial_baud(),
-                })
-            }
-            None if s == "sim" => Ok(BusConfig::Sim),
-            _ => Err(bad()),
-        }
-    }
-}
-
-/// Silence handling (see `safety::Watchdog`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WatchdogConfig {
-    /// No fresh action for this long: hold the current position.
-    pub hold_after_ms: u64,
-    /// No fresh action for this long: disable the motors.
-    pub disable_after_ms: u64,
-}
-
-impl Default for WatchdogConfig {
-    fn default() -> Self {
-        Self {
-            hold_after_ms: 200,
-            disable_after_ms: 2000,
-        }
-    }
-}
-
 fn default_control_hz() -> f64 {
     200.0
-}
-fn default_speed() -> u8 {
-    100
-}
-fn default_gripper_effort() -> u16 {
-    1000
-}
-fn default_enable_timeout_ms() -> u64 {
-    5000
-}
-fn default_enable_retry_ms() -> u64 {
-    10
-}
-fn default_bitrate() -> u32 {
-    1_000_000
-}
-fn default_serial_baud() -> u32 {
-    115_200
-}
-
-impl ArmConfig {
-    pub fn new(name: &str, bus: BusConfig) -> Self {
-        Self {
-            name: name.to_string(),
-            bus,
-            speed_percent: default_speed(),
-            gripper_effort: default_gripper_effort(),
-            enable_timeout_ms: default_enable_timeout_ms(),
-            enable_retry_ms: default_enable_retry_ms(),
-        }
-    }
 }
 
 impl PiperConfig {
@@ -234,30 +115,10 @@ impl PiperConfig {
             if !names.insert(a.name.as_str()) {
                 return bad(format!("two arms are named {:?}", a.name));
             }
-            if a.speed_percent > 100 {
-                return bad(format!(
-                    "arm {}: speed_percent = {} > 100",
-                    a.name, a.speed_percent
-                ));
-            }
-            if a.gripper_effort > 5000 {
-                return bad(format!(
-                    "arm {}: gripper_effort = {} > 5000",
-                    a.name, a.gripper_effort
-                ));
-            }
-            if a.enable_retry_ms == 0 || a.enable_timeout_ms < a.enable_retry_ms {
-                return bad(format!(
-                    "arm {}: need 0 < enable_retry_ms <= enable_timeout_ms",
-                    a.name
-                ));
-            }
+            a.validate().map_err(ConfigError::Invalid)?;
         }
         self.safety.validate().map_err(ConfigError::Invalid)?;
-        let w = &self.watchdog;
-        if w.hold_after_ms == 0 || w.disable_after_ms <= w.hold_after_ms {
-            return bad("watchdog: need 0 < hold_after_ms < disable_after_ms".into());
-        }
+        self.watchdog.validate().map_err(ConfigError::Invalid)?;
         self.sim.validate().map_err(ConfigError::Invalid)?;
         self.bridge
             .validate(self.control_hz)
@@ -293,28 +154,6 @@ mod tests {
             ["cam_high", "cam_left_wrist", "cam_right_wrist"]
         );
         assert_eq!(one.bridge.observation_hz, 30.0);
-    }
-
-    #[test]
-    fn bus_specs_parse() {
-        assert_eq!(
-            "socketcan:can1".parse::<BusConfig>().unwrap(),
-            BusConfig::Socketcan {
-                interface: "can1".into()
-            }
-        );
-        assert_eq!(
-            "slcan:/dev/ttyACM0@500000".parse::<BusConfig>().unwrap(),
-            BusConfig::Slcan {
-                device: "/dev/ttyACM0".into(),
-                bitrate: 500_000,
-                serial_baud: 115_200
-            }
-        );
-        assert_eq!("sim".parse::<BusConfig>().unwrap(), BusConfig::Sim);
-        for bad in ["", "can0", "socketcan:", "slcan:/dev/x@fast", "pcan:1"] {
-            assert!(bad.parse::<BusConfig>().is_err(), "{bad}");
-        }
     }
 
     #[test]

@@ -1,14 +1,14 @@
-//! Several arms as one robot (`configs/piper-dual.toml`: 2 × 7 = 14-d state),
-//! and opening the buses a config names.
+//! Several arms as one robot (`configs/piper-dual.toml`: 2 × 7 = 14-d state).
+//! Opening the buses a config names is `connect`'s job, so this does not
+//! depend on the simulator.
 
 use std::time::Duration;
 
 use super::arm::{Arm, ArmError};
-use super::bus::{BusError, CanBus};
-use super::clock::{Clock, SystemClock};
-use super::config::{BusConfig, PiperConfig, ARM_DOF};
+use super::bus::CanBus;
+use super::clock::Clock;
+use super::limits::ARM_DOF;
 use super::safety::{Filtered, SafetyError, WatchdogState};
-use super::sim::{sim_on_new_bus, spawn_realtime, SimConfig, SimThread};
 
 pub struct ArmGroup<B: CanBus, C: Clock> {
     arms: Vec<Arm<B, C>>,
@@ -111,61 +111,4 @@ impl<B: CanBus, C: Clock> ArmGroup<B, C> {
         }
         first.map_or(Ok(()), Err)
     }
-}
-
-/// Opens one configured bus. `Sim` starts a real-time simulated arm, returned
-/// alongside so that it lives as long as the bus is used.
-pub fn open_bus(
-    bus: &BusConfig,
-    sim: &SimConfig,
-) -> Result<(Box<dyn CanBus>, Option<SimThread>), BusError> {
-    match bus {
-        #[cfg(target_os = "linux")]
-        BusConfig::Socketcan { interface } => Ok((
-            Box::new(super::bus::socketcan::SocketCanBus::open(interface)?),
-            None,
-        )),
-        #[cfg(not(target_os = "linux"))]
-        BusConfig::Socketcan { .. } => Err(BusError::Unsupported("SocketCAN")),
-        BusConfig::Slcan {
-            device,
-            bitrate,
-            serial_baud,
-        } => Ok((
-            Box::new(super::bus::slcan::SlcanBus::open(
-                device,
-                *bitrate,
-                *serial_baud,
-            )?),
-            None,
-        )),
-        BusConfig::Sim => {
-            let (shared, endpoint) = sim_on_new_bus(sim.clone());
-            Ok((Box::new(endpoint), Some(spawn_realtime(shared))))
-        }
-    }
-}
-
-/// The arms of a config on the wall clock. With `force_sim`, every arm gets a
-/// simulated twin instead of its configured bus (`fibvla-piper … --sim`).
-pub struct Connected {
-    pub arms: ArmGroup<Box<dyn CanBus>, SystemClock>,
-    /// Keep alive while the arms are used (dropping stops the simulators).
-    pub sims: Vec<SimThread>,
-}
-
-pub fn connect(cfg: &PiperConfig, force_sim: bool) -> Result<Connected, BusError> {
-    let clock = SystemClock::new();
-    let mut arms = Vec::new();
-    let mut sims = Vec::new();
-    for a in &cfg.arms {
-        let bus_cfg = if force_sim { &BusConfig::Sim } else { &a.bus };
-        let (bus, sim) = open_bus(bus_cfg, &cfg.sim)?;
-        sims.extend(sim);
-        arms.push(Arm::new(bus, clock.clone(), a, &cfg.safety, &cfg.watchdog));
-    }
-    Ok(Connected {
-        arms: ArmGroup::new(arms),
-        sims,
-    })
 }

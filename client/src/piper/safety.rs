@@ -7,9 +7,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::config::{
-    WatchdogConfig, ARM_DOF, SDK_GRIPPER_MAX_M, SDK_JOINT_MAX_DEG, SDK_JOINT_MIN_DEG,
-};
+use super::limits::{ARM_DOF, SDK_GRIPPER_MAX_M, SDK_JOINT_MAX_DEG, SDK_JOINT_MIN_DEG};
 
 /// `[safety]` in the config. Angles in degrees for people; the filter works in rad.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,6 +194,34 @@ impl SafetyFilter {
             clamped,
             rate_limited: limited,
         })
+    }
+}
+
+/// `[watchdog]` in the config: silence handling (see [`Watchdog`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WatchdogConfig {
+    /// No fresh action for this long: hold the current position.
+    pub hold_after_ms: u64,
+    /// No fresh action for this long: disable the motors.
+    pub disable_after_ms: u64,
+}
+
+impl Default for WatchdogConfig {
+    fn default() -> Self {
+        Self {
+            hold_after_ms: 200,
+            disable_after_ms: 2000,
+        }
+    }
+}
+
+impl WatchdogConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.hold_after_ms == 0 || self.disable_after_ms <= self.hold_after_ms {
+            return Err("watchdog: need 0 < hold_after_ms < disable_after_ms".into());
+        }
+        Ok(())
     }
 }
 

@@ -26,12 +26,12 @@ use serde::{Deserialize, Serialize};
 use super::bus::{BusError, CanBus, MemoryBus, MemoryHub};
 use super::clock::Clock;
 use super::command::{Command, DISABLE_FLAG, ENABLE_FLAG};
-use super::config::{SDK_GRIPPER_MAX_M, SDK_JOINT_MAX_DEG, SDK_JOINT_MIN_DEG};
 use super::feedback::{
     ArmStatus, Feedback, GripperFeedback, HighSpeed, LowSpeed, MotorAngleLimitMaxSpd,
     ARM_STATUS_EMERGENCY_STOP, ARM_STATUS_NORMAL, DRIVER_ENABLED_BIT,
 };
 use super::kinematics;
+use super::limits::{SDK_GRIPPER_MAX_M, SDK_JOINT_MAX_DEG, SDK_JOINT_MIN_DEG};
 use super::units::{m_to_gripper_units, GRIPPER_UNITS_PER_M};
 
 /// `[sim]` in the config.

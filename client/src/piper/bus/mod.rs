@@ -2,6 +2,7 @@
 
 use std::time::{Duration, Instant};
 
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::frame::{CanFrame, FrameError};
@@ -35,6 +36,65 @@ pub enum BusError {
     Unsupported(&'static str),
 }
 
+/// The `bus` of an `[[arm]]`, or a `--bus` spec on the command line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum BusConfig {
+    /// Linux SocketCAN interface, already up at 1 Mbit/s.
+    Socketcan { interface: String },
+    /// A serial (slcan) USB-CAN adapter.
+    Slcan {
+        device: String,
+        #[serde(default = "default_bitrate")]
+        bitrate: u32,
+        #[serde(default = "default_serial_baud")]
+        serial_baud: u32,
+    },
+    /// The simulated arm on an in-process bus.
+    Sim,
+}
+
+/// A `--bus` spec that is none of the three forms.
+#[derive(Debug, Error)]
+#[error("bus {spec:?}: expected socketcan:IFACE, slcan:DEVICE[@BITRATE] or sim")]
+pub struct BusSpecError {
+    pub spec: String,
+}
+
+impl std::str::FromStr for BusConfig {
+    type Err = BusSpecError;
+
+    /// `socketcan:can0`, `slcan:/dev/ttyACM0` (optionally `@BITRATE`), `sim`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || BusSpecError { spec: s.into() };
+        match s.split_once(':') {
+            Some(("socketcan", iface)) if !iface.is_empty() => Ok(BusConfig::Socketcan {
+                interface: iface.into(),
+            }),
+            Some(("slcan", rest)) if !rest.is_empty() => {
+                let (device, bitrate) = match rest.rsplit_once('@') {
+                    Some((d, b)) => (d, b.parse().map_err(|_| bad())?),
+                    None => (rest, default_bitrate()),
+                };
+                Ok(BusConfig::Slcan {
+                    device: device.into(),
+                    bitrate,
+                    serial_baud: default_serial_baud(),
+                })
+            }
+            None if s == "sim" => Ok(BusConfig::Sim),
+            _ => Err(bad()),
+        }
+    }
+}
+
+fn default_bitrate() -> u32 {
+    1_000_000
+}
+fn default_serial_baud() -> u32 {
+    115_200
+}
+
 /// A CAN bus endpoint. Blocking by design: the control loop is a plain loop
 /// at the control rate, and the simulator runs in lock-step in tests.
 pub trait CanBus: Send {
@@ -60,5 +120,32 @@ impl<B: CanBus + ?Sized> CanBus for Box<B> {
 
     fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, BusError> {
         (**self).recv_timeout(timeout)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bus_specs_parse() {
+        assert_eq!(
+            "socketcan:can1".parse::<BusConfig>().unwrap(),
+            BusConfig::Socketcan {
+                interface: "can1".into()
+            }
+        );
+        assert_eq!(
+            "slcan:/dev/ttyACM0@500000".parse::<BusConfig>().unwrap(),
+            BusConfig::Slcan {
+                device: "/dev/ttyACM0".into(),
+                bitrate: 500_000,
+                serial_baud: 115_200
+            }
+        );
+        assert_eq!("sim".parse::<BusConfig>().unwrap(), BusConfig::Sim);
+        for bad in ["", "can0", "socketcan:", "slcan:/dev/x@fast", "pcan:1"] {
+            assert!(bad.parse::<BusConfig>().is_err(), "{bad}");
+        }
     }
 }
