@@ -220,14 +220,13 @@ impl RunningServer {
 
     /// Waits until the engine is warmed up (or `timeout`).
     pub async fn wait_ready(&self, timeout: std::time::Duration) -> bool {
-        let deadline = tokio::time::Instant::now() + timeout;
-        while !self.engine.is_ready() {
-            if tokio::time::Instant::now() > deadline {
-                return false;
-            }
-            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-        }
-        true
+        let mut ready = self.engine.subscribe_ready();
+        // The guard `wait_for` returns is dropped before `is_ready` reads
+        // the channel again.
+        let signalled = tokio::time::timeout(timeout, ready.wait_for(|&r| r))
+            .await
+            .is_ok_and(|r| r.is_ok());
+        signalled && self.engine.is_ready()
     }
 
     /// Runs until `signal` resolves or a transport fails, then shuts down.

@@ -26,7 +26,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, watch};
 use worker::{BatchPolicy, Job, JobResult, SubmitError, Worker};
 
 /// Engine settings (the `[engine]` table of the server config).
@@ -96,7 +96,9 @@ struct Inner {
     metrics: Arc<Metrics>,
     action_normalizer: Normalizer,
     action_dim: usize,
-    ready: AtomicBool,
+    /// True once warmed up, false again when shutdown begins; transports
+    /// wait on it instead of polling.
+    ready: watch::Sender<bool>,
     closing: AtomicBool,
     next_id: AtomicU64,
     id_salt: u64,
@@ -266,7 +268,7 @@ impl Engine {
                 metrics,
                 action_normalizer: ckpt.normalizer,
                 action_dim: spec.action_dim,
-                ready: AtomicBool::new(false),
+                ready: watch::Sender::new(false),
                 closing: AtomicBool::new(false),
                 next_id: AtomicU64::new(1),
                 id_salt: salt,
@@ -292,9 +294,16 @@ impl Engine {
 
     /// Whether the model is loaded, warmed up and its thread alive.
     pub fn is_ready(&self) -> bool {
-        self.inner.ready.load(Ordering::Relaxed)
+        *self.inner.ready.borrow()
             && !self.inner.closing.load(Ordering::Relaxed)
             && self.worker().is_healthy()
+    }
+
+    /// Readiness as a channel: true once warmed up, false again when
+    /// shutdown begins. It does not keep the engine alive; once the engine
+    /// is dropped, waiting on it ends with an error.
+    pub fn subscribe_ready(&self) -> watch::Receiver<bool> {
+        self.inner.ready.subscribe()
     }
 
     fn worker(&self) -> std::sync::MutexGuard<'_, Worker> {
@@ -340,7 +349,14 @@ impl Engine {
         rx.await
             .map_err(|_| EngineError::Unavailable("model thread stopped during warm-up".into()))?
             .map_err(|e| EngineError::Internal(format!("warm-up inference failed: {e}")))?;
-        self.inner.ready.store(true, Ordering::Relaxed);
+        // Checked under the channel's lock, which `begin_shutdown` also
+        // takes after setting `closing`: a late warm-up cannot undo it.
+        let closing = &self.inner.closing;
+        self.inner.ready.send_if_modified(|ready| {
+            let becomes = !*ready && !closing.load(Ordering::Relaxed);
+            *ready |= becomes;
+            becomes
+        });
         Ok(())
     }
 
@@ -381,6 +397,7 @@ impl Engine {
             None => self.new_id(),
         };
         let session = Session::new(id.clone(), &open, &self.inner.ctx)?;
+        let execute_steps = session.execute_steps();
         let mut sessions = self.sessions();
         if sessions.contains_key(&id) {
             return Err(EngineError::FailedPrecondition(format!(
@@ -414,6 +431,7 @@ impl Engine {
         Ok(SessionOpened {
             session_id: id,
             info: self.inner.info.clone(),
+            execute_steps,
         })
     }
 
@@ -561,6 +579,7 @@ impl Engine {
     /// Stops taking requests; queued work still completes.
     pub fn begin_shutdown(&self) {
         self.inner.closing.store(true, Ordering::Relaxed);
+        self.inner.ready.send_replace(false);
     }
 
     /// Waits for the model thread to finish its queue and stop.

@@ -104,6 +104,8 @@ pub struct Chunk {
 pub struct SessionOpened {
     pub session_id: String,
     pub info: PolicyInfo,
+    /// The session's L, which may differ from `info.execute_steps`.
+    pub execute_steps: u32,
 }
 
 /// A session as the HTTP API shows it.

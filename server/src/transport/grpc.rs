@@ -126,10 +126,7 @@ impl Policy for PolicyService {
             .await;
         self.record(started, &r);
         let opened = r.map_err(|e| status(&e))?;
-        let info = proto::session_info(
-            &opened.info,
-            self.session_execute_steps(&opened.session_id).await,
-        );
+        let info = proto::session_info(&opened.info, opened.execute_steps);
         Ok(Response::new(pb::OpenSessionResponse {
             session_id: opened.session_id,
             info: Some(info),
@@ -282,15 +279,6 @@ impl Policy for PolicyService {
     }
 }
 
-impl PolicyService {
-    async fn session_execute_steps(&self, id: &str) -> u32 {
-        match self.engine.session_summary(id).await {
-            Ok(s) => s.execute_steps,
-            Err(_) => self.engine.info().execute_steps,
-        }
-    }
-}
-
 /// Serves gRPC on `listener` until `shutdown` resolves, then finishes
 /// in-flight calls. Health reports SERVING once the engine is ready.
 pub async fn serve(
@@ -315,13 +303,13 @@ pub async fn serve(
     health
         .set_not_serving::<PolicyServer<PolicyService>>()
         .await;
-    let watch_engine = engine.clone();
+    let mut ready = engine.subscribe_ready();
     let reporter = health.clone();
     tokio::spawn(async move {
-        while !watch_engine.is_ready() {
-            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        // Err: the engine is gone before it was ready.
+        if ready.wait_for(|&r| r).await.is_ok() {
+            reporter.set_serving::<PolicyServer<PolicyService>>().await;
         }
-        reporter.set_serving::<PolicyServer<PolicyService>>().await;
     });
     let service = PolicyService::new(engine, keys, max_message_bytes).into_server();
     let mut builder = tonic::transport::Server::builder();

@@ -113,12 +113,8 @@ async fn answer(shared: &Shared, kind: Kind, query: &Query) -> Result<Answer, Re
             .map_err(|e| (e, session))?;
             let open = proto::open_session(req, client, Some(session.to_string()));
             let opened = engine.open_session(open).await.map_err(failed)?;
-            let execute_steps = match engine.session_summary(&opened.session_id).await {
-                Ok(s) => s.execute_steps,
-                Err(_) => opened.info.execute_steps,
-            };
             let resp = pb::OpenSessionResponse {
-                info: Some(proto::session_info(&opened.info, execute_steps)),
+                info: Some(proto::session_info(&opened.info, opened.execute_steps)),
                 session_id: opened.session_id,
             };
             Ok(Answer::of(&resp, "fibvla.v1.OpenSessionResponse"))
