@@ -2,6 +2,11 @@
 //! late (inference takes time); the queue keeps executing the older chunk
 //! and switches to a newer one at the right index, so a chunk started at
 //! step t that arrives at tick t + 2 is executed from its third action.
+//!
+//! How a new chunk joins the one running is a [`Merge`]: at its index
+//! (the default), from its first fresh step (real-time chunking: the steps
+//! before it were frozen while the model ran), or blended with the actions
+//! it overlaps, as LeRobot's asynchronous client does.
 
 use fibvla_proto::v1::ActionChunk;
 use std::collections::VecDeque;
@@ -22,6 +27,58 @@ pub enum QueueError {
     NonFinite { step: u64 },
 }
 
+/// How a new chunk's actions join those already queued for the same steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Merge {
+    /// The newest chunk that has started wins: a late chunk joins at its
+    /// index.
+    #[default]
+    Index,
+    /// Real-time chunking: the queued actions run up to the chunk's first
+    /// fresh step (see [`ActionQueue::push_fresh_from`]), the chunk after.
+    Rtc,
+    /// LeRobot's `weighted_average`: 0.3 · queued + 0.7 · new.
+    WeightedAverage,
+    /// LeRobot's `latest_only`: the new action (as `Index`).
+    LatestOnly,
+    /// LeRobot's `average`: 0.5 · queued + 0.5 · new.
+    Average,
+    /// LeRobot's `conservative`: 0.7 · queued + 0.3 · new.
+    Conservative,
+}
+
+impl Merge {
+    /// The weight of the queued action in a blend, `None` for no blend.
+    fn queued_weight(self) -> Option<f32> {
+        match self {
+            Merge::Index | Merge::Rtc | Merge::LatestOnly => None,
+            Merge::WeightedAverage => Some(0.3),
+            Merge::Average => Some(0.5),
+            Merge::Conservative => Some(0.7),
+        }
+    }
+}
+
+impl std::str::FromStr for Merge {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s {
+            "index" => Merge::Index,
+            "rtc" => Merge::Rtc,
+            "weighted_average" => Merge::WeightedAverage,
+            "latest_only" => Merge::LatestOnly,
+            "average" => Merge::Average,
+            "conservative" => Merge::Conservative,
+            other => {
+                return Err(format!(
+                    "unknown merge {other:?}: index, rtc, weighted_average, latest_only, average or conservative"
+                ))
+            }
+        })
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Held {
     start: u64,
@@ -32,19 +89,38 @@ struct Held {
 #[derive(Debug, Clone)]
 pub struct ActionQueue {
     action_dim: usize,
+    merge: Merge,
     chunks: VecDeque<Held>,
 }
 
 impl ActionQueue {
     pub fn new(action_dim: usize) -> Self {
+        Self::with_merge(action_dim, Merge::Index)
+    }
+
+    pub fn with_merge(action_dim: usize, merge: Merge) -> Self {
         Self {
             action_dim,
+            merge,
             chunks: VecDeque::new(),
         }
     }
 
-    /// Adds a chunk (validated: an action is never made up or NaN).
+    pub fn merge(&self) -> Merge {
+        self.merge
+    }
+
+    /// Adds a chunk (validated: an action is never made up or NaN). Under
+    /// [`Merge::Rtc`] every action of it counts as fresh.
     pub fn push(&mut self, chunk: &ActionChunk) -> Result<(), QueueError> {
+        self.push_fresh_from(chunk, chunk.start_step)
+    }
+
+    /// Adds a chunk whose actions before step `fresh` were computed to
+    /// match those already queued (real-time chunking's inference delay):
+    /// under [`Merge::Rtc`] the queued ones keep running up to `fresh`
+    /// where there are any. Other merges ignore `fresh`.
+    pub fn push_fresh_from(&mut self, chunk: &ActionChunk, fresh: u64) -> Result<(), QueueError> {
         if chunk.action_dim as usize != self.action_dim {
             return Err(QueueError::ActionDim {
                 got: chunk.action_dim,
@@ -65,17 +141,46 @@ impl ActionQueue {
                 step: chunk.start_step,
             });
         }
+        let mut held = Held {
+            start: chunk.start_step,
+            horizon: chunk.horizon as u64,
+            actions: chunk.actions.clone(),
+        };
+        match (self.merge, self.merge.queued_weight()) {
+            (Merge::Rtc, _) => self.keep_queued_until(&mut held, fresh),
+            (_, Some(w)) => self.blend_with_queued(&mut held, w),
+            _ => {}
+        }
         // Chunks are kept ordered by start step.
-        let pos = self.chunks.partition_point(|c| c.start <= chunk.start_step);
-        self.chunks.insert(
-            pos,
-            Held {
-                start: chunk.start_step,
-                horizon: chunk.horizon as u64,
-                actions: chunk.actions.clone(),
-            },
-        );
+        let pos = self.chunks.partition_point(|c| c.start <= held.start);
+        self.chunks.insert(pos, held);
         Ok(())
+    }
+
+    /// The chunk's actions before `fresh` become the queued ones, where a
+    /// queued action exists (else the chunk's own run).
+    fn keep_queued_until(&self, held: &mut Held, fresh: u64) {
+        let d = self.action_dim;
+        for step in held.start..fresh.min(held.start + held.horizon) {
+            if let Some(queued) = self.action_at(step) {
+                let i = (step - held.start) as usize * d;
+                held.actions[i..i + d].copy_from_slice(queued);
+            }
+        }
+    }
+
+    /// Each of the chunk's actions that overlaps a queued one becomes
+    /// `w · queued + (1 − w) · new`.
+    fn blend_with_queued(&self, held: &mut Held, w: f32) {
+        let d = self.action_dim;
+        for step in held.start..held.start + held.horizon {
+            if let Some(queued) = self.action_at(step) {
+                let i = (step - held.start) as usize * d;
+                for (new, old) in held.actions[i..i + d].iter_mut().zip(queued) {
+                    *new = w * old + (1.0 - w) * *new;
+                }
+            }
+        }
     }
 
     /// The action for control step `step`: from the newest chunk that has
@@ -156,6 +261,54 @@ mod tests {
         assert_eq!(q.action_at(12), Some(&[118.0, 119.0][..]));
         assert_eq!(q.action_at(13), None);
         assert_eq!(q.covered_from(10), 3);
+    }
+
+    #[test]
+    fn rtc_keeps_the_queued_actions_until_the_first_fresh_step() {
+        let mut q = ActionQueue::with_merge(2, Merge::Rtc);
+        q.push(&chunk(0, 10, 0.0)).unwrap();
+        // Asked at step 3, fresh from step 5 (two steps of delay).
+        q.push_fresh_from(&chunk(3, 10, 100.0), 5).unwrap();
+        assert_eq!(q.action_at(3), Some(&[6.0, 7.0][..]), "queued");
+        assert_eq!(q.action_at(4), Some(&[8.0, 9.0][..]), "queued");
+        assert_eq!(q.action_at(5), Some(&[104.0, 105.0][..]), "fresh");
+        q.prune(5);
+        assert_eq!(q.action_at(12), Some(&[118.0, 119.0][..]));
+        // Nothing queued to keep: the chunk's own actions.
+        let mut q = ActionQueue::with_merge(2, Merge::Rtc);
+        q.push_fresh_from(&chunk(3, 4, 10.0), 5).unwrap();
+        assert_eq!(q.action_at(3), Some(&[10.0, 11.0][..]));
+    }
+
+    #[test]
+    fn blends_overlapping_steps_as_lerobot_aggregates() {
+        for (name, w) in [
+            ("weighted_average", 0.3f32),
+            ("average", 0.5),
+            ("conservative", 0.7),
+        ] {
+            let mut q = ActionQueue::with_merge(2, name.parse().unwrap());
+            q.push(&chunk(0, 4, 0.0)).unwrap();
+            q.push(&chunk(2, 4, 100.0)).unwrap();
+            // Step 2: queued [4, 5], new [100, 101].
+            let want = [w * 4.0 + (1.0 - w) * 100.0, w * 5.0 + (1.0 - w) * 101.0];
+            assert_eq!(q.action_at(2), Some(&want[..]), "{name}");
+            assert_eq!(
+                q.action_at(1),
+                Some(&[2.0, 3.0][..]),
+                "{name}: before the chunk"
+            );
+            // Step 4 was not queued: the new action alone.
+            assert_eq!(q.action_at(4), Some(&[104.0, 105.0][..]), "{name}");
+        }
+        let mut q = ActionQueue::with_merge(2, "latest_only".parse().unwrap());
+        q.push(&chunk(0, 4, 0.0)).unwrap();
+        q.push(&chunk(2, 4, 100.0)).unwrap();
+        assert_eq!(q.action_at(2), Some(&[100.0, 101.0][..]));
+        assert!("bogus"
+            .parse::<Merge>()
+            .unwrap_err()
+            .contains("weighted_average"));
     }
 
     #[test]

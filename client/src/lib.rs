@@ -11,7 +11,7 @@ pub mod runner;
 pub mod sim;
 pub mod synthetic;
 
-pub use action_queue::{ActionQueue, QueueError};
+pub use action_queue::{ActionQueue, Merge, QueueError};
 pub use policy::{
     ChunkReceiver, ClientError, ConnectOptions, ObservationSender, PolicyClient, Session,
 };
