@@ -648,6 +648,27 @@ fn a_policy_that_does_not_fit_is_refused() {
         rig.stop.clone(),
     );
     assert!(matches!(no_cameras, Err(BridgeError::Config(_))));
+    // `new` checks the arms against the whole config; `with_config` takes
+    // the width from the arms.
+    let (two_arms, rig2) = self::rig(&config(2));
+    let cams = open_cameras(&cfg.cameras).unwrap();
+    let policy = || FakePolicy::new(Box::new(|_| None));
+    let stop = rig2.stop.clone();
+    let wrong_count = Bridge::new(&cfg, two_arms, cams, policy(), Pacing::RealTime, stop);
+    assert!(matches!(wrong_count, Err(BridgeError::Config(m)) if m.contains("2 arm(s)")));
+    let (two_arms, rig2) = self::rig(&config(2));
+    let cams = open_cameras(&cfg.cameras).unwrap();
+    let b = Bridge::with_config(
+        &cfg.bridge,
+        cfg.control_hz,
+        two_arms,
+        cams,
+        policy(),
+        Pacing::RealTime,
+        rig2.stop.clone(),
+    )
+    .unwrap();
+    assert_eq!(b.arms().state_dim(), 14);
 }
 
 /// The longest run of identical consecutive targets.

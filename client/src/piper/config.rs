@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::arm::ArmConfig;
-use super::bridge::BridgeConfig;
+use super::bridge::config::BridgeConfig;
 use super::bus::BusConfig;
 use super::camera::CameraConfig;
 use super::limits::ARM_DOF;

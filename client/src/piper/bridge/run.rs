@@ -1,20 +1,4 @@
-//! The policy bridge: enables the arms, streams camera + state observations
-//! to the policy server at `observation_hz`, executes the chunks' actions
-//! through the action queue at that rate while re-sending the current target
-//! at the arm rate (`control_hz`), and stops cleanly.
-//!
-//! Every target goes through `Arm::command` (limits, per-command step, NaN
-//! held) and every cycle through `Arm::tick` (the silence watchdog); a chunk
-//! with a non-finite value is refused whole by the action queue. Time comes
-//! from the arms' `Clock` and the server from a [`PolicyLink`], so the tests
-//! run this loop in lock-step with the simulated arm.
-//!
-//! A failing server does not end the run at once: the arms hold where they
-//! are while the link re-opens a session (backoff, `reconnect_window_ms`);
-//! the run then goes on as a new episode from step 0. Actions planned from
-//! an observation older than `max_chunk_age_ms` are not executed (the pose
-//! is held). The arms sit in an [`ArmGuard`], so a panic anywhere in the
-//! loop still holds and disables them.
+//! The loop: enabling, episodes, reconnection and the control cycle.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,102 +6,20 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use fibvla_proto::v1 as pb;
-use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
-use super::arm::{ArmError, ArmStats};
-use super::bus::CanBus;
-use super::camera::{grab_image, CameraError, CameraSource, ImageEncoding};
-use super::clock::Clock;
-use super::config::PiperConfig;
-use super::group::ArmGroup;
-use super::guard::ArmGuard;
-use super::policy_link::PolicyLink;
-use super::safety::{SafetyStats, WatchdogState};
+use super::config::BridgeConfig;
+use super::report::{ArmReport, BridgeReport, Counters, EndReason};
+use super::BridgeError;
 use crate::action_queue::ActionQueue;
+use crate::piper::bus::CanBus;
+use crate::piper::camera::{grab_image, CameraSource};
+use crate::piper::clock::Clock;
+use crate::piper::group::ArmGroup;
+use crate::piper::guard::ArmGuard;
+use crate::piper::policy_link::PolicyLink;
+use crate::piper::safety::WatchdogState;
 use crate::policy::ClientError;
 use crate::runner::Percentiles;
-
-/// `[bridge]` in the Piper config.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct BridgeConfig {
-    /// Observation (policy step) rate: one observation per step, and chunk
-    /// actions are executed at this rate. The arm is commanded at `control_hz`.
-    pub observation_hz: f64,
-    /// The task instruction sent when the session opens.
-    pub instruction: String,
-    /// Override of the server's L (actions executed per chunk).
-    pub execute_steps: Option<u32>,
-    /// Seed of the server's flow-matching noise (reproducible chunks).
-    pub seed: Option<u64>,
-    /// How long the first chunk may take (the server's first inference can be
-    /// slow); the enabled pose is held meanwhile.
-    pub first_chunk_timeout_ms: u64,
-    /// Lock-step runs only: how long to wait for each due chunk.
-    pub chunk_timeout_ms: u64,
-    /// Stop after this many observation steps (`None`: until stopped).
-    pub max_steps: Option<u64>,
-    /// On stop: command the measured pose this long before disabling.
-    pub stop_settle_ms: u64,
-    /// Feedback older than this stops the bridge (cable, adapter, power).
-    pub max_feedback_age_ms: u64,
-    pub image_encoding: ImageEncoding,
-    /// A chunk action is executed only while the observation it was planned
-    /// from is at most this old; otherwise the measured pose is held.
-    pub max_chunk_age_ms: u64,
-    /// After a policy-server failure: hold the pose and re-open a session for
-    /// up to this long before stopping (0: stop at once).
-    pub reconnect_window_ms: u64,
-    /// Wait after the first failed reconnection attempt; doubles up to 2 s.
-    pub reconnect_backoff_ms: u64,
-}
-
-impl Default for BridgeConfig {
-    fn default() -> Self {
-        Self {
-            observation_hz: 30.0,
-            instruction: String::new(),
-            execute_steps: None,
-            seed: None,
-            first_chunk_timeout_ms: 30_000,
-            chunk_timeout_ms: 30_000,
-            max_steps: None,
-            stop_settle_ms: 200,
-            max_feedback_age_ms: 100,
-            image_encoding: ImageEncoding::Jpeg,
-            max_chunk_age_ms: 1000,
-            reconnect_window_ms: 10_000,
-            reconnect_backoff_ms: 100,
-        }
-    }
-}
-
-impl BridgeConfig {
-    pub fn validate(&self, control_hz: f64) -> Result<(), String> {
-        let hz = self.observation_hz;
-        if !(hz.is_finite() && hz > 0.0 && hz <= control_hz) {
-            return Err(format!(
-                "bridge: observation_hz = {hz} must be in (0, control_hz = {control_hz}]"
-            ));
-        }
-        for (k, v) in [
-            ("first_chunk_timeout_ms", self.first_chunk_timeout_ms),
-            ("chunk_timeout_ms", self.chunk_timeout_ms),
-            ("max_feedback_age_ms", self.max_feedback_age_ms),
-            ("max_chunk_age_ms", self.max_chunk_age_ms),
-            ("reconnect_backoff_ms", self.reconnect_backoff_ms),
-        ] {
-            if v == 0 {
-                return Err(format!("bridge: {k} must be > 0"));
-            }
-        }
-        if self.max_steps == Some(0) || self.execute_steps == Some(0) {
-            return Err("bridge: max_steps and execute_steps must be >= 1".into());
-        }
-        Ok(())
-    }
-}
 
 /// Whether the loop may wait for the server.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -130,170 +32,6 @@ pub enum Pacing {
     /// a simulated clock, where the simulated arm does not move while the
     /// loop waits: deterministic end-to-end tests and evaluations.
     Lockstep,
-}
-
-/// Why a run ended without an error.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EndReason {
-    /// `max_steps` observation steps were executed.
-    Finished,
-    /// The stop flag was raised (Ctrl-C / SIGTERM).
-    Stopped,
-    /// No fresh action for `disable_after_ms`: the watchdog disabled the arms.
-    WatchdogDisabled,
-}
-
-#[derive(Debug, Error)]
-pub enum BridgeError {
-    #[error(transparent)]
-    Arm(#[from] ArmError),
-    #[error("policy server")]
-    Policy(#[source] ClientError),
-    #[error(transparent)]
-    Camera(#[from] CameraError),
-    #[error("no first chunk from the policy server within {0:?}")]
-    FirstChunkTimeout(Duration),
-    #[error("no chunk for due step {step} within {after:?}")]
-    ChunkTimeout { step: u64, after: Duration },
-    #[error("arm {arm}: feedback is {age:?} old (cable, adapter or power?)")]
-    StaleFeedback { arm: String, age: Duration },
-    #[error("the policy server was lost and not regained within {after:?} ({attempts} attempts)")]
-    ReconnectFailed {
-        after: Duration,
-        attempts: u32,
-        #[source]
-        cause: ClientError,
-    },
-    #[error("the served policy does not fit this robot: {0}")]
-    Mismatch(String),
-    #[error("invalid bridge config: {0}")]
-    Config(String),
-}
-
-/// The session to open for a config: its instruction, cameras, L and seed.
-pub fn open_request(cfg: &PiperConfig) -> pb::OpenSessionRequest {
-    pb::OpenSessionRequest {
-        instruction: cfg.bridge.instruction.clone(),
-        cameras: cfg.cameras.iter().map(|c| c.name.clone()).collect(),
-        execute_steps: cfg.bridge.execute_steps,
-        seed: cfg.bridge.seed,
-    }
-}
-
-/// Refuses a policy whose state, action or cameras do not match the robot.
-pub fn check_policy(info: &pb::PolicyInfo, cfg: &PiperConfig) -> Result<(), BridgeError> {
-    let dim = cfg.state_dim();
-    let arms = cfg.arms.len();
-    for (what, got) in [("state", info.state_dim), ("action", info.action_dim)] {
-        if got as usize != dim {
-            return Err(BridgeError::Mismatch(format!(
-                "the policy's {what} is {got}-d, {arms} arm(s) make it {dim}-d"
-            )));
-        }
-    }
-    for c in &cfg.cameras {
-        if !info.cameras.contains(&c.name) {
-            return Err(BridgeError::Mismatch(format!(
-                "camera {:?} is not one of the policy's cameras {:?}",
-                c.name, info.cameras
-            )));
-        }
-    }
-    Ok(())
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct ArmReport {
-    pub name: String,
-    pub commands_sent: u64,
-    pub holds_sent: u64,
-    pub frames_in: u64,
-    pub safety: SafetyReport,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct SafetyReport {
-    pub accepted: u64,
-    pub nonfinite_held: u64,
-    pub clamped: u64,
-    pub rate_limited: u64,
-}
-
-impl ArmReport {
-    fn new(name: &str, stats: ArmStats, safety: SafetyStats) -> Self {
-        Self {
-            name: name.to_string(),
-            commands_sent: stats.commands_sent,
-            holds_sent: stats.holds_sent,
-            frames_in: stats.frames_in,
-            safety: SafetyReport {
-                accepted: safety.accepted,
-                nonfinite_held: safety.nonfinite_held,
-                clamped: safety.clamped,
-                rate_limited: safety.rate_limited,
-            },
-        }
-    }
-}
-
-/// What a run did; also available after an error.
-#[derive(Debug, Clone, Serialize)]
-pub struct BridgeReport {
-    pub end: Option<EndReason>,
-    /// Observation steps reached (the last executed step + 1), summed over episodes.
-    pub steps: u64,
-    /// Sessions run: 1 + successful reconnections.
-    pub episodes: u64,
-    pub reconnects: u64,
-    /// Control cycles spent holding while reconnecting.
-    pub reconnect_ticks: u64,
-    /// Control cycles whose action was older than `max_chunk_age_ms`: held instead.
-    pub stale_ticks: u64,
-    pub observations_sent: u64,
-    /// Observations the transport had no room for.
-    pub observations_dropped: u64,
-    /// Steps the loop fell behind and skipped.
-    pub steps_skipped: u64,
-    pub chunks_received: u64,
-    /// Chunks the action queue refused (non-finite, wrong shape): never executed.
-    pub chunks_rejected: u64,
-    /// Chunks that arrived after their start step (joined mid-chunk).
-    pub chunks_late: u64,
-    /// Control cycles; with a chunk action; in watchdog hold.
-    pub ticks: u64,
-    pub action_ticks: u64,
-    pub hold_ticks: u64,
-    /// Cycles that started more than one period late.
-    pub overruns: u64,
-    /// Wall time from the first observation to the first chunk.
-    pub first_chunk_ms: Option<f64>,
-    /// Wall time from an observation to its chunk.
-    pub latency_ms: Percentiles,
-    /// Clock time from enabling to the end of the shutdown.
-    pub duration_s: f64,
-    pub arms: Vec<ArmReport>,
-}
-
-#[derive(Debug, Clone, Copy, Default)]
-struct Counters {
-    /// Steps of the episodes before the current one.
-    prior_steps: u64,
-    steps: u64,
-    episodes: u64,
-    reconnects: u64,
-    reconnect_ticks: u64,
-    stale_ticks: u64,
-    observations_sent: u64,
-    observations_dropped: u64,
-    steps_skipped: u64,
-    chunks_received: u64,
-    chunks_rejected: u64,
-    chunks_late: u64,
-    ticks: u64,
-    action_ticks: u64,
-    hold_ticks: u64,
-    overruns: u64,
 }
 
 /// Send times kept to measure chunk latency (steps; older ones are dropped).
@@ -339,39 +77,33 @@ fn steps_elapsed(elapsed: Duration, hz: f64) -> u64 {
 }
 
 impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
-    /// `stop` ends the run cleanly when raised (signal handlers set it).
-    pub fn new(
-        cfg: &PiperConfig,
+    /// The bridge for `cfg`, driving `arms` (whose count sets the state
+    /// width) at `control_hz`. `stop` ends the run cleanly when raised
+    /// (signal handlers set it).
+    pub fn with_config(
+        cfg: &BridgeConfig,
+        control_hz: f64,
         arms: ArmGroup<B, C>,
         cameras: Vec<Box<dyn CameraSource>>,
         link: L,
         pacing: Pacing,
         stop: Arc<AtomicBool>,
     ) -> Result<Self, BridgeError> {
-        cfg.bridge
-            .validate(cfg.control_hz)
-            .map_err(BridgeError::Config)?;
+        cfg.validate(control_hz).map_err(BridgeError::Config)?;
         let clock = match arms.arms().first() {
             Some(a) => a.clock().clone(),
             None => return Err(BridgeError::Config("no arm".into())),
         };
-        if arms.state_dim() != cfg.state_dim() {
-            return Err(BridgeError::Config(format!(
-                "{} arm(s) given, the config has {}",
-                arms.arms().len(),
-                cfg.arms.len()
-            )));
-        }
         if cameras.is_empty() {
             return Err(BridgeError::Config(
                 "the bridge needs at least one [[camera]]".into(),
             ));
         }
         Ok(Self {
-            cfg: cfg.bridge.clone(),
-            control_period: Duration::from_secs_f64(1.0 / cfg.control_hz),
+            cfg: cfg.clone(),
+            control_period: Duration::from_secs_f64(1.0 / control_hz),
             queue: ActionQueue::new(arms.state_dim()),
-            arms: ArmGuard::new(arms, ms(cfg.bridge.stop_settle_ms)),
+            arms: ArmGuard::new(arms, ms(cfg.stop_settle_ms)),
             spans: Vec::new(),
             t0: Duration::ZERO,
             clock,
