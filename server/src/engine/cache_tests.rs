@@ -106,13 +106,17 @@ async fn check_invariant(history: &str) {
         }
         // Steps restart after the reset; sometimes a client skips a step.
         let step = if i < 100 { i } else { (i - 100) * 2 };
-        let force = rng.random_bool(0.15);
+        let when = if rng.random_bool(0.15) {
+            ChunkWhen::Always
+        } else {
+            ChunkWhen::Due
+        };
         let ta = cached
-            .observe(observation(&a, step, &cams, 8), force)
+            .observe(observation(&a, step, &cams, 8), when)
             .await
             .unwrap();
         let tb = fresh
-            .observe(observation(&b, step, &cams, 8), force)
+            .observe(observation(&b, step, &cams, 8), when)
             .await
             .unwrap();
         assert_eq!(
@@ -172,7 +176,7 @@ async fn work_per_request_matches_the_schedule() {
         let schedule = Schedule::new(set, e.info().execute_steps, 0);
         for step in 0..150u64 {
             if let Some(t) = e
-                .observe(observation(&id, step, &cams, 8), false)
+                .observe(observation(&id, step, &cams, 8), ChunkWhen::Due)
                 .await
                 .unwrap()
             {

@@ -21,7 +21,7 @@ use crate::model::normalize::Normalizer;
 use crate::model::relative::to_absolute as relative_to_absolute;
 use crate::model::{LoadedCheckpoint, PreparedRow, SlotInput};
 use crate::temporal::Schedule;
-use session::{PreparedRequest, Session, SessionContext};
+use session::{FrameTokens, PreparedRequest, Session, SessionContext, TokenSlot, WriteBack};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -91,11 +91,15 @@ struct Inner {
     ctx: Arc<SessionContext>,
     info: PolicyInfo,
     config: EngineConfig,
+    /// A std lock: held only to look up, insert or remove, never across an
+    /// await, so every transport's task can take it briefly.
     sessions: Mutex<HashMap<String, SessionSlot>>,
     worker: Mutex<Worker>,
     metrics: Arc<Metrics>,
     action_normalizer: Normalizer,
     action_dim: usize,
+    /// Image slots per request, for the warm-up row.
+    slot_count: usize,
     /// True once warmed up, false again when shutdown begins; transports
     /// wait on it instead of polling.
     ready: watch::Sender<bool>,
@@ -104,10 +108,14 @@ struct Inner {
     id_salt: u64,
 }
 
-/// A session and, outside its lock, who owns it (for per-client limits).
+/// A session and, outside its lock, who owns it (for per-client limits)
+/// and what its chunks write back.
 struct SessionSlot {
     client: String,
+    /// A tokio lock: ingest holds it across the blocking preprocessing of
+    /// one observation, which orders a session's observations.
     handle: Arc<tokio::sync::Mutex<Session>>,
+    write_back: Arc<WriteBack>,
 }
 
 /// Cheap to clone: all clones share one engine.
@@ -121,7 +129,7 @@ pub struct Engine {
 pub struct ChunkTicket {
     rx: oneshot::Receiver<JobResult>,
     engine: Engine,
-    session: Arc<tokio::sync::Mutex<Session>>,
+    write_back: Arc<WriteBack>,
     meta: TicketMeta,
 }
 
@@ -134,7 +142,8 @@ struct TicketMeta {
     cache: CacheReport,
     preprocess_ms: f64,
     arrived: Instant,
-    cache_tokens: Vec<(usize, usize, u64)>,
+    cache_tokens: Vec<TokenSlot>,
+    episode: u64,
     action_origin: Option<Vec<f32>>,
 }
 
@@ -145,29 +154,29 @@ impl ChunkTicket {
 
     /// Waits for the model and returns the unnormalised chunk.
     pub async fn wait(self) -> Result<Chunk, EngineError> {
-        let out = self
-            .rx
-            .await
-            .map_err(|_| {
-                EngineError::Unavailable("the model thread stopped before answering".into())
-            })?
-            .map_err(EngineError::Internal)?;
+        let out = self.rx.await.map_err(|_| {
+            EngineError::Unavailable("the model thread stopped before answering".into())
+        })??;
         let inner = &self.engine.inner;
         let m = self.meta;
         if !m.cache_tokens.is_empty() && inner.ctx.cache {
-            let mut s = self.session.lock().await;
-            for (slot_index, tokens) in out.new_tokens {
-                if let Some(&(_, cam, step)) =
-                    m.cache_tokens.iter().find(|(s, _, _)| *s == slot_index)
-                {
-                    s.store_tokens(cam, step, tokens);
-                }
-            }
+            let episode = m.episode;
+            self.write_back
+                .push_tokens(out.new_tokens.into_iter().filter_map(|t| {
+                    let frame = m.cache_tokens.iter().find(|c| c.slot == t.slot)?;
+                    Some(FrameTokens {
+                        episode,
+                        camera: frame.camera,
+                        step: frame.step,
+                        tokens: t.tokens,
+                    })
+                }));
         }
-        let (h, pad, ad) = (inner.ctx.chunk, inner.ctx.action_pad, inner.action_dim);
-        let mut actions = Vec::with_capacity(h * ad);
-        for row in out.actions.chunks_exact(pad).take(h) {
-            let mut a = row[..ad].to_vec();
+        let (horizon, action_pad, action_dim) =
+            (inner.ctx.chunk, inner.ctx.action_pad, inner.action_dim);
+        let mut actions = Vec::with_capacity(horizon * action_dim);
+        for row in out.actions.chunks_exact(action_pad).take(horizon) {
+            let mut a = row[..action_dim].to_vec();
             inner.action_normalizer.action.unnormalize(&mut a);
             if let Some(origin) = &m.action_origin {
                 relative_to_absolute(&mut a, origin);
@@ -184,14 +193,12 @@ impl ChunkTicket {
             batch_size: out.batch_size as u32,
         };
         inner.metrics.record_chunk(&timing, &m.cache, m.aligned);
-        if let Ok(mut s) = self.session.try_lock() {
-            s.stats.last_timing = Some(timing.clone());
-        }
+        self.write_back.set_last_timing(timing.clone());
         Ok(Chunk {
             session_id: m.session_id,
             start_step: m.step,
-            horizon: h as u32,
-            action_dim: ad as u32,
+            horizon: horizon as u32,
+            action_dim: action_dim as u32,
             execute_steps: m.execute_steps,
             actions,
             timing,
@@ -268,6 +275,7 @@ impl Engine {
                 metrics,
                 action_normalizer: ckpt.normalizer,
                 action_dim: spec.action_dim,
+                slot_count: spec.slot_count(),
                 ready: watch::Sender::new(false),
                 closing: AtomicBool::new(false),
                 next_id: AtomicU64::new(1),
@@ -322,13 +330,8 @@ impl Engine {
     pub async fn warm_up(&self) -> Result<(), EngineError> {
         let ctx = &self.inner.ctx;
         let blank = Arc::new(PlanarImage::zeros(3, ctx.image_size, ctx.image_size));
-        let slots_per_camera = match ctx.fusion {
-            crate::model::Fusion::Stack => ctx.set.with_zero().len(),
-            crate::model::Fusion::Slot => 2,
-            _ => 1,
-        };
         let row = PreparedRow {
-            slots: (0..ctx.cameras.len() * slots_per_camera)
+            slots: (0..self.inner.slot_count)
                 .map(|_| SlotInput::Image {
                     pixels: blank.clone(),
                     hindsight: Some(blank.clone()),
@@ -424,6 +427,7 @@ impl Engine {
             id.clone(),
             SessionSlot {
                 client: open.client.clone(),
+                write_back: session.write_back(),
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
             },
         );
@@ -442,21 +446,33 @@ impl Engine {
             .ok_or_else(|| EngineError::unknown_session(id))
     }
 
+    /// The session's lock and, beside it, its write-back.
+    fn session_slot(
+        &self,
+        id: &str,
+    ) -> Result<(Arc<tokio::sync::Mutex<Session>>, Arc<WriteBack>), EngineError> {
+        self.sessions()
+            .get(id)
+            .map(|s| (s.handle.clone(), s.write_back.clone()))
+            .ok_or_else(|| EngineError::unknown_session(id))
+    }
+
     pub fn has_session(&self, id: &str) -> bool {
         self.sessions().contains_key(id)
     }
 
-    /// Ingests an observation. Returns a ticket when a chunk is due at this
-    /// step (or always, with `force`: unary inference).
+    /// Ingests an observation. Returns a ticket when `when` asks for a
+    /// chunk at this step: when one is due, or always (unary inference).
     pub async fn observe(
         &self,
         obs: Observation,
-        force: bool,
+        when: ChunkWhen,
     ) -> Result<Option<ChunkTicket>, EngineError> {
         self.check_open()?;
         let arrived = Instant::now();
-        let handle = self.session(&obs.session_id)?;
-        let guard = handle.clone().lock_owned().await;
+        let (handle, write_back) = self.session_slot(&obs.session_id)?;
+        let guard = handle.lock_owned().await;
+        let force = when == ChunkWhen::Always;
         let ctx = self.inner.ctx.clone();
         // Decoding, CTE and the like run on the blocking pool, never on a
         // tokio worker.
@@ -471,20 +487,20 @@ impl Engine {
         let Some(req) = result? else { return Ok(None) };
         let session_id = guard.id.clone();
         drop(guard);
-        self.enqueue(req, session_id, handle, arrived).map(Some)
+        self.enqueue(req, session_id, write_back, arrived).map(Some)
     }
 
     fn enqueue(
         &self,
         req: PreparedRequest,
         session_id: String,
-        session: Arc<tokio::sync::Mutex<Session>>,
+        write_back: Arc<WriteBack>,
         arrived: Instant,
     ) -> Result<ChunkTicket, EngineError> {
         let (tx, rx) = oneshot::channel();
         self.submit(Job {
             row: req.row,
-            cache_tokens: req.cache_tokens.iter().map(|(slot, _, _)| *slot).collect(),
+            cache_tokens: req.cache_tokens.iter().map(|t| t.slot).collect(),
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
@@ -492,7 +508,7 @@ impl Engine {
         Ok(ChunkTicket {
             rx,
             engine: self.clone(),
-            session,
+            write_back,
             meta: TicketMeta {
                 session_id,
                 step: req.step,
@@ -503,6 +519,7 @@ impl Engine {
                 preprocess_ms: req.preprocess_ms,
                 arrived,
                 cache_tokens: req.cache_tokens,
+                episode: req.episode,
                 action_origin: req.action_origin,
             },
         })
@@ -510,7 +527,7 @@ impl Engine {
 
     /// Unary inference: ingest and always answer with a chunk.
     pub async fn infer(&self, obs: Observation) -> Result<Chunk, EngineError> {
-        match self.observe(obs, true).await? {
+        match self.observe(obs, ChunkWhen::Always).await? {
             Some(ticket) => ticket.wait().await,
             None => Err(EngineError::Internal(
                 "forced inference produced no request".into(),

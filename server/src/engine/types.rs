@@ -26,6 +26,15 @@ pub struct Observation {
     pub prompt: Option<String>,
 }
 
+/// When an observation is answered with a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkWhen {
+    /// Only when the schedule has one due at this step (streaming).
+    Due,
+    /// At this step in any case (unary inference).
+    Always,
+}
+
 /// A request to start a session.
 #[derive(Debug, Clone, Default)]
 pub struct OpenSession {

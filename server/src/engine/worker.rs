@@ -3,6 +3,7 @@
 //! each through its own channel (TEI's backend-thread pattern). candle never
 //! runs on a tokio worker.
 
+use super::error::EngineError;
 use super::metrics::Metrics;
 use crate::model::{ModelTiming, Pi0Model, PreparedRow, SlotInput};
 use candle_core::Tensor;
@@ -22,11 +23,42 @@ pub struct JobOutput {
     pub queue_ms: f64,
     pub batch_size: usize,
     /// Image tokens computed for `Image` slots whose tokens the session
-    /// caches (frame stacking): (slot index, tokens).
-    pub new_tokens: Vec<(usize, Tensor)>,
+    /// caches (frame stacking).
+    pub new_tokens: Vec<SlotTokens>,
 }
 
-pub type JobResult = Result<JobOutput, String>;
+/// The image tokens of one slot of a job's row.
+#[derive(Debug)]
+pub struct SlotTokens {
+    pub slot: usize,
+    pub tokens: Tensor,
+}
+
+/// Why the model thread could not answer a job. Every job of a failed
+/// batch gets the same error, hence the shared candle error.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum JobError {
+    #[error("{0}")]
+    Model(Arc<candle_core::Error>),
+    /// The model thread is marked unhealthy after this.
+    #[error("the model panicked")]
+    Panicked,
+}
+
+impl From<candle_core::Error> for JobError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Model(Arc::new(e))
+    }
+}
+
+/// Both are the server's fault, not the request's.
+impl From<JobError> for EngineError {
+    fn from(e: JobError) -> Self {
+        EngineError::Internal(e.to_string())
+    }
+}
+
+pub type JobResult = Result<JobOutput, JobError>;
 
 pub struct Job {
     pub row: PreparedRow,
@@ -172,14 +204,14 @@ fn run(
             Err(_) => {
                 healthy.store(false, Ordering::Relaxed);
                 for job in batch {
-                    let _ = job.reply.send(Err("the model panicked".into()));
+                    let _ = job.reply.send(Err(JobError::Panicked));
                 }
             }
         }
     }
 }
 
-fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, String> {
+fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobError> {
     let started = Instant::now();
     let queue_ms: Vec<f64> = batch
         .iter()
@@ -189,7 +221,7 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, Stri
     // Frames whose tokens are cached are encoded one image at a time, so a
     // cached token equals what recomputation would give, bit for bit.
     let vision_start = Instant::now();
-    let mut new_tokens: Vec<Vec<(usize, Tensor)>> = Vec::with_capacity(batch.len());
+    let mut new_tokens: Vec<Vec<SlotTokens>> = Vec::with_capacity(batch.len());
     for job in batch.iter_mut() {
         let mut mine = Vec::new();
         for &slot in &job.cache_tokens {
@@ -197,24 +229,18 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, Stri
                 let h = hindsight.as_deref().map(|h| vec![h]);
                 let t = model
                     .encode_images(&[pixels.as_ref()], h.as_deref())
-                    .and_then(|t| t.get(0))
-                    .map_err(|e| e.to_string())?;
+                    .and_then(|t| t.get(0))?;
                 job.row.slots[slot] = SlotInput::Tokens(t.clone());
-                mine.push((slot, t));
+                mine.push(SlotTokens { slot, tokens: t });
             }
         }
         new_tokens.push(mine);
     }
     let cached_vision_ms = vision_start.elapsed().as_secs_f64() * 1e3;
     let rows: Vec<PreparedRow> = batch.iter().map(|j| j.row.clone()).collect();
-    let (actions, mut timing) = model
-        .sample_actions(&rows, None)
-        .map_err(|e| e.to_string())?;
+    let (actions, mut timing) = model.sample_actions(&rows, None)?;
     timing.vision_ms += cached_vision_ms;
-    let actions = actions
-        .flatten_from(1)
-        .and_then(|a| a.to_vec2::<f32>())
-        .map_err(|e| e.to_string())?;
+    let actions = actions.flatten_from(1).and_then(|a| a.to_vec2::<f32>())?;
     let n = batch.len();
     Ok(actions
         .into_iter()

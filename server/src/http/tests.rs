@@ -2,7 +2,7 @@
 
 use super::router;
 use crate::engine::cache_tests::{engine, observation, tiny_checkpoint};
-use crate::engine::OpenSession;
+use crate::engine::{ChunkWhen, OpenSession};
 use crate::transport::auth::ApiKeys;
 use axum::body::Body;
 use axum::http::{header, Request, StatusCode};
@@ -83,7 +83,10 @@ async fn endpoints_answer_while_a_session_runs() {
     assert_eq!(json(&body)["code"], "not_found");
     for step in 0..10 {
         if let Some(t) = e
-            .observe(observation(&id, step, &["image", "wrist"], 8), false)
+            .observe(
+                observation(&id, step, &["image", "wrist"], 8),
+                ChunkWhen::Due,
+            )
             .await
             .unwrap()
         {

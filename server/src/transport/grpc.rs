@@ -3,7 +3,7 @@
 
 use super::auth::ApiKeys;
 use super::proto;
-use crate::engine::{ChunkTicket, Engine, EngineError, ErrorCode, Transport};
+use crate::engine::{ChunkTicket, ChunkWhen, Engine, EngineError, ErrorCode, Transport};
 use fibvla_proto::v1 as pb;
 use fibvla_proto::v1::policy_server::{Policy, PolicyServer};
 use prost::Message;
@@ -223,7 +223,7 @@ impl Policy for PolicyService {
                     )))
                 } else {
                     match proto::observation(obs) {
-                        Ok(o) => engine.observe(o, false).await,
+                        Ok(o) => engine.observe(o, ChunkWhen::Due).await,
                         Err(e) => Err(e),
                     }
                 };

@@ -5,6 +5,7 @@
 use super::{bench_checkpoint, environment, mean, median, moving_frame, print, stats, CAMERAS};
 use anyhow::Result;
 use clap::Args;
+use fibvla::engine::ChunkWhen;
 use fibvla::model::make::Preset;
 use fibvla::model::{Kernels, LoadedCheckpoint};
 use serde_json::json;
@@ -131,7 +132,7 @@ async fn feed(s: &mut Subject, step: u64, frames: &[bytes::Bytes]) -> Result<()>
         state: vec![0.1; info.state_dim as usize],
         prompt: None,
     };
-    let Some(ticket) = s.engine.observe(obs, false).await? else {
+    let Some(ticket) = s.engine.observe(obs, ChunkWhen::Due).await? else {
         return Ok(());
     };
     let chunk = ticket.wait().await?;

@@ -12,7 +12,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use bytes::Bytes;
 use clap::{Args, ValueEnum};
 use fibvla::config::ServerConfig;
-use fibvla::engine::{Engine, ImageInput, Observation, OpenSession};
+use fibvla::engine::{ChunkWhen, Engine, ImageInput, Observation, OpenSession};
 use fibvla::imaging::ImageFormat;
 use fibvla::model::make::Preset;
 use fibvla::serve::RunningServer;
@@ -217,7 +217,7 @@ async fn feed(
                 prompt: None,
             };
             async move {
-                if let Some(ticket) = engine.observe(obs, false).await? {
+                if let Some(ticket) = engine.observe(obs, ChunkWhen::Due).await? {
                     ticket.wait().await?;
                 }
                 Ok::<_, anyhow::Error>(())

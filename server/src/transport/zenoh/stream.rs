@@ -17,7 +17,7 @@ use super::error::RequestError;
 use super::keys::Op;
 use super::queries::{self, Kind};
 use super::shared::Shared;
-use crate::engine::{ChunkTicket, OpenSession};
+use crate::engine::{ChunkTicket, ChunkWhen, OpenSession};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -319,7 +319,7 @@ async fn ingest(
             Err(_) => {}
         }
     }
-    match shared.engine.observe(obs, false).await {
+    match shared.engine.observe(obs, ChunkWhen::Due).await {
         Ok(Some(ticket)) => Some(Outgoing::Chunk(ticket, msg.arrived)),
         Ok(None) => {
             shared.record(None, None);

@@ -1,0 +1,256 @@
+//! The session's frame stores: raw frames as received, decoded on demand,
+//! with per-frame (pixels, luma, stacked tokens) and per-pair (motion mask)
+//! caches, and the eviction that keeps only what a later request samples.
+
+use super::{Session, SessionContext};
+use crate::engine::error::EngineError;
+use crate::engine::types::{CacheReport, Observation};
+use crate::imaging::{self, ImageFormat, PlanarImage};
+use crate::model::Fusion;
+use crate::temporal::cte::MotionMask;
+use crate::temporal::StepStore;
+use bytes::Bytes;
+use candle_core::Tensor;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// A client frame as received: decoded only when needed.
+#[derive(Clone)]
+pub(super) struct RawFrame {
+    format: ImageFormat,
+    width: u32,
+    height: u32,
+    data: Bytes,
+}
+
+/// A frame at model resolution: pixels in [0, 1] and luma.
+#[derive(Clone)]
+pub(super) struct PreparedFrame {
+    /// Dropped once the frame is no longer anyone's current frame (only
+    /// luma is needed for history), unless frames are stacked.
+    pub(super) pixels: Option<Arc<PlanarImage>>,
+    pub(super) luma: Arc<Vec<f32>>,
+}
+
+pub(super) struct FrameEntry {
+    raw: RawFrame,
+    prepared: Option<PreparedFrame>,
+    /// Image tokens (frame stacking), computed on the model thread.
+    pub(super) tokens: Option<Tensor>,
+    /// Sampled by some request of this episode already.
+    used: bool,
+}
+
+#[derive(Default)]
+pub(super) struct CameraHistory {
+    pub(super) frames: StepStore<FrameEntry>,
+    /// Motion masks by (newer step, older step).
+    pairs: HashMap<(u64, u64), Arc<MotionMask>>,
+}
+
+/// What a session holds of frame data.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Held {
+    /// Frames stored, over all cameras.
+    pub frames: usize,
+    /// Raw, prepared and token bytes of those frames, plus motion masks.
+    pub bytes: usize,
+}
+
+fn prepare_frame(raw: &RawFrame, size: usize) -> Result<PreparedFrame, imaging::ImageError> {
+    let img = imaging::decode(raw.format, &raw.data, raw.width, raw.height)?;
+    let pixels = imaging::resize_with_pad(&img, size, size);
+    let luma = imaging::luma(&pixels);
+    Ok(PreparedFrame {
+        pixels: Some(Arc::new(pixels)),
+        luma: Arc::new(luma),
+    })
+}
+
+/// The store entries of a validated observation, per model camera (None
+/// for cameras the session does not have); decoded now if `decode_now`.
+pub(super) fn entries(
+    obs: &Observation,
+    by_slot: &[Option<usize>],
+    decode_now: bool,
+    ctx: &SessionContext,
+) -> Result<Vec<Option<FrameEntry>>, EngineError> {
+    let mut entries = Vec::with_capacity(by_slot.len());
+    for (slot, idx) in by_slot.iter().enumerate() {
+        let Some(i) = *idx else {
+            entries.push(None);
+            continue;
+        };
+        let img = &obs.images[i];
+        let raw = RawFrame {
+            format: img.format,
+            width: img.width,
+            height: img.height,
+            data: img.data.clone(),
+        };
+        let prepared = if decode_now {
+            Some(prepare_frame(&raw, ctx.image_size).map_err(|e| {
+                EngineError::invalid(
+                    format!("images[{i}] (camera {:?})", ctx.cameras[slot]),
+                    e.to_string(),
+                )
+            })?)
+        } else {
+            None
+        };
+        entries.push(Some(FrameEntry {
+            raw,
+            prepared,
+            tokens: None,
+            used: false,
+        }));
+    }
+    Ok(entries)
+}
+
+impl Session {
+    /// Ensures the entry at `index` of camera `slot` is prepared; returns it
+    /// and whether this request did the work.
+    pub(super) fn prepared(
+        &mut self,
+        slot: usize,
+        index: usize,
+        ctx: &SessionContext,
+    ) -> Result<(PreparedFrame, bool), EngineError> {
+        let cam_name = &ctx.cameras[slot];
+        let (step, entry) = self.cams[slot].frames.get_mut(index).ok_or_else(|| {
+            EngineError::Internal(format!("frame index {index} of camera {cam_name} vanished"))
+        })?;
+        let first_use = !entry.used;
+        entry.used = true;
+        if ctx.cache {
+            if let Some(p) = &entry.prepared {
+                // History frames need only luma; stacked frames need pixels
+                // until their tokens are cached.
+                if p.pixels.is_some() || ctx.fusion != Fusion::Stack || entry.tokens.is_some() {
+                    return Ok((p.clone(), first_use));
+                }
+            }
+        }
+        let p = prepare_frame(&entry.raw, ctx.image_size).map_err(|e| {
+            EngineError::invalid(
+                format!("images (camera {cam_name:?}, step {step})"),
+                e.to_string(),
+            )
+        })?;
+        if ctx.cache {
+            entry.prepared = Some(p.clone());
+        }
+        Ok((p, true))
+    }
+
+    /// The motion mask between two prepared frames of camera `slot`,
+    /// computed once per pair when caching.
+    pub(super) fn motion_mask(
+        &mut self,
+        slot: usize,
+        newer: (u64, &PreparedFrame),
+        older: (u64, &PreparedFrame),
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Arc<MotionMask> {
+        if newer.0 == older.0 {
+            return Arc::new(MotionMask::still(newer.1.luma.len()));
+        }
+        let key = (newer.0, older.0);
+        if ctx.cache {
+            if let Some(m) = self.cams[slot].pairs.get(&key) {
+                report.pairs_reused += 1;
+                return m.clone();
+            }
+        }
+        report.pairs_computed += 1;
+        let m = Arc::new(MotionMask::between(
+            &newer.1.luma,
+            &older.1.luma,
+            ctx.cte.xi,
+        ));
+        if ctx.cache {
+            self.cams[slot].pairs.insert(key, m.clone());
+        }
+        m
+    }
+
+    /// Drops what no future request can use: raw frames outside the
+    /// history window, prepared data no later aligned request samples
+    /// ([`crate::temporal::Schedule::last_needed`]), pixels of frames that
+    /// are nobody's current frame, and motion masks of dropped frames.
+    pub(super) fn evict(&mut self, now: u64, ctx: &SessionContext) {
+        let Some(schedule) = self.schedule.clone() else {
+            return;
+        };
+        let next_due = self.next_due;
+        let stack = ctx.fusion == Fusion::Stack;
+        for cam in &mut self.cams {
+            cam.frames
+                .evict_front(|_, hold, _| schedule.in_window(hold, now + 1));
+            cam.frames.for_each_mut(|step, hold, e| {
+                let needed = schedule
+                    .last_needed(step, hold)
+                    .is_some_and(|last| last >= next_due);
+                if !needed {
+                    e.prepared = None;
+                    e.tokens = None;
+                } else if let Some(p) = &mut e.prepared {
+                    let tokens_ready = e.tokens.is_some();
+                    if hold.is_some() && (!stack || tokens_ready) {
+                        p.pixels = None;
+                    }
+                }
+            });
+            let mut kept: Vec<u64> = Vec::new();
+            for (step, e) in cam.frames.iter() {
+                if e.prepared.is_some() {
+                    kept.push(step);
+                }
+            }
+            cam.pairs
+                .retain(|(a, b), _| kept.binary_search(a).is_ok() && kept.binary_search(b).is_ok());
+        }
+        self.states
+            .evict_front(|_, hold, _| schedule.in_window(hold, now + 1));
+    }
+
+    /// Stores image tokens the model thread computed for a stacked frame,
+    /// if the frame is still stored and prepared.
+    pub(super) fn store_tokens(&mut self, slot: usize, step: u64, tokens: Tensor) {
+        let Some(cam) = self.cams.get_mut(slot) else {
+            return;
+        };
+        if let Some(i) = cam.frames.resolve_index(step) {
+            if let Some((s, e)) = cam.frames.get_mut(i) {
+                if s == step && e.prepared.is_some() {
+                    e.tokens = Some(tokens);
+                }
+            }
+        }
+    }
+
+    /// Frame data held: stored frames, and tokens not yet written back.
+    pub fn held(&self) -> Held {
+        let mut held = Held {
+            frames: 0,
+            bytes: self.write_back.pending_token_bytes(),
+        };
+        for cam in &self.cams {
+            for (_, e) in cam.frames.iter() {
+                held.frames += 1;
+                held.bytes += e.raw.data.len();
+                if let Some(p) = &e.prepared {
+                    held.bytes +=
+                        p.luma.len() * 4 + p.pixels.as_ref().map_or(0, |px| px.data.len() * 4);
+                }
+                if let Some(t) = &e.tokens {
+                    held.bytes += t.elem_count() * 4;
+                }
+            }
+            held.bytes += cam.pairs.values().map(|m| m.0.len()).sum::<usize>();
+        }
+        held
+    }
+}

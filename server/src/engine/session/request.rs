@@ -1,0 +1,346 @@
+//! A model request for one step, built from the session's stores: the
+//! image slots (one builder per fusion mode), the states, and the noise.
+
+use super::frames::PreparedFrame;
+use super::{Session, SessionContext};
+use crate::engine::error::EngineError;
+use crate::engine::types::CacheReport;
+use crate::imaging::PlanarImage;
+use crate::model::flow::{gaussian, request_seed};
+use crate::model::{Fusion, PreparedRow, SlotInput};
+use crate::temporal::cte::{hindsight_from_masks, MotionMask};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// A stacked frame whose image tokens the model thread computes and the
+/// session then caches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TokenSlot {
+    /// The frame's index among the request's image slots.
+    pub slot: usize,
+    /// The frame's camera (index into the model's cameras).
+    pub camera: usize,
+    pub step: u64,
+}
+
+/// A request ready for the model thread.
+pub struct PreparedRequest {
+    pub row: PreparedRow,
+    /// Image slots whose tokens the session will cache.
+    pub cache_tokens: Vec<TokenSlot>,
+    /// The episode the request belongs to: tokens of an ended one are not
+    /// cached.
+    pub episode: u64,
+    pub step: u64,
+    pub aligned: bool,
+    pub next_step: u64,
+    pub execute_steps: u32,
+    pub cache: CacheReport,
+    pub preprocess_ms: f64,
+    /// The raw current state, added back to relative actions after
+    /// unnormalising (None for absolute actions).
+    pub action_origin: Option<Vec<f32>>,
+}
+
+/// The image slots of a request, in the model's order.
+#[derive(Default)]
+struct Images {
+    slots: Vec<SlotInput>,
+    cache_tokens: Vec<TokenSlot>,
+}
+
+/// The states of a request.
+struct States {
+    /// Normalised, one per state token.
+    states: Vec<Vec<f32>>,
+    /// The raw current state, for relative actions.
+    action_origin: Option<Vec<f32>>,
+}
+
+/// One camera's frames at the sampled offsets, prepared.
+struct Sampled {
+    /// Store index per offset, the current frame (offset 0) first.
+    indices: Vec<usize>,
+    /// Step and prepared frame per distinct index.
+    frames: HashMap<usize, (u64, PreparedFrame)>,
+}
+
+impl Sampled {
+    fn current_pixels(&self) -> Result<Arc<PlanarImage>, EngineError> {
+        self.frames[&self.indices[0]]
+            .1
+            .pixels
+            .clone()
+            .ok_or_else(|| EngineError::Internal("current frame has no pixels".into()))
+    }
+}
+
+impl Session {
+    /// Builds the model request for step `t` from the stores.
+    pub(super) fn prepare(
+        &mut self,
+        t: u64,
+        aligned: bool,
+        ctx: &SessionContext,
+    ) -> Result<PreparedRequest, EngineError> {
+        let offsets: Vec<u32> = ctx.set.with_zero().to_vec();
+        let mut report = CacheReport::default();
+        let images = match ctx.fusion {
+            Fusion::None => self.images_current(t, &offsets, ctx, &mut report)?,
+            Fusion::Channels => self.images_channels(t, &offsets, ctx, &mut report)?,
+            Fusion::Slot => self.images_slot(t, &offsets, ctx, &mut report)?,
+            Fusion::Stack => self.images_stack(t, &offsets, ctx, &mut report)?,
+        };
+        let States {
+            states,
+            action_origin,
+        } = self.request_states(t, &offsets, ctx)?;
+        self.stats.requests += 1;
+        if aligned {
+            self.stats.aligned_requests += 1;
+        }
+        self.stats.cache_hits += report.frames_reused as u64;
+        self.stats.cache_misses += report.frames_computed as u64;
+        Ok(PreparedRequest {
+            row: PreparedRow {
+                slots: images.slots,
+                tokens: self.tokens.clone(),
+                states,
+                noise: gaussian(request_seed(self.seed, t), ctx.chunk * ctx.action_pad),
+            },
+            cache_tokens: images.cache_tokens,
+            episode: self.episode,
+            step: t,
+            aligned,
+            next_step: self.next_due,
+            execute_steps: self.execute_steps,
+            cache: report,
+            preprocess_ms: 0.0,
+            action_origin,
+        })
+    }
+
+    /// No history: each camera's current frame.
+    fn images_current(
+        &mut self,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Images, EngineError> {
+        let mut images = Images::default();
+        for slot in 0..ctx.cameras.len() {
+            let Some(s) = self.sample(slot, t, offsets, ctx, report)? else {
+                images.slots.push(SlotInput::Missing);
+                continue;
+            };
+            images.slots.push(SlotInput::Image {
+                pixels: s.current_pixels()?,
+                hindsight: None,
+            });
+        }
+        Ok(images)
+    }
+
+    /// Channel fusion: each camera's current frame with its hindsight image
+    /// as extra channels.
+    fn images_channels(
+        &mut self,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Images, EngineError> {
+        let mut images = Images::default();
+        for slot in 0..ctx.cameras.len() {
+            let Some(s) = self.sample(slot, t, offsets, ctx, report)? else {
+                images.slots.push(SlotInput::Missing);
+                continue;
+            };
+            let h = self.hindsight_of(slot, &s, ctx, report)?;
+            images.slots.push(SlotInput::Image {
+                pixels: s.current_pixels()?,
+                hindsight: Some(h),
+            });
+        }
+        Ok(images)
+    }
+
+    /// Slot fusion: every camera's current frame, then every camera's
+    /// hindsight image as slots of their own.
+    fn images_slot(
+        &mut self,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Images, EngineError> {
+        let mut images = Images::default();
+        let mut hindsight_slots = Vec::with_capacity(ctx.cameras.len());
+        for slot in 0..ctx.cameras.len() {
+            let Some(s) = self.sample(slot, t, offsets, ctx, report)? else {
+                images.slots.push(SlotInput::Missing);
+                hindsight_slots.push(SlotInput::Missing);
+                continue;
+            };
+            let h = self.hindsight_of(slot, &s, ctx, report)?;
+            images.slots.push(SlotInput::Image {
+                pixels: s.current_pixels()?,
+                hindsight: None,
+            });
+            hindsight_slots.push(SlotInput::Image {
+                pixels: h,
+                hindsight: None,
+            });
+        }
+        images.slots.extend(hindsight_slots);
+        Ok(images)
+    }
+
+    /// Frame stacking: one slot per camera and offset, as cached tokens or
+    /// as pixels whose tokens the model thread returns for caching.
+    fn images_stack(
+        &mut self,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Images, EngineError> {
+        let mut images = Images::default();
+        for slot in 0..ctx.cameras.len() {
+            let Some(s) = self.sample(slot, t, offsets, ctx, report)? else {
+                images
+                    .slots
+                    .extend((0..offsets.len()).map(|_| SlotInput::Missing));
+                continue;
+            };
+            for &i in &s.indices {
+                let entry = self.cams[slot]
+                    .frames
+                    .get(i)
+                    .map(|(step, e)| (step, e.tokens.clone()));
+                match entry {
+                    Some((_, Some(tok))) if ctx.cache => images.slots.push(SlotInput::Tokens(tok)),
+                    Some((step, _)) => {
+                        let pixels = s.frames[&i].1.pixels.clone().ok_or_else(|| {
+                            EngineError::Internal("stacked frame without pixels".into())
+                        })?;
+                        // Encoded one frame at a time, cached or not, so
+                        // both paths compute identical tokens.
+                        images.cache_tokens.push(TokenSlot {
+                            slot: images.slots.len(),
+                            camera: slot,
+                            step,
+                        });
+                        images.slots.push(SlotInput::Image {
+                            pixels,
+                            hindsight: None,
+                        });
+                    }
+                    None => return Err(EngineError::Internal("stacked frame vanished".into())),
+                }
+            }
+        }
+        Ok(images)
+    }
+
+    /// Camera `slot`'s frames at every offset of step `t`, prepared; None
+    /// (and no hindsight image any more) for a camera the client does not
+    /// send.
+    fn sample(
+        &mut self,
+        slot: usize,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Option<Sampled>, EngineError> {
+        if !self.present[slot] {
+            self.last_hindsight[slot] = None;
+            return Ok(None);
+        }
+        // Resolve every offset to a stored frame (hold / clamp).
+        let indices: Vec<usize> = offsets
+            .iter()
+            .map(|&k| {
+                self.cams[slot]
+                    .frames
+                    .resolve_index(t.saturating_sub(k as u64))
+                    .ok_or_else(|| {
+                        EngineError::Internal("no frame stored for a sampled step".into())
+                    })
+            })
+            .collect::<Result<_, _>>()?;
+        let mut distinct = indices.clone();
+        distinct.dedup();
+        let mut frames = HashMap::new();
+        for &i in &distinct {
+            let (p, computed) = self.prepared(slot, i, ctx)?;
+            if computed {
+                report.frames_computed += 1;
+            } else {
+                report.frames_reused += 1;
+            }
+            let step = self.cams[slot].frames.get(i).map(|(s, _)| s).unwrap_or(t);
+            frames.insert(i, (step, p));
+        }
+        Ok(Some(Sampled { indices, frames }))
+    }
+
+    /// The hindsight image of camera `slot` from the motion masks between
+    /// consecutive sampled frames; kept as the camera's last one.
+    fn hindsight_of(
+        &mut self,
+        slot: usize,
+        sampled: &Sampled,
+        ctx: &SessionContext,
+        report: &mut CacheReport,
+    ) -> Result<Arc<PlanarImage>, EngineError> {
+        let mut masks = Vec::with_capacity(sampled.indices.len().saturating_sub(1));
+        for w in sampled.indices.windows(2) {
+            let (sa, fa) = &sampled.frames[&w[0]];
+            let (sb, fb) = &sampled.frames[&w[1]];
+            masks.push(self.motion_mask(slot, (*sa, fa), (*sb, fb), ctx, report));
+        }
+        let refs: Vec<&MotionMask> = masks.iter().map(|m| m.as_ref()).collect();
+        let h = Arc::new(
+            hindsight_from_masks(&refs, ctx.image_size, ctx.image_size, &ctx.cte)
+                .map_err(|e| EngineError::Internal(e.to_string()))?,
+        );
+        self.last_hindsight[slot] = Some(h.clone());
+        Ok(h)
+    }
+
+    /// The normalised states at the offsets (or the current one only), and
+    /// the raw current state when actions are relative to it.
+    fn request_states(
+        &self,
+        t: u64,
+        offsets: &[u32],
+        ctx: &SessionContext,
+    ) -> Result<States, EngineError> {
+        let no_state = || EngineError::Internal("no state stored".into());
+        let state_offsets = if ctx.state_tokens > 1 {
+            offsets
+        } else {
+            &offsets[..1]
+        };
+        let action_origin = if ctx.relative_actions {
+            let (_, s) = self.states.resolve_offset(t, 0).ok_or_else(no_state)?;
+            Some(s.clone())
+        } else {
+            None
+        };
+        let mut states = Vec::with_capacity(state_offsets.len());
+        for &k in state_offsets {
+            let (_, s) = self.states.resolve_offset(t, k).ok_or_else(no_state)?;
+            let mut s = s.clone();
+            ctx.normalizer.state.normalize(&mut s);
+            states.push(s);
+        }
+        Ok(States {
+            states,
+            action_origin,
+        })
+    }
+}
