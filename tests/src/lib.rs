@@ -2,6 +2,13 @@
 //! process on loopback ports, generated checkpoints, and the Python
 //! virtualenv with the independent peers (grpcio, eclipse-zenoh,
 //! openpi-client, Playwright) that `scripts/setup-test-env.sh` installs.
+//! The modules build what the tests send and read: observations, HTTP/1.1
+//! by hand, msgpack frames, and chunk comparisons.
+
+pub mod http1;
+pub mod msgpack;
+pub mod numeric;
+pub mod observation;
 
 use fibvla::config::ServerConfig;
 use fibvla::model::config::HistoryConfig;
