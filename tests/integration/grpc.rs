@@ -5,6 +5,8 @@
 use fibvla_client::synthetic::{observation, Encoding};
 use fibvla_client::{ConnectOptions, PolicyClient};
 use fibvla_proto::v1 as pb;
+use fibvla_tests::numeric::max_diff;
+use fibvla_tests::observation::obs_for;
 use fibvla_tests::{repo_root, run_python, TestServer};
 use std::time::Duration;
 use tonic::Code;
@@ -25,24 +27,17 @@ pub(crate) async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_clie
     .expect("open session")
 }
 
-pub(crate) fn obs(s: &fibvla_client::Session, step: u64) -> pb::Observation {
-    observation(
-        &s.id,
-        step,
-        &s.info.cameras,
-        s.info.state_dim as usize,
-        (64, 48),
-        Encoding::Jpeg,
-    )
-}
-
 /// Streams `steps` observations and returns every chunk's actions.
-async fn stream_all(c: &mut PolicyClient, s: &fibvla_client::Session, steps: u64) -> Vec<Vec<f32>> {
+pub(crate) async fn stream_all(
+    c: &mut PolicyClient,
+    s: &fibvla_client::Session,
+    steps: u64,
+) -> Vec<Vec<f32>> {
     let (tx, mut rx) = c.stream().await.unwrap();
     let s = s.clone();
     let send = tokio::spawn(async move {
         for step in 0..steps {
-            tx.send(obs(&s, step)).await.unwrap();
+            tx.send(obs_for(&s, step)).await.unwrap();
         }
     });
     let mut out = Vec::new();
@@ -51,14 +46,6 @@ async fn stream_all(c: &mut PolicyClient, s: &fibvla_client::Session, steps: u64
     }
     send.await.unwrap();
     out
-}
-
-fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
-    assert_eq!(a.len(), b.len(), "chunk counts differ");
-    a.iter()
-        .zip(b)
-        .flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs()))
-        .fold(0f32, f32::max)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -72,7 +59,7 @@ async fn streamed_episode_gets_chunks_exactly_at_aligned_steps() {
     let (tx, mut rx) = c.stream().await.unwrap();
     let sender = tokio::spawn(async move {
         for step in 0..100 {
-            tx.send(obs(&s, step)).await.unwrap();
+            tx.send(obs_for(&s, step)).await.unwrap();
         }
     });
     let mut starts = Vec::new();
@@ -114,7 +101,7 @@ async fn unary_inference_and_session_lifecycle() {
         (2, false, 3),
         (7, true, 10),
     ] {
-        let chunk = c.infer(obs(&s, step)).await.unwrap();
+        let chunk = c.infer(obs_for(&s, step)).await.unwrap();
         assert_eq!(chunk.start_step, step);
         assert_eq!(
             (chunk.aligned, chunk.next_step),
@@ -124,12 +111,12 @@ async fn unary_inference_and_session_lifecycle() {
     }
     // The same seed and observations give the same chunk after a reset.
     c.reset(&s.id).await.unwrap();
-    let a = c.infer(obs(&s, 0)).await.unwrap();
+    let a = c.infer(obs_for(&s, 0)).await.unwrap();
     c.reset(&s.id).await.unwrap();
-    let b = c.infer(obs(&s, 0)).await.unwrap();
+    let b = c.infer(obs_for(&s, 0)).await.unwrap();
     assert_eq!(a.actions, b.actions);
     c.close(&s.id).await.unwrap();
-    let e = c.infer(obs(&s, 1)).await.unwrap_err();
+    let e = c.infer(obs_for(&s, 1)).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::NotFound));
     let e = c.close(&s.id).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::NotFound));
@@ -191,7 +178,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "images[0]",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 if let Some(pb::image::Data::Jpeg(b)) = &img(&mut o).data {
                     let cut = b.slice(..b.len() / 2);
                     img(&mut o).data = Some(pb::image::Data::Jpeg(cut));
@@ -204,7 +191,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "images[0]",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 img(&mut o).data = Some(pb::image::Data::Png(
                     b"\x89PNG\r\n\x1a\nnot really".to_vec().into(),
                 ));
@@ -216,7 +203,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "raw_rgb",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 let i = img(&mut o);
                 i.width = 4;
                 i.height = 4;
@@ -229,7 +216,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "width",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 let i = img(&mut o);
                 i.width = 0;
                 i.height = 4;
@@ -242,7 +229,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "width",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 let i = img(&mut o);
                 i.width = 1_000_000;
                 i.height = 1_000_000;
@@ -255,7 +242,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "images[0].data",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 img(&mut o).data = None;
                 o
             },
@@ -265,7 +252,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "unknown camera",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 img(&mut o).camera = "thermal".into();
                 o
             },
@@ -275,7 +262,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "missing",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.images.pop();
                 o
             },
@@ -285,7 +272,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "twice",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 let first = o.images[0].clone();
                 o.images[1] = first;
                 o
@@ -296,7 +283,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "state",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.state.pop();
                 o
             },
@@ -306,7 +293,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "state[2]",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.state[2] = f32::NAN;
                 o
             },
@@ -316,7 +303,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "state[0]",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.state[0] = f32::INFINITY;
                 o
             },
@@ -325,20 +312,20 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             name: "repeated step",
             code: Code::FailedPrecondition,
             mentions: "repeats",
-            make: |s, t| obs(s, t - 1),
+            make: |s, t| obs_for(s, t - 1),
         },
         Bad {
             name: "step far in the future",
             code: Code::InvalidArgument,
             mentions: "largest gap",
-            make: |s, t| obs(s, t + 1_000_000),
+            make: |s, t| obs_for(s, t + 1_000_000),
         },
         Bad {
             name: "unknown session",
             code: Code::NotFound,
             mentions: "no open session",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.session_id = "does-not-exist".into();
                 o
             },
@@ -348,7 +335,7 @@ pub(crate) fn bad_inputs() -> Vec<Bad> {
             code: Code::InvalidArgument,
             mentions: "prompt",
             make: |s, t| {
-                let mut o = obs(s, t);
+                let mut o = obs_for(s, t);
                 o.prompt = Some("x".repeat(10_000));
                 o
             },
@@ -370,7 +357,7 @@ async fn every_bad_input_has_its_code_and_another_session_keeps_streaming() {
     });
     let victim = open(&mut c, "victim").await;
     let mut step = 0u64;
-    c.infer(obs(&victim, step)).await.unwrap();
+    c.infer(obs_for(&victim, step)).await.unwrap();
     for bad in bad_inputs() {
         step += 1;
         let e = c.infer((bad.make)(&victim, step)).await.unwrap_err();
@@ -383,12 +370,12 @@ async fn every_bad_input_has_its_code_and_another_session_keeps_streaming() {
             bad.mentions
         );
         // The session is intact: the next good step works.
-        c.infer(obs(&victim, step))
+        c.infer(obs_for(&victim, step))
             .await
             .unwrap_or_else(|e| panic!("after {}: {e}", bad.name));
     }
     // Oversize message (over grpc.max_message_bytes = 16 MiB).
-    let mut big = obs(&victim, step + 1);
+    let mut big = obs_for(&victim, step + 1);
     big.images[0].data = Some(pb::image::Data::RawRgb(vec![0u8; 4096 * 4096 + 12].into()));
     big.images[0].width = 4096;
     big.images[0].height = 4097;
@@ -413,7 +400,7 @@ async fn every_bad_input_has_its_code_and_another_session_keeps_streaming() {
     assert_eq!(e.code(), Some(Code::InvalidArgument));
     // A bad observation ends a stream with its status.
     let (tx, mut rx) = c.stream().await.unwrap();
-    let mut o = obs(&victim, step + 10);
+    let mut o = obs_for(&victim, step + 10);
     o.state[0] = f32::NAN;
     tx.send(o).await.unwrap();
     let e = rx.next().await.unwrap_err();

@@ -5,7 +5,7 @@
 use fibvla_client::synthetic::{observation, Encoding};
 use fibvla_client::{ConnectOptions, PolicyClient};
 use fibvla_proto::v1 as pb;
-use fibvla_tests::{http_get, repo_root, run_python, scratch, TestServer};
+use fibvla_tests::{http1, repo_root, run_python, scratch, TestServer};
 use std::time::Duration;
 
 /// Streams an episode in the background at ~30 Hz.
@@ -55,7 +55,7 @@ async fn endpoints_metrics_and_dashboard_while_a_session_streams() {
     // Wait for the session's first requests.
     let mut id = String::new();
     for _ in 0..200 {
-        let (_, _, body) = http_get(&format!("{base}/api/sessions")).await;
+        let (_, _, body) = http1::get(&format!("{base}/api/sessions")).await;
         let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
         if let Some(s) = v["sessions"].as_array().and_then(|a| a.first()) {
             if s["requests"].as_u64().unwrap_or(0) >= 2 {
@@ -75,21 +75,21 @@ async fn endpoints_metrics_and_dashboard_while_a_session_streams() {
             .sum()
     };
     for _ in 0..200 {
-        let (_, _, body) = http_get(&format!("{base}/metrics")).await;
+        let (_, _, body) = http1::get(&format!("{base}/metrics")).await;
         if chunks_total(&String::from_utf8_lossy(&body)) >= 2.0 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    assert_eq!(http_get(&format!("{base}/healthz")).await.0, 200);
-    assert_eq!(http_get(&format!("{base}/readyz")).await.0, 200);
-    let (s, ct, png) = http_get(&format!(
+    assert_eq!(http1::get(&format!("{base}/healthz")).await.0, 200);
+    assert_eq!(http1::get(&format!("{base}/readyz")).await.0, 200);
+    let (s, ct, png) = http1::get(&format!(
         "{base}/api/sessions/{id}/hindsight.png?camera=image"
     ))
     .await;
     assert_eq!((s, ct.as_str()), (200, "image/png"));
     assert!(png.starts_with(b"\x89PNG"));
-    let (s, _, body) = http_get(&format!("{base}/api/sessions/unknown")).await;
+    let (s, _, body) = http1::get(&format!("{base}/api/sessions/unknown")).await;
     assert_eq!(s, 404);
     assert!(String::from_utf8_lossy(&body).contains("\"code\":\"not_found\""));
 

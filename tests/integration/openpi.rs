@@ -13,6 +13,8 @@
 use fibvla::engine::{Engine, ImageInput, Observation, OpenSession};
 use fibvla::imaging::ImageFormat;
 use fibvla::transport::openpi::ERROR_REASON;
+use fibvla_tests::http1::{self, host_port};
+use fibvla_tests::numeric::max_abs_diff;
 use fibvla_tests::{checkpoint, repo_root, run_python, scratch, test_config, CkptSpec, TestServer};
 use serde_json::Value;
 use std::path::Path;
@@ -158,11 +160,7 @@ fn assert_same_actions(got: &[Vec<f32>], want: &[Vec<f32>]) {
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         assert_eq!(g.len(), w.len(), "request {i}");
-        let d = g
-            .iter()
-            .zip(w)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let d = max_abs_diff(g, w);
         assert!(
             d <= 1e-6,
             "request {i}: actions differ from the engine's by {d}"
@@ -192,10 +190,6 @@ pub(crate) async fn no_openpi_sessions_left(engine: &Engine) {
     }
 }
 
-pub(crate) fn host_port(ws_url: &str) -> String {
-    ws_url.trim_start_matches("ws://").to_string()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openpi_client_gets_the_engines_actions() {
     let mut config = test_config(&checkpoint(&CkptSpec::tiny("fibvla")));
@@ -222,7 +216,7 @@ async fn openpi_client_gets_the_engines_actions() {
     );
     assert_eq!(meta["history"]["exact"], 1);
     assert_eq!(meta["history"]["distinct_frames"], 5);
-    let (_, _, metrics) = fibvla_tests::http_get(&format!("{}/metrics", server.http_url)).await;
+    let (_, _, metrics) = http1::get(&format!("{}/metrics", server.http_url)).await;
     let metrics = String::from_utf8_lossy(&metrics);
     for line in [
         "fibvla_openpi_steps_per_request 5",
@@ -454,24 +448,17 @@ impl RawWs {
         );
         ws.stream.write_all(req.as_bytes()).await.expect("write");
         let end = loop {
-            if let Some(end) = ws.buf.windows(4).position(|w| w == b"\r\n\r\n") {
+            if let Some(end) = http1::head_end(&ws.buf) {
                 break end;
             }
             ws.read_more().await;
         };
-        let head = String::from_utf8_lossy(&ws.buf[..end]).to_string();
+        let head = http1::Head::parse(&ws.buf[..end]).expect("a status line");
         ws.buf.drain(..end + 4);
-        let status: u16 = head
-            .split_whitespace()
-            .nth(1)
-            .and_then(|c| c.parse().ok())
-            .expect("status code");
+        let status = head.status;
         let body_len: usize = head
-            .lines()
-            .find_map(|l| {
-                let l = l.to_ascii_lowercase();
-                l.strip_prefix("content-length:")?.trim().parse().ok()
-            })
+            .header("content-length")
+            .and_then(|v| v.parse().ok())
             .unwrap_or(0);
         // After a 101 the bytes that follow are frames, not a body.
         let body = if status == 101 {
@@ -569,7 +556,7 @@ async fn openpi_raw_frames_error_then_1011_and_shutdown_1001() {
     let server = TestServer::tiny("fibvla").await;
     let addr = host_port(&server.openpi_url);
     // A text frame: one text frame naming the problem, then close 1011.
-    let (status, _, mut ws) = RawWs::connect(&addr, "").await;
+    let (status, _, mut ws) = RawWs::connect(addr, "").await;
     assert_eq!(status, 101);
     let meta = ws.expect_metadata().await;
     let text = String::from_utf8_lossy(&meta).to_string();
@@ -587,7 +574,7 @@ async fn openpi_raw_frames_error_then_1011_and_shutdown_1001() {
     assert_eq!(ws.expect_close().await, (1011, ERROR_REASON.to_string()));
     // Shutdown with a connection open (and idle) closes it with 1001 and
     // does not wait for the client to go.
-    let (_, _, mut idle) = RawWs::connect(&addr, "").await;
+    let (_, _, mut idle) = RawWs::connect(addr, "").await;
     idle.expect_metadata().await;
     let stop = tokio::spawn(server.stop());
     assert_eq!(
@@ -604,14 +591,14 @@ async fn openpi_raw_frames_error_then_1011_and_shutdown_1001() {
 async fn openpi_healthz_and_plain_http() {
     let server = TestServer::tiny("fibvla").await;
     let http = server.openpi_url.replace("ws://", "http://");
-    let (status, ctype, body) = fibvla_tests::http_get(&format!("{http}/healthz")).await;
+    let (status, ctype, body) = http1::get(&format!("{http}/healthz")).await;
     assert_eq!((status, body.as_slice()), (200, &b"OK\n"[..]));
     assert!(ctype.starts_with("text/plain"), "{ctype}");
     // A GET without the upgrade is refused, not served or hung.
-    let (status, _, _) = fibvla_tests::http_get(&format!("{http}/")).await;
+    let (status, _, _) = http1::get(&format!("{http}/")).await;
     assert!((400..500).contains(&status), "plain GET / got {status}");
     // An upgrade on any path is accepted, as openpi's server does.
-    let (status, _) = upgrade_status(&host_port(&server.openpi_url), "").await;
+    let (status, _) = upgrade_status(host_port(&server.openpi_url), "").await;
     assert_eq!(status, 101);
     server.stop().await;
 }
@@ -623,10 +610,10 @@ async fn openpi_api_key_is_required_when_configured() {
     config.auth.api_keys = vec![key.into()];
     let server = TestServer::start(config).await;
     let addr = host_port(&server.openpi_url);
-    let (status, body) = upgrade_status(&addr, "").await;
+    let (status, body) = upgrade_status(addr, "").await;
     assert_eq!(status, 401);
     assert!(body.contains("missing API key"), "{body:?}");
-    let (status, body) = upgrade_status(&addr, "Authorization: Api-Key wrong\r\n").await;
+    let (status, body) = upgrade_status(addr, "Authorization: Api-Key wrong\r\n").await;
     assert_eq!((status, body.trim()), (401, "invalid API key"));
     // openpi-client's header form, and the other accepted forms.
     for header in [
@@ -634,12 +621,12 @@ async fn openpi_api_key_is_required_when_configured() {
         format!("Authorization: Bearer {key}\r\n"),
         format!("x-api-key: {key}\r\n"),
     ] {
-        let (status, _) = upgrade_status(&addr, &header).await;
+        let (status, _) = upgrade_status(addr, &header).await;
         assert_eq!(status, 101, "{header:?}");
     }
     // Health stays open without a key.
     let http = server.openpi_url.replace("ws://", "http://");
-    let (status, _, _) = fibvla_tests::http_get(&format!("{http}/healthz")).await;
+    let (status, _, _) = http1::get(&format!("{http}/healthz")).await;
     assert_eq!(status, 200);
     // And from openpi-client itself (`WebsocketClientPolicy(api_key=…)`).
     let v = python(

@@ -6,9 +6,10 @@
 //! refused at startup.
 
 use fibvla::serve::{RunningServer, ServeError};
-use fibvla_client::synthetic::{observation, Encoding};
 use fibvla_proto::v1 as pb;
 use fibvla_proto::v1::policy_client::PolicyClient;
+use fibvla_tests::http1::{self, host_port};
+use fibvla_tests::observation::jpeg_obs;
 use fibvla_tests::{checkpoint, scratch, test_config, CkptSpec, TestServer};
 use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use rustls_pki_types::pem::PemObject;
@@ -16,7 +17,7 @@ use rustls_pki_types::{CertificateDer, ServerName};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::io::{AsyncRead, AsyncWrite};
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use tonic::{Code, Request};
 
@@ -77,10 +78,6 @@ async fn tls_server(pki: &Pki, api_keys: &[&str]) -> TestServer {
     TestServer::start(config).await
 }
 
-fn host_port(url: &str) -> &str {
-    url.split_once("://").map_or(url, |(_, rest)| rest)
-}
-
 /// A gRPC channel over TLS trusting `ca_pem`, to `https://127.0.0.1:…`
 /// (the certificate's IP SAN is what is verified).
 async fn tls_channel(
@@ -124,13 +121,11 @@ async fn one_chunk(
         .await?
         .into_inner();
     let info = opened.info.expect("session info");
-    let obs = observation(
+    let obs = jpeg_obs(
         &opened.session_id,
         0,
         &info.cameras,
         info.state_dim as usize,
-        (64, 48),
-        Encoding::Jpeg,
     );
     Ok(c.infer(with_key(obs, key)).await?.into_inner())
 }
@@ -155,23 +150,15 @@ fn https_client(ca_pem: &str) -> tokio_rustls::TlsConnector {
     tokio_rustls::TlsConnector::from(Arc::new(cfg))
 }
 
-/// Writes a GET and reads until the server closes (or the TLS stream ends
-/// without close_notify, which some servers skip).
+/// A GET, with the API key (if any) as a bearer token.
 async fn get_over<S: AsyncRead + AsyncWrite + Unpin>(
-    mut s: S,
+    s: S,
     host: &str,
     path: &str,
     key: Option<&str>,
 ) -> std::io::Result<Vec<u8>> {
     let auth = key.map_or(String::new(), |k| format!("Authorization: Bearer {k}\r\n"));
-    let req = format!("GET {path} HTTP/1.1\r\nHost: {host}\r\n{auth}Connection: close\r\n\r\n");
-    s.write_all(req.as_bytes()).await?;
-    let mut buf = Vec::new();
-    match s.read_to_end(&mut buf).await {
-        Ok(_) => Ok(buf),
-        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof && !buf.is_empty() => Ok(buf),
-        Err(e) => Err(e),
-    }
+    http1::exchange(s, &http1::get_request(host, path, &auth)).await
 }
 
 /// An HTTPS GET to the server (certificate checked for `localhost`):
@@ -193,35 +180,8 @@ async fn https_get(
         .await
         .expect("HTTPS request timed out")
         .expect("HTTPS request");
-    parse_response(&raw)
-}
-
-fn parse_response(raw: &[u8]) -> (u16, String) {
-    let text = String::from_utf8_lossy(raw);
-    let (head, body) = text.split_once("\r\n\r\n").expect("header end");
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .expect("status code");
-    let chunked = head.lines().any(|l| {
-        l.to_ascii_lowercase()
-            .starts_with("transfer-encoding: chunked")
-    });
-    if !chunked {
-        return (status, body.to_string());
-    }
-    let mut out = String::new();
-    let mut rest = body;
-    while let Some((size, tail)) = rest.split_once("\r\n") {
-        let n = usize::from_str_radix(size.trim(), 16).expect("chunk size");
-        if n == 0 {
-            break;
-        }
-        out.push_str(&tail[..n]);
-        rest = &tail[n + 2..];
-    }
-    (status, out)
+    let r = http1::Response::parse(&raw).unwrap_or_else(|e| panic!("GET {path}: {e}"));
+    (r.status(), r.text())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

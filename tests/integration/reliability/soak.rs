@@ -10,6 +10,8 @@ use crate::grpc as g;
 use crate::zenoh as z;
 use fibvla::transport::zenoh::api as zenoh;
 use fibvla_proto::v1 as pb;
+use fibvla_tests::http1;
+use fibvla_tests::observation::{obs_for, tiny_obs};
 use fibvla_tests::{checkpoint, free_port, test_config, CkptSpec, TestServer};
 use prost::Message;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -115,14 +117,14 @@ async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_
         let mut gone = g::client(&server.grpc_url).await;
         let (tx, mut rx) = gone.stream().await.expect("stream");
         for t in 0..10 {
-            tx.send(g::obs(&vanished, t)).await.expect("send");
+            tx.send(obs_for(&vanished, t)).await.expect("send");
         }
         rx.next().await.expect("the first chunk").expect("a chunk");
         // Dropping tx, rx and the client closes the connection.
     }
     let (tx, mut rx) = c.stream().await.expect("a new stream");
     for t in 10..19 {
-        tx.send(g::obs(&vanished, t)).await.expect("send");
+        tx.send(obs_for(&vanished, t)).await.expect("send");
     }
     drop(tx);
     let mut starts = Vec::new();
@@ -145,7 +147,7 @@ async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_
     let s2 = slow.clone();
     let flood = tokio::spawn(async move {
         for t in 0..3000 {
-            if slow_tx.send(g::obs(&s2, t)).await.is_err() {
+            if slow_tx.send(obs_for(&s2, t)).await.is_err() {
                 break;
             }
         }
@@ -202,7 +204,7 @@ async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_
         "sessions left: {:?}",
         server.engine().list_sessions()
     );
-    let (status, _, _) = fibvla_tests::http_get(&format!("{}/readyz", server.http_url)).await;
+    let (status, _, _) = http1::get(&format!("{}/readyz", server.http_url)).await;
     assert_eq!(status, 200);
     server.stop().await;
 }
@@ -237,7 +239,7 @@ async fn reliability_server_restart_clients_reconnect_and_start_a_new_episode() 
     assert_eq!(server.grpc_url, url);
     // The same channel reconnects; the old session is gone with the old
     // server, so the client opens a new one and starts at step 0.
-    let e = c.infer(g::obs(&s, 100)).await.unwrap_err();
+    let e = c.infer(obs_for(&s, 100)).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::NotFound), "{e}");
     assert!(e.to_string().contains("no open session"), "{e}");
     let s = g::open(&mut c, "restart").await;
@@ -317,7 +319,7 @@ async fn zenoh_episode(
 ) -> Vec<pb::ActionChunk> {
     let mut out = Vec::new();
     for t in 0..30u64 {
-        z::put(zc, s, z::obs(s, t).encode_to_vec(), z::protobuf(), None).await;
+        z::put_obs(zc, s, &tiny_obs(s, t), None).await;
         if t.is_multiple_of(3) {
             let (c, _) = z::next::<pb::ActionChunk>(actions, IO_TIMEOUT)
                 .await
@@ -359,26 +361,12 @@ async fn reliability_zenoh_router_goes_away_and_comes_back() {
         server.engine().has_session(s),
         "the session outlives the router"
     );
-    z::get(
-        &zc,
-        &z::key(s, "reset"),
-        None,
-        None,
-        "fibvla.v1.ResetSessionResponse",
-    )
-    .await
-    .expect("reset through the new router");
+    z::reset(&zc, s)
+        .await
+        .expect("reset through the new router");
     let after = zenoh_episode(&zc, s, &actions, &errors).await;
     assert_bit_identical(&after, &before, "the episode after the router came back");
-    z::get(
-        &zc,
-        &z::key(s, "close"),
-        None,
-        None,
-        "fibvla.v1.CloseSessionResponse",
-    )
-    .await
-    .expect("close");
+    z::close(&zc, s).await.expect("close");
     zc.close().await.expect("client closes");
     server.stop().await;
     r.close().await.expect("router closes");
