@@ -17,7 +17,8 @@ def pct(rate, ci=None):
 
 
 rows = []
-variants = [("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds (controls: not yet)"),
+variants = [("fibvla-64-curriculum", "FibVLA at 64 px, DART + pushes, then pushes without DART (the default model; controls: not yet)"),
+            ("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds (controls: not yet)"),
             ("fibvla-64", "FibVLA at 64 px, DART + pushes, from scratch (controls: not yet)"),
             ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),

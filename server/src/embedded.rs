@@ -1,17 +1,26 @@
 //! The model shipped inside the binary: FibVLA trained on the shell-game
-//! memory task (`models/shell-game/fibvla-curriculum`, see its README), so that
+//! memory task (`models/shell-game/fibvla-64-curriculum`, see its README), so that
 //! `fibvla serve` with no flags serves a policy that does something visible
 //! and `fibvla-sim run` plays against it. Written once to the cache
 //! directory (the loader reads a directory, as for any checkpoint).
 
 use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+/// The embedded checkpoint could not be written to the cache directory.
+#[derive(Debug, Error)]
+#[error("cannot write the embedded model to {}: {source} (set FIBVLA_CACHE_DIR)", dir.display())]
+pub struct MaterializeError {
+    pub dir: PathBuf,
+    pub source: std::io::Error,
+}
 
 /// The checkpoint's name, shown as the model in `PolicyInfo`.
 pub const NAME: &str = "shell-game-fibvla";
 
 macro_rules! shipped {
     ($($file:literal),* $(,)?) => {
-        &[$(($file, include_bytes!(concat!("../../models/shell-game/fibvla-curriculum/", $file)) as &[u8])),*]
+        &[$(($file, include_bytes!(concat!("../../models/shell-game/fibvla-64-curriculum/", $file)) as &[u8])),*]
     };
 }
 
@@ -40,7 +49,7 @@ fn fingerprint() -> u64 {
 
 /// Writes the embedded checkpoint under `cache` (once) and returns its
 /// directory.
-pub fn materialize(cache: &Path) -> Result<PathBuf, String> {
+pub fn materialize(cache: &Path) -> Result<PathBuf, MaterializeError> {
     let dir = cache
         .join("embedded")
         .join(format!("{:016x}", fingerprint()))
@@ -61,13 +70,10 @@ pub fn materialize(cache: &Path) -> Result<PathBuf, String> {
             r => r,
         }
     };
-    write().map_err(|e| {
-        format!(
-            "cannot write the embedded model to {}: {e} (set FIBVLA_CACHE_DIR)",
-            dir.display()
-        )
-    })?;
-    Ok(dir)
+    match write() {
+        Ok(()) => Ok(dir),
+        Err(source) => Err(MaterializeError { dir, source }),
+    }
 }
 
 #[cfg(test)]
