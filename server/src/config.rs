@@ -6,12 +6,78 @@
 use crate::engine::EngineConfig;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::net::SocketAddr;
+use std::net::{AddrParseError, SocketAddr};
 use std::path::PathBuf;
+use thiserror::Error;
 
 /// The embedded default configuration (what `fibvla serve` uses with no
 /// `--config`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
+
+/// A configuration the server cannot run with. Every variant names the key
+/// (or file) that is wrong. Clone and PartialEq because [`EngineError`]
+/// carries it; hence foreign errors that are neither (I/O, candle) are kept
+/// as their text.
+///
+/// [`EngineError`]: crate::engine::EngineError
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ConfigError {
+    #[error("invalid configuration: {0}")]
+    Toml(#[from] toml::de::Error),
+    #[error("{}: invalid configuration: {source}", path.display())]
+    TomlFile {
+        path: PathBuf,
+        source: toml::de::Error,
+    },
+    #[error("cannot read {}: {reason}", path.display())]
+    Read { path: PathBuf, reason: String },
+    /// A TLS certificate or key file named by `<section>.tls_cert`/`tls_key`.
+    #[error("{door} TLS file {}: {reason}", path.display())]
+    TlsFile {
+        door: &'static str,
+        path: PathBuf,
+        reason: String,
+    },
+    #[error("{section}.listen = {value:?} is not HOST:PORT ({source})")]
+    Listen {
+        section: &'static str,
+        value: String,
+        source: AddrParseError,
+    },
+    /// A key that takes one of a few values.
+    #[error("{key} = {value:?}: use {allowed}")]
+    Choice {
+        key: &'static str,
+        value: String,
+        allowed: &'static str,
+    },
+    #[error("model.device = {device:?}: {reason} (build with `--features cuda`)")]
+    Device { device: String, reason: String },
+    #[error("{key} must not be empty")]
+    Empty { key: &'static str },
+    #[error("{section}.tls_cert and {section}.tls_key must be set together")]
+    TlsHalf { section: &'static str },
+    /// A bound on one or more keys, stated in full (naming them).
+    #[error("{0}")]
+    Bound(&'static str),
+    /// `[engine.rtc]`, from its own check (which names the key).
+    #[error("{0}")]
+    Rtc(String),
+    #[error("openpi.cameras.{key:?} = {camera:?}: the model's cameras are {cameras:?}")]
+    UnknownCamera {
+        key: String,
+        camera: String,
+        cameras: Vec<String>,
+    },
+    #[error("openpi.cameras: {first:?} and {second:?} both map to camera {camera:?}")]
+    SharedCamera {
+        first: String,
+        second: String,
+        camera: String,
+    },
+    #[error("openpi.steps_per_request = {steps} exceeds the model's chunk length {chunk}")]
+    StepsPerRequest { steps: u32, chunk: u32 },
+}
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -47,7 +113,7 @@ impl Default for ModelConfig {
 
 impl ModelConfig {
     /// The candle device `device` names.
-    pub fn device(&self) -> Result<candle_core::Device, String> {
+    pub fn device(&self) -> Result<candle_core::Device, ConfigError> {
         let d = self.device.trim();
         let ordinal = match d {
             "" | "cpu" => return Ok(candle_core::Device::Cpu),
@@ -55,12 +121,16 @@ impl ModelConfig {
             _ => d
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse::<usize>().ok())
-                .ok_or_else(|| {
-                    format!("model.device = {d:?}: use \"cpu\", \"cuda\" or \"cuda:N\"")
+                .ok_or_else(|| ConfigError::Choice {
+                    key: "model.device",
+                    value: d.to_string(),
+                    allowed: "\"cpu\", \"cuda\" or \"cuda:N\"",
                 })?,
         };
-        candle_core::Device::new_cuda(ordinal)
-            .map_err(|e| format!("model.device = {d:?}: {e} (build with `--features cuda`)"))
+        candle_core::Device::new_cuda(ordinal).map_err(|e| ConfigError::Device {
+            device: d.to_string(),
+            reason: e.to_string(),
+        })
     }
 }
 
@@ -210,14 +280,35 @@ pub struct AuthConfig {
     pub api_keys: Vec<String>,
 }
 
-fn parse_addr(section: &str, value: &str) -> Result<Option<SocketAddr>, String> {
+fn parse_addr(section: &'static str, value: &str) -> Result<Option<SocketAddr>, ConfigError> {
     if value.is_empty() {
         return Ok(None);
     }
     value
         .parse()
         .map(Some)
-        .map_err(|e| format!("{section}.listen = {value:?} is not HOST:PORT ({e})"))
+        .map_err(|source| ConfigError::Listen {
+            section,
+            value: value.to_string(),
+            source,
+        })
+}
+
+/// `value` if it is one of `allowed`.
+fn choice(
+    key: &'static str,
+    value: &str,
+    allowed: &[&str],
+    wording: &'static str,
+) -> Result<(), ConfigError> {
+    if allowed.contains(&value) {
+        return Ok(());
+    }
+    Err(ConfigError::Choice {
+        key,
+        value: value.to_string(),
+        allowed: wording,
+    })
 }
 
 /// Listen addresses resolved from the config.
@@ -230,66 +321,75 @@ pub struct Addresses {
 
 impl ServerConfig {
     /// Parses TOML text.
-    pub fn from_toml(text: &str) -> Result<Self, String> {
-        toml::from_str(text).map_err(|e| format!("invalid configuration: {e}"))
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        Ok(toml::from_str(text)?)
     }
 
     /// Reads a config file, or the embedded default.
-    pub fn load(path: Option<&PathBuf>) -> Result<Self, String> {
+    pub fn load(path: Option<&PathBuf>) -> Result<Self, ConfigError> {
         match path {
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| format!("cannot read {}: {e}", p.display()))?;
-                Self::from_toml(&text).map_err(|e| format!("{}: {e}", p.display()))
+                let text = std::fs::read_to_string(p).map_err(|e| ConfigError::Read {
+                    path: p.clone(),
+                    reason: e.to_string(),
+                })?;
+                toml::from_str(&text).map_err(|source| ConfigError::TomlFile {
+                    path: p.clone(),
+                    source,
+                })
             }
             None => Self::from_toml(DEFAULT_CONFIG),
         }
     }
 
     /// Checks every section; returns the parsed listen addresses.
-    pub fn validate(&self) -> Result<Addresses, String> {
+    pub fn validate(&self) -> Result<Addresses, ConfigError> {
         self.engine.validate()?;
         let addrs = Addresses {
             grpc: parse_addr("grpc", &self.grpc.listen)?,
             http: parse_addr("http", &self.http.listen)?,
             openpi: parse_addr("openpi", &self.openpi.listen)?,
         };
-        if !["text", "json"].contains(&self.log.format.as_str()) {
-            return Err(format!(
-                "log.format = {:?}: use \"text\" or \"json\"",
-                self.log.format
-            ));
-        }
-        if !["peer", "client"].contains(&self.zenoh.mode.as_str()) {
-            return Err(format!(
-                "zenoh.mode = {:?}: use \"peer\" or \"client\"",
-                self.zenoh.mode
-            ));
-        }
+        choice(
+            "log.format",
+            &self.log.format,
+            &["text", "json"],
+            "\"text\" or \"json\"",
+        )?;
+        choice(
+            "zenoh.mode",
+            &self.zenoh.mode,
+            &["peer", "client"],
+            "\"peer\" or \"client\"",
+        )?;
         if self.zenoh.enabled && self.zenoh.prefix.is_empty() {
-            return Err("zenoh.prefix must not be empty".into());
+            return Err(ConfigError::Empty {
+                key: "zenoh.prefix",
+            });
         }
-        if !["", "libero", "aloha"].contains(&self.openpi.preset.as_str()) {
-            return Err(format!(
-                "openpi.preset = {:?}: use \"libero\", \"aloha\" or \"\"",
-                self.openpi.preset
-            ));
-        }
-        for (name, cert, key) in [
+        choice(
+            "openpi.preset",
+            &self.openpi.preset,
+            &["", "libero", "aloha"],
+            "\"libero\", \"aloha\" or \"\"",
+        )?;
+        for (section, cert, key) in [
             ("grpc", &self.grpc.tls_cert, &self.grpc.tls_key),
             ("http", &self.http.tls_cert, &self.http.tls_key),
         ] {
             if cert.is_empty() != key.is_empty() {
-                return Err(format!(
-                    "{name}.tls_cert and {name}.tls_key must be set together"
-                ));
+                return Err(ConfigError::TlsHalf { section });
             }
         }
         if self.grpc.max_message_bytes < 1024 {
-            return Err("grpc.max_message_bytes must be at least 1024".into());
+            return Err(ConfigError::Bound(
+                "grpc.max_message_bytes must be at least 1024",
+            ));
         }
         if self.auth.api_keys.iter().any(|k| k.is_empty()) {
-            return Err("auth.api_keys must not contain empty keys".into());
+            return Err(ConfigError::Bound(
+                "auth.api_keys must not contain empty keys",
+            ));
         }
         Ok(addrs)
     }
@@ -322,11 +422,15 @@ mod tests {
     #[test]
     fn errors_name_the_key() {
         let e = ServerConfig::from_toml("[grpc]\nlisten = 5\n").unwrap_err();
-        assert!(e.contains("listen"), "{e}");
+        assert!(e.to_string().contains("listen"), "{e}");
         let e = ServerConfig::from_toml("[nope]\n").unwrap_err();
-        assert!(e.contains("nope"), "{e}");
+        assert!(e.to_string().contains("nope"), "{e}");
         let mut c = ServerConfig::default();
         c.http.listen = "localhost".into();
-        assert!(c.validate().unwrap_err().contains("http.listen"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("http.listen"));
     }
 }

@@ -2,21 +2,25 @@
 //! transport, and shuts them down gracefully. A library function so tests
 //! start real servers in-process on port 0.
 
-use crate::config::{Addresses, ServerConfig};
+use crate::config::{Addresses, ConfigError, ServerConfig};
+use crate::embedded::MaterializeError;
 use crate::engine::{Engine, EngineError};
 use crate::model::{Kernels, LoadedCheckpoint, ModelError};
 use crate::transport::auth::ApiKeys;
+use crate::transport::openpi::OpenpiError;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio::task::JoinSet;
+use tokio::task::{JoinError, JoinSet};
 
 #[derive(Debug, Error)]
 pub enum ServeError {
     #[error("configuration: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Embedded(#[from] MaterializeError),
     // Boxed: a model error is large, and every serve function returns this.
     #[error("loading the model from {path}: {source}")]
     Model {
@@ -31,8 +35,29 @@ pub enum ServeError {
         addr: SocketAddr,
         source: std::io::Error,
     },
-    #[error("{what}: {message}")]
-    Transport { what: &'static str, message: String },
+    /// A door (gRPC, HTTP, openpi, Zenoh) failed while serving.
+    #[error("{what}: {source}")]
+    Transport {
+        what: &'static str,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A bug, not a configuration: `task` names the door or job.
+    #[error("the {task} task panicked: {source}")]
+    Panicked {
+        task: &'static str,
+        source: JoinError,
+    },
+}
+
+/// Wraps a door's own error, naming the door.
+fn failed<E>(what: &'static str) -> impl FnOnce(E) -> ServeError
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
+    move |e| ServeError::Transport {
+        what,
+        source: Box::new(e),
+    }
 }
 
 /// Where the checkpoint comes from: the config, else the model shipped
@@ -41,7 +66,7 @@ pub fn resolve_checkpoint(config: &ServerConfig) -> Result<PathBuf, ServeError> 
     if !config.model.checkpoint.is_empty() {
         return Ok(PathBuf::from(&config.model.checkpoint));
     }
-    crate::embedded::materialize(&cache_dir()).map_err(ServeError::Config)
+    Ok(crate::embedded::materialize(&cache_dir())?)
 }
 
 fn cache_dir() -> PathBuf {
@@ -78,6 +103,8 @@ pub struct RunningServer {
     pub checkpoint: PathBuf,
     stop: watch::Sender<bool>,
     tasks: JoinSet<Result<(), ServeError>>,
+    /// Which door each task serves, to name one that panics.
+    doors: Vec<(tokio::task::Id, &'static str)>,
 }
 
 async fn bind(
@@ -108,7 +135,11 @@ fn tls(what: &'static str, cert: &str, key: &str) -> Result<Option<PemPair>, Ser
         return Ok(None);
     }
     let read = |p: &str| {
-        std::fs::read(p).map_err(|e| ServeError::Config(format!("{what} TLS file {p}: {e}")))
+        std::fs::read(p).map_err(|e| ConfigError::TlsFile {
+            door: what,
+            path: p.into(),
+            reason: e.to_string(),
+        })
     };
     Ok(Some((read(cert)?, read(key)?)))
 }
@@ -118,17 +149,21 @@ impl RunningServer {
     /// warms the model up in the background (`/readyz` and gRPC health
     /// report ready when done).
     pub async fn start(config: ServerConfig) -> Result<Self, ServeError> {
-        let addrs: Addresses = config.validate().map_err(ServeError::Config)?;
+        let addrs: Addresses = config.validate()?;
         let checkpoint = resolve_checkpoint(&config)?;
         let dir = checkpoint.clone();
-        let device = config.model.device().map_err(ServeError::Config)?;
+        let device = config.model.device()?;
         let ckpt = tokio::task::spawn_blocking(move || load_checkpoint(&dir, &device))
             .await
-            .map_err(|e| ServeError::Config(e.to_string()))??;
+            .map_err(|source| ServeError::Panicked {
+                task: "model loading",
+                source,
+            })??;
         let engine = Engine::start(ckpt, config.engine.clone())?;
         let keys = ApiKeys::new(&config.auth.api_keys);
         let (stop, stop_rx) = watch::channel(false);
         let mut tasks = JoinSet::new();
+        let mut doors = Vec::new();
 
         let grpc_listener = bind("gRPC", addrs.grpc).await?;
         let http_listener = bind("HTTP", addrs.http).await?;
@@ -145,60 +180,49 @@ impl RunningServer {
                 });
             let (e, k, n) = (engine.clone(), keys.clone(), config.grpc.max_message_bytes);
             let shutdown = stopped(&stop_rx);
-            tasks.spawn(async move {
+            let task = tasks.spawn(async move {
                 crate::transport::grpc::serve(e, k, n, tls_cfg, listener, shutdown)
                     .await
-                    .map_err(|e| ServeError::Transport {
-                        what: "gRPC",
-                        message: e.to_string(),
-                    })
+                    .map_err(failed("gRPC"))
             });
+            doors.push((task.id(), "gRPC"));
         }
         if let Some(listener) = http_listener {
             let tls_pem = tls("HTTP", &config.http.tls_cert, &config.http.tls_key)?;
             let (e, k) = (engine.clone(), keys.clone());
             let shutdown = stopped(&stop_rx);
-            tasks.spawn(async move {
+            let task = tasks.spawn(async move {
                 crate::http::serve(e, k, tls_pem, listener, shutdown)
                     .await
-                    .map_err(|message| ServeError::Transport {
-                        what: "HTTP",
-                        message,
-                    })
+                    .map_err(failed("HTTP"))
             });
+            doors.push((task.id(), "HTTP"));
         }
         if let Some(listener) = openpi_listener {
             let (e, k, c) = (engine.clone(), keys.clone(), config.openpi.clone());
             let shutdown = stopped(&stop_rx);
-            tasks.spawn(async move {
+            let task = tasks.spawn(async move {
                 crate::transport::openpi::serve(e, k, c, listener, shutdown)
                     .await
-                    .map_err(|message| ServeError::Transport {
-                        what: "openpi",
-                        message,
+                    .map_err(|e| match e {
+                        // `[openpi]` checked against the model: still a bad config.
+                        OpenpiError::Config(c) => ServeError::Config(c),
+                        e => failed("openpi")(e),
                     })
             });
+            doors.push((task.id(), "openpi"));
         }
         let mut zenoh = Vec::new();
         if config.zenoh.enabled {
             let handle =
                 crate::transport::zenoh::start(engine.clone(), keys.clone(), config.zenoh.clone())
                     .await
-                    .map_err(|message| ServeError::Transport {
-                        what: "Zenoh",
-                        message,
-                    })?;
+                    .map_err(failed("Zenoh"))?;
             zenoh = handle.endpoints.clone();
             let shutdown = stopped(&stop_rx);
-            tasks.spawn(async move {
-                handle
-                    .run(shutdown)
-                    .await
-                    .map_err(|message| ServeError::Transport {
-                        what: "Zenoh",
-                        message,
-                    })
-            });
+            let task =
+                tasks.spawn(async move { handle.run(shutdown).await.map_err(failed("Zenoh")) });
+            doors.push((task.id(), "Zenoh"));
         }
         let warm = engine.clone();
         tokio::spawn(async move {
@@ -215,6 +239,7 @@ impl RunningServer {
             checkpoint,
             stop,
             tasks,
+            doors,
         })
     }
 
@@ -240,9 +265,14 @@ impl RunningServer {
         };
         let result = match failed {
             Some(Ok(Err(e))) => Err(e),
-            Some(Err(e)) => Err(ServeError::Config(format!(
-                "a transport task panicked: {e}"
-            ))),
+            Some(Err(source)) => {
+                let task = self
+                    .doors
+                    .iter()
+                    .find(|(id, _)| *id == source.id())
+                    .map_or("transport", |(_, door)| *door);
+                Err(ServeError::Panicked { task, source })
+            }
             _ => Ok(()),
         };
         self.shutdown().await;

@@ -1,30 +1,47 @@
 //! HTTPS for the axum router: rustls over tokio, with graceful shutdown.
 //! (gRPC TLS goes through tonic's own rustls integration.)
 
-use rustls_pki_types::pem::PemObject;
+use rustls_pki_types::pem::{self, PemObject};
 use rustls_pki_types::{CertificateDer, PrivateKeyDer};
 use std::sync::Arc;
+use thiserror::Error;
+
+/// Why HTTPS could not be set up or stopped accepting.
+#[derive(Debug, Error)]
+pub enum TlsError {
+    #[error("bad TLS certificate PEM: {0}")]
+    CertificatePem(pem::Error),
+    #[error("the TLS certificate file holds no certificate")]
+    NoCertificate,
+    #[error("bad TLS private key PEM: {0}")]
+    KeyPem(pem::Error),
+    #[error("TLS protocol versions: {0}")]
+    Protocols(rustls::Error),
+    #[error("TLS certificate and key do not match: {0}")]
+    Mismatch(rustls::Error),
+    #[error("accepting a connection: {0}")]
+    Accept(std::io::Error),
+}
 
 /// A rustls server config from PEM certificate chain and private key.
-pub fn server_config(cert_pem: &[u8], key_pem: &[u8]) -> Result<rustls::ServerConfig, String> {
+pub fn server_config(cert_pem: &[u8], key_pem: &[u8]) -> Result<rustls::ServerConfig, TlsError> {
     let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(cert_pem)
         .collect::<Result<_, _>>()
-        .map_err(|e| format!("bad TLS certificate PEM: {e}"))?;
+        .map_err(TlsError::CertificatePem)?;
     if certs.is_empty() {
-        return Err("the TLS certificate file holds no certificate".into());
+        return Err(TlsError::NoCertificate);
     }
-    let key = PrivateKeyDer::from_pem_slice(key_pem)
-        .map_err(|e| format!("bad TLS private key PEM: {e}"))?;
+    let key = PrivateKeyDer::from_pem_slice(key_pem).map_err(TlsError::KeyPem)?;
     // ring, as tonic's `tls-ring` uses: one crypto backend in the binary.
     #[allow(deprecated)]
     let mut cfg = rustls::ServerConfig::builder_with_provider(Arc::new(
         rustls::crypto::ring::default_provider(),
     ))
     .with_safe_default_protocol_versions()
-    .map_err(|e| e.to_string())?
+    .map_err(TlsError::Protocols)?
     .with_no_client_auth()
     .with_single_cert(certs, key)
-    .map_err(|e| format!("TLS certificate and key do not match: {e}"))?;
+    .map_err(TlsError::Mismatch)?;
     cfg.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
     Ok(cfg)
 }
@@ -37,12 +54,12 @@ pub async fn serve_https(
     cert_pem: &[u8],
     key_pem: &[u8],
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), String> {
+) -> Result<(), TlsError> {
     let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(server_config(cert_pem, key_pem)?));
     tokio::pin!(shutdown);
     loop {
         let (tcp, _) = tokio::select! {
-            r = listener.accept() => r.map_err(|e| e.to_string())?,
+            r = listener.accept() => r.map_err(TlsError::Accept)?,
             _ = &mut shutdown => return Ok(()),
         };
         let acceptor = acceptor.clone();

@@ -324,7 +324,7 @@ async fn start_error(config: fibvla::config::ServerConfig) -> String {
             server.shutdown().await;
             panic!("the server started");
         }
-        Err(ServeError::Config(m)) => m,
+        Err(ServeError::Config(e)) => e.to_string(),
         Err(e) => panic!("not a configuration error: {e}"),
     }
 }

@@ -2,6 +2,7 @@
 //! wrong; transports map [`ErrorCode`] to their own status (gRPC code, HTTP
 //! status, Zenoh error reply, openpi error frame).
 
+use crate::config::ConfigError;
 use thiserror::Error;
 
 /// Transport-neutral error classes, named after gRPC's codes.
@@ -47,6 +48,9 @@ pub enum EngineError {
     Unavailable(String),
     #[error("internal error: {0}")]
     Internal(String),
+    /// The server's own configuration, refused at start-up.
+    #[error("configuration: {0}")]
+    Config(#[from] ConfigError),
 }
 
 impl EngineError {
@@ -64,7 +68,8 @@ impl EngineError {
             Self::FailedPrecondition(_) => ErrorCode::FailedPrecondition,
             Self::ResourceExhausted(_) => ErrorCode::ResourceExhausted,
             Self::Unavailable(_) => ErrorCode::Unavailable,
-            Self::Internal(_) => ErrorCode::Internal,
+            // Nothing a client sent: to one it is the server's fault.
+            Self::Internal(_) | Self::Config(_) => ErrorCode::Internal,
         }
     }
 

@@ -16,6 +16,7 @@ pub use error::{EngineError, ErrorCode};
 pub use metrics::{Metrics, Transport};
 pub use types::*;
 
+use crate::config::ConfigError;
 use crate::imaging::{encode_png, PlanarImage};
 use crate::model::normalize::Normalizer;
 use crate::model::relative::to_absolute as relative_to_absolute;
@@ -69,19 +70,23 @@ impl Default for EngineConfig {
 }
 
 impl EngineConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.max_sessions == 0 || self.max_sessions_per_client == 0 {
-            return Err(
-                "engine.max_sessions and engine.max_sessions_per_client must be >= 1".into(),
-            );
+            return Err(ConfigError::Bound(
+                "engine.max_sessions and engine.max_sessions_per_client must be >= 1",
+            ));
         }
         if self.max_batch == 0 || self.queue_capacity == 0 {
-            return Err("engine.max_batch and engine.queue_capacity must be >= 1".into());
+            return Err(ConfigError::Bound(
+                "engine.max_batch and engine.queue_capacity must be >= 1",
+            ));
         }
         let wait_ok = self.batch_wait_ms.is_finite() && self.batch_wait_ms >= 0.0;
         let ttl_ok = self.session_ttl_s.is_finite() && self.session_ttl_s > 0.0;
         if !(wait_ok && ttl_ok) {
-            return Err("engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0".into());
+            return Err(ConfigError::Bound(
+                "engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0",
+            ));
         }
         Ok(())
     }
@@ -213,7 +218,7 @@ impl Engine {
     /// Starts the model thread and the session reaper. Call [`warm_up`]
     /// before reporting ready.
     pub fn start(ckpt: LoadedCheckpoint, config: EngineConfig) -> Result<Self, EngineError> {
-        config.validate().map_err(EngineError::Internal)?;
+        config.validate()?;
         let spec = ckpt.model.spec().clone();
         let history = &spec.config.history;
         let set = history

@@ -275,6 +275,15 @@ async fn hindsight(
         .into_response())
 }
 
+/// Why the HTTP server could not start or stopped serving.
+#[derive(Debug, thiserror::Error)]
+pub enum HttpError {
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Tls(#[from] crate::tls::TlsError),
+}
+
 /// Serves HTTP until `shutdown`, then finishes in-flight requests.
 pub async fn serve(
     engine: Engine,
@@ -282,14 +291,15 @@ pub async fn serve(
     tls_pem: Option<(Vec<u8>, Vec<u8>)>,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), String> {
+) -> Result<(), HttpError> {
     let app = router(engine, keys);
     match tls_pem {
-        None => axum::serve(listener, app)
+        None => Ok(axum::serve(listener, app)
             .with_graceful_shutdown(shutdown)
-            .await
-            .map_err(|e| e.to_string()),
-        Some((cert, key)) => crate::tls::serve_https(app, listener, &cert, &key, shutdown).await,
+            .await?),
+        Some((cert, key)) => {
+            Ok(crate::tls::serve_https(app, listener, &cert, &key, shutdown).await?)
+        }
     }
 }
 

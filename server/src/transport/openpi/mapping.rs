@@ -3,7 +3,7 @@
 //! `[openpi.keys]`, resolved once against the served model.
 
 use super::msgpack::Value;
-use crate::config::{OpenpiConfig, OpenpiKeys};
+use crate::config::{ConfigError, OpenpiConfig, OpenpiKeys};
 use crate::engine::PolicyInfo;
 
 /// The camera keys openpi's example clients send, per preset.
@@ -49,20 +49,24 @@ impl KeyMap {
     /// model's remaining cameras in order; keys a model has no camera for
     /// are ignored. No preset and no explicit map: each model camera is
     /// read from the key of its own name.
-    pub fn resolve(config: &OpenpiConfig, info: &PolicyInfo) -> Result<Self, String> {
+    pub fn resolve(config: &OpenpiConfig, info: &PolicyInfo) -> Result<Self, ConfigError> {
         let model = &info.cameras;
         let mut pairs: Vec<(String, String)> = Vec::new();
         if !config.cameras.is_empty() {
             for (key, cam) in &config.cameras {
                 if !model.contains(cam) {
-                    return Err(format!(
-                        "openpi.cameras.{key:?} = {cam:?}: the model's cameras are {model:?}"
-                    ));
+                    return Err(ConfigError::UnknownCamera {
+                        key: key.clone(),
+                        camera: cam.clone(),
+                        cameras: model.clone(),
+                    });
                 }
                 if let Some((other, _)) = pairs.iter().find(|(_, c)| c == cam) {
-                    return Err(format!(
-                        "openpi.cameras: {other:?} and {key:?} both map to camera {cam:?}"
-                    ));
+                    return Err(ConfigError::SharedCamera {
+                        first: other.clone(),
+                        second: key.clone(),
+                        camera: cam.clone(),
+                    });
                 }
                 pairs.push((key.clone(), cam.clone()));
             }
@@ -234,6 +238,7 @@ mod tests {
         assert_eq!(m.state, "joints");
         c.cameras.insert("x".into(), "nope".into());
         let e = KeyMap::resolve(&c, &info(&["image", "wrist_image"])).unwrap_err();
+        let e = e.to_string();
         assert!(e.contains("nope") && e.contains("openpi.cameras"), "{e}");
         let m = KeyMap::resolve(&cfg(""), &info(&["a", "b"])).unwrap();
         assert_eq!(pairs(&m), [("a", "a"), ("b", "b")]);

@@ -20,7 +20,7 @@ pub use connection::ERROR_REASON;
 pub use mapping::KeyMap;
 
 use super::auth::ApiKeys;
-use crate::config::OpenpiConfig;
+use crate::config::{ConfigError, OpenpiConfig};
 use crate::engine::{Engine, Transport};
 use crate::temporal::SparseMapping;
 use axum::extract::ws::{rejection::WebSocketUpgradeRejection, WebSocketUpgrade};
@@ -50,20 +50,31 @@ struct Server {
     live: Arc<Semaphore>,
 }
 
+/// Why the openpi server could not start or stopped serving.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenpiError {
+    /// `[openpi]` does not fit the served model.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
 pub async fn serve(
     engine: Engine,
     keys: ApiKeys,
     config: OpenpiConfig,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), String> {
+) -> Result<(), OpenpiError> {
     let info = engine.info();
     let map = KeyMap::resolve(&config, info)?;
     if config.steps_per_request > info.chunk_length {
-        return Err(format!(
-            "openpi.steps_per_request = {} exceeds the model's chunk length {}",
-            config.steps_per_request, info.chunk_length
-        ));
+        return Err(ConfigError::StepsPerRequest {
+            steps: config.steps_per_request,
+            chunk: info.chunk_length,
+        }
+        .into());
     }
     tracing::info!(
         preset = %config.preset,
@@ -116,8 +127,7 @@ pub async fn serve(
     .with_graceful_shutdown(async move {
         let _ = stopped.wait_for(|s| *s).await;
     })
-    .await
-    .map_err(|e| e.to_string())?;
+    .await?;
     // Connections finish their in-flight request, then close with 1001.
     let _ = server.live.acquire_many(MAX_CONNECTIONS).await;
     Ok(())

@@ -20,6 +20,13 @@ pub enum ZenohError {
         key: String,
         message: String,
     },
+    /// Zenoh dropped the callbacks feeding the dispatcher.
+    #[error("the zenoh inbox closed: {0}")]
+    InboxClosed(String),
+    #[error("a zenoh task panicked: {0}")]
+    Panicked(#[from] tokio::task::JoinError),
+    #[error("cannot close the zenoh session: {0}")]
+    Close(String),
 }
 
 /// Why one observation or query was refused.

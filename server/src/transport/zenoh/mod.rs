@@ -53,7 +53,7 @@ pub struct ZenohHandle {
     /// Closed when the last task holding `Shared` is gone.
     drained: mpsc::Receiver<()>,
     stop: watch::Sender<bool>,
-    tasks: JoinSet<Result<(), String>>,
+    tasks: JoinSet<Result<(), ZenohError>>,
 }
 
 /// Opens the zenoh session and declares the subscriber and queryables.
@@ -61,8 +61,8 @@ pub async fn start(
     engine: Engine,
     keys: ApiKeys,
     config: ZenohConfig,
-) -> Result<ZenohHandle, String> {
-    open(engine, keys, &config).await.map_err(|e| e.to_string())
+) -> Result<ZenohHandle, ZenohError> {
+    open(engine, keys, &config).await
 }
 
 async fn open(engine: Engine, keys: ApiKeys, c: &ZenohConfig) -> Result<ZenohHandle, ZenohError> {
@@ -158,7 +158,7 @@ impl ZenohHandle {
     pub async fn run(
         mut self,
         shutdown: impl Future<Output = ()> + Send + 'static,
-    ) -> Result<(), String> {
+    ) -> Result<(), ZenohError> {
         let failed = tokio::select! {
             _ = shutdown => None,
             Some(r) = self.tasks.join_next() => Some(r),
@@ -173,10 +173,14 @@ impl ZenohHandle {
         {
             tracing::warn!("zenoh: chunks still pending after {DRAIN_TIMEOUT:?}; closing anyway");
         }
-        let closed = self.session.close().await.map_err(|e| e.to_string());
+        let closed = self
+            .session
+            .close()
+            .await
+            .map_err(|e| ZenohError::Close(e.to_string()));
         match failed {
             Some(Ok(Err(e))) => Err(e),
-            Some(Err(e)) => Err(format!("a zenoh task panicked: {e}")),
+            Some(Err(e)) => Err(e.into()),
             _ => closed,
         }
     }

@@ -13,7 +13,7 @@
 //! dropped with a `resource_exhausted` error instead.
 
 use super::codec;
-use super::error::RequestError;
+use super::error::{RequestError, ZenohError};
 use super::keys::Op;
 use super::queries::{self, Kind};
 use super::shared::Shared;
@@ -175,7 +175,7 @@ pub async fn dispatch(
     inbox: FifoChannelHandler<Event>,
     declared: Declared,
     mut stop: watch::Receiver<bool>,
-) -> Result<(), String> {
+) -> Result<(), ZenohError> {
     let result = loop {
         let event = tokio::select! {
             _ = stop.wait_for(|s| *s) => break Ok(()),
@@ -184,7 +184,7 @@ pub async fn dispatch(
         match event {
             Ok(Event::Obs(sample)) => on_sample(&shared, sample).await,
             Ok(Event::Query(kind, query)) => on_query(&shared, kind, query),
-            Err(e) => break Err(format!("the zenoh inbox closed: {e}")),
+            Err(e) => break Err(ZenohError::InboxClosed(e.to_string())),
         }
     };
     let key = declared.subscriber.key_expr().to_string();
@@ -344,7 +344,7 @@ async fn ingest(
 /// load when a few chunks are published back to back; a robot waiting for
 /// that chunk would stall.) A consumer that stops reading altogether makes
 /// Zenoh close its link after `wait_before_close` (5 s by default).
-async fn declare(shared: &Shared, key: String) -> Result<Publisher<'static>, String> {
+async fn declare(shared: &Shared, key: String) -> Result<Publisher<'static>, ZenohError> {
     shared
         .session
         .declare_publisher(key.clone())
@@ -352,7 +352,7 @@ async fn declare(shared: &Shared, key: String) -> Result<Publisher<'static>, Str
         .priority(Priority::InteractiveHigh)
         .express(true)
         .await
-        .map_err(|e| format!("cannot declare a publisher on {key}: {e}"))
+        .map_err(|e| super::declare_error("publisher", key, e))
 }
 
 async fn publish(shared: Arc<Shared>, session: String, mut rx: mpsc::Receiver<Outgoing>) {
