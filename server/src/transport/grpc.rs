@@ -13,17 +13,19 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-/// Maps an engine error to its gRPC status, message unchanged.
-pub fn status(e: &EngineError) -> Status {
-    let code = match e.code() {
-        ErrorCode::InvalidArgument => Code::InvalidArgument,
-        ErrorCode::NotFound => Code::NotFound,
-        ErrorCode::FailedPrecondition => Code::FailedPrecondition,
-        ErrorCode::ResourceExhausted => Code::ResourceExhausted,
-        ErrorCode::Unavailable => Code::Unavailable,
-        ErrorCode::Internal => Code::Internal,
-    };
-    Status::new(code, e.to_string())
+/// An engine error as its gRPC status, message unchanged; handlers use `?`.
+impl From<EngineError> for Status {
+    fn from(e: EngineError) -> Self {
+        let code = match e.code() {
+            ErrorCode::InvalidArgument => Code::InvalidArgument,
+            ErrorCode::NotFound => Code::NotFound,
+            ErrorCode::FailedPrecondition => Code::FailedPrecondition,
+            ErrorCode::ResourceExhausted => Code::ResourceExhausted,
+            ErrorCode::Unavailable => Code::Unavailable,
+            ErrorCode::Internal => Code::Internal,
+        };
+        Status::new(code, e.to_string())
+    }
 }
 
 pub struct PolicyService {
@@ -125,7 +127,7 @@ impl Policy for PolicyService {
             .open_session(proto::open_session(req.into_inner(), client, None))
             .await;
         self.record(started, &r);
-        let opened = r.map_err(|e| status(&e))?;
+        let opened = r?;
         let info = proto::session_info(&opened.info, opened.execute_steps);
         Ok(Response::new(pb::OpenSessionResponse {
             session_id: opened.session_id,
@@ -148,8 +150,7 @@ impl Policy for PolicyService {
             Err(e) => Err(e),
         };
         self.record(started, &r);
-        r.map(|c| Response::new(proto::chunk(c)))
-            .map_err(|e| status(&e))
+        Ok(Response::new(proto::chunk(r?)))
     }
 
     type StreamStream = ReceiverStream<Result<pb::ActionChunk, Status>>;
@@ -182,7 +183,7 @@ impl Policy for PolicyService {
                                 Some(e.code()),
                                 Some(arrived.elapsed()),
                             );
-                            Err(status(&e))
+                            Err(e.into())
                         }
                     },
                     StreamItem::Fail(s) => Err(s),
@@ -237,7 +238,7 @@ impl Policy for PolicyService {
                         engine
                             .metrics()
                             .record_request(Transport::grpc, Some(e.code()), None);
-                        StreamItem::Fail(status(&e))
+                        StreamItem::Fail(e.into())
                     }
                 };
                 let failed = matches!(item, StreamItem::Fail(_));
@@ -262,8 +263,8 @@ impl Policy for PolicyService {
             .reset_session(&req.into_inner().session_id)
             .await;
         self.record(started, &r);
-        r.map(|()| Response::new(pb::ResetSessionResponse {}))
-            .map_err(|e| status(&e))
+        r?;
+        Ok(Response::new(pb::ResetSessionResponse {}))
     }
 
     async fn close_session(
@@ -274,8 +275,8 @@ impl Policy for PolicyService {
         self.client(&req)?;
         let r = self.engine.close_session(&req.into_inner().session_id);
         self.record(started, &r);
-        r.map(|()| Response::new(pb::CloseSessionResponse {}))
-            .map_err(|e| status(&e))
+        r?;
+        Ok(Response::new(pb::CloseSessionResponse {}))
     }
 }
 
