@@ -183,6 +183,7 @@ pub fn frame_to_observation(frame: &Frame, step: u64, prompt: Option<String>) ->
             .collect(),
         state: frame.state.clone(),
         prompt,
+        rtc_delay: None,
     }
 }
 

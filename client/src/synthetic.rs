@@ -81,5 +81,6 @@ pub fn observation(
             .map(|d| ((step as f32) * 0.05 + d as f32).sin())
             .collect(),
         prompt: None,
+        rtc_delay: None,
     }
 }

@@ -81,6 +81,62 @@ async fn streamed_episode_gets_chunks_exactly_at_aligned_steps() {
     server.stop().await;
 }
 
+/// Real-time chunking over the wire: a session turns it on at open, sends
+/// its delay with each observation, and every chunk after the first says
+/// what steered it; a bad schedule name is refused naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_with_rtc_gets_chunks_that_say_what_steered_them() {
+    let server = TestServer::tiny("fibvla").await;
+    let mut c = client(&server.grpc_url).await;
+    let rtc = |schedule: &str| pb::RtcOptions {
+        enabled: Some(true),
+        schedule: Some(schedule.into()),
+        ..Default::default()
+    };
+    let s = c
+        .open_session(pb::OpenSessionRequest {
+            seed: Some(1),
+            control_hz: Some(30.0),
+            rtc: Some(rtc("exp")),
+            ..Default::default()
+        })
+        .await
+        .expect("open with rtc");
+    // One request at a time: the leftover is the last chunk the server
+    // has finished.
+    let mut reports = Vec::new();
+    for step in [0u64, 3, 6] {
+        let mut obs = obs_for(&s, step);
+        obs.rtc_delay = Some(2);
+        let chunk = c.infer(obs).await.expect("infer");
+        reports.push((chunk.start_step, chunk.rtc));
+    }
+    assert_eq!(
+        reports[0],
+        (0, None),
+        "nothing to steer the first chunk towards"
+    );
+    for (start, r) in &reports[1..] {
+        let r = r.expect("a guided chunk");
+        assert_eq!((r.inference_delay, r.first_fresh_step), (2, start + 2));
+        assert_eq!(
+            r.leftover_steps as u64,
+            50 - 3,
+            "the previous chunk from this step on"
+        );
+    }
+    let err = c
+        .open_session(pb::OpenSessionRequest {
+            rtc: Some(rtc("cubic")),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(Code::InvalidArgument));
+    assert!(err.to_string().contains("rtc.schedule"), "{err}");
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unary_inference_and_session_lifecycle() {
     let server = TestServer::tiny("fibvla").await;

@@ -114,6 +114,7 @@ impl Episode<'_> {
                     images: self.dumped_images(dump, i),
                     state: f32s(&read_json(&dump.join(format!("{i}_state.json")))),
                     prompt: Some(self.prompt).filter(|p| !p.is_empty()).map(Into::into),
+                    rtc_delay: None,
                 })
                 .await
                 .expect("reference inference");

@@ -77,10 +77,11 @@ pub(crate) fn observation(
             .map(|d| ((step as f32) * 0.1 + d as f32).sin())
             .collect(),
         prompt: None,
+        rtc_delay: None,
     }
 }
 
-async fn open(e: &Engine) -> String {
+pub(crate) async fn open(e: &Engine) -> String {
     e.open_session(OpenSession {
         instruction: "touch the place that was marked".into(),
         seed: Some(11),

@@ -5,12 +5,15 @@
 
 pub mod error;
 pub mod metrics;
+pub mod rtc;
 pub mod session;
 pub mod types;
 pub mod worker;
 
 #[cfg(test)]
 pub(crate) mod cache_tests;
+#[cfg(test)]
+mod rtc_tests;
 
 pub use error::{EngineError, ErrorCode};
 pub use metrics::{Metrics, Transport};
@@ -22,6 +25,7 @@ use crate::model::normalize::Normalizer;
 use crate::model::relative::to_absolute as relative_to_absolute;
 use crate::model::{LoadedCheckpoint, PreparedRow, SlotInput};
 use crate::temporal::Schedule;
+use rtc::{RtcConfig, RtcReport, SentChunk, SessionRtc};
 use session::{FrameTokens, PreparedRequest, Session, SessionContext, TokenSlot, WriteBack};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -50,6 +54,8 @@ pub struct EngineConfig {
     /// L when neither the session nor the checkpoint sets it.
     pub execute_steps: Option<u32>,
     pub max_prompt_bytes: usize,
+    /// Real-time chunking (`[engine.rtc]`), per session when enabled.
+    pub rtc: RtcConfig,
 }
 
 impl Default for EngineConfig {
@@ -65,6 +71,7 @@ impl Default for EngineConfig {
             max_step_gap: 10_000,
             execute_steps: None,
             max_prompt_bytes: 4096,
+            rtc: RtcConfig::default(),
         }
     }
 }
@@ -88,7 +95,7 @@ impl EngineConfig {
                 "engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0",
             ));
         }
-        Ok(())
+        self.rtc.validate().map_err(ConfigError::Rtc)
     }
 }
 
@@ -121,6 +128,15 @@ struct SessionSlot {
     /// one observation, which orders a session's observations.
     handle: Arc<tokio::sync::Mutex<Session>>,
     write_back: Arc<WriteBack>,
+    /// The session's real-time chunking, `None` when off.
+    rtc: Option<Arc<SessionRtc>>,
+}
+
+/// What a request needs of its session's slot, taken under the map's lock.
+struct SlotHandles {
+    session: Arc<tokio::sync::Mutex<Session>>,
+    write_back: Arc<WriteBack>,
+    rtc: Option<Arc<SessionRtc>>,
 }
 
 /// Cheap to clone: all clones share one engine.
@@ -150,6 +166,10 @@ struct TicketMeta {
     cache_tokens: Vec<TokenSlot>,
     episode: u64,
     action_origin: Option<Vec<f32>>,
+    /// Whether the session keeps its chunks for real-time chunking, and
+    /// what guided this one.
+    rtc_on: bool,
+    rtc: Option<RtcReport>,
 }
 
 impl ChunkTicket {
@@ -199,6 +219,15 @@ impl ChunkTicket {
         };
         inner.metrics.record_chunk(&timing, &m.cache, m.aligned);
         self.write_back.set_last_timing(timing.clone());
+        if m.rtc_on {
+            let sent = SentChunk {
+                episode: m.episode,
+                start: m.step,
+                action_dim,
+                actions: actions.clone(),
+            };
+            self.write_back.set_last_chunk(sent, timing.total_ms);
+        }
         Ok(Chunk {
             session_id: m.session_id,
             start_step: m.step,
@@ -210,6 +239,7 @@ impl ChunkTicket {
             aligned: m.aligned,
             cache: m.cache,
             next_step: m.next_step,
+            rtc: m.rtc,
         })
     }
 }
@@ -350,6 +380,7 @@ impl Engine {
         self.submit(Job {
             row,
             cache_tokens: Vec::new(),
+            leftover: None,
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
@@ -405,6 +436,13 @@ impl Engine {
             None => self.new_id(),
         };
         let session = Session::new(id.clone(), &open, &self.inner.ctx)?;
+        let rtc = self
+            .inner
+            .config
+            .rtc
+            .for_session(&open.rtc, open.control_hz)
+            .map_err(|e| EngineError::invalid("rtc", e))?
+            .map(Arc::new);
         let execute_steps = session.execute_steps();
         let mut sessions = self.sessions();
         if sessions.contains_key(&id) {
@@ -434,6 +472,7 @@ impl Engine {
                 client: open.client.clone(),
                 write_back: session.write_back(),
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
+                rtc,
             },
         );
         self.inner.metrics.sessions.set(sessions.len() as i64);
@@ -451,14 +490,15 @@ impl Engine {
             .ok_or_else(|| EngineError::unknown_session(id))
     }
 
-    /// The session's lock and, beside it, its write-back.
-    fn session_slot(
-        &self,
-        id: &str,
-    ) -> Result<(Arc<tokio::sync::Mutex<Session>>, Arc<WriteBack>), EngineError> {
+    /// The session's lock and, beside it, its write-back and RTC settings.
+    fn session_slot(&self, id: &str) -> Result<SlotHandles, EngineError> {
         self.sessions()
             .get(id)
-            .map(|s| (s.handle.clone(), s.write_back.clone()))
+            .map(|s| SlotHandles {
+                session: s.handle.clone(),
+                write_back: s.write_back.clone(),
+                rtc: s.rtc.clone(),
+            })
             .ok_or_else(|| EngineError::unknown_session(id))
     }
 
@@ -475,8 +515,9 @@ impl Engine {
     ) -> Result<Option<ChunkTicket>, EngineError> {
         self.check_open()?;
         let arrived = Instant::now();
-        let (handle, write_back) = self.session_slot(&obs.session_id)?;
-        let guard = handle.lock_owned().await;
+        let slot = self.session_slot(&obs.session_id)?;
+        let rtc_delay = obs.rtc_delay;
+        let guard = slot.session.clone().lock_owned().await;
         let force = when == ChunkWhen::Always;
         let ctx = self.inner.ctx.clone();
         // Decoding, CTE and the like run on the blocking pool, never on a
@@ -492,20 +533,56 @@ impl Engine {
         let Some(req) = result? else { return Ok(None) };
         let session_id = guard.id.clone();
         drop(guard);
-        self.enqueue(req, session_id, write_back, arrived).map(Some)
+        self.enqueue(req, session_id, slot, rtc_delay, arrived)
+            .map(Some)
+    }
+
+    /// What is left of the session's last chunk at this request's step, in
+    /// model space, and what the chunk will report of it.
+    fn rtc_leftover(
+        &self,
+        req: &PreparedRequest,
+        write_back: &WriteBack,
+        rtc: &SessionRtc,
+        requested_delay: Option<u32>,
+    ) -> Option<(crate::model::rtc::Leftover, RtcReport)> {
+        write_back.with_last_chunk(|sent, latencies| {
+            let delay = rtc.delay(requested_delay, latencies);
+            let left = sent?.leftover(
+                req.step,
+                req.episode,
+                req.action_origin.as_deref(),
+                &self.inner.action_normalizer.action,
+                delay,
+                rtc.params,
+            )?;
+            let report = RtcReport {
+                inference_delay: delay as u32,
+                first_fresh_step: req.step + delay as u64,
+                leftover_steps: left.steps as u32,
+            };
+            Some((left, report))
+        })
     }
 
     fn enqueue(
         &self,
         req: PreparedRequest,
         session_id: String,
-        write_back: Arc<WriteBack>,
+        slot: SlotHandles,
+        rtc_delay: Option<u32>,
         arrived: Instant,
     ) -> Result<ChunkTicket, EngineError> {
+        let guided = slot
+            .rtc
+            .as_deref()
+            .and_then(|rtc| self.rtc_leftover(&req, &slot.write_back, rtc, rtc_delay));
+        let (leftover, rtc_report) = guided.unzip();
         let (tx, rx) = oneshot::channel();
         self.submit(Job {
             row: req.row,
             cache_tokens: req.cache_tokens.iter().map(|t| t.slot).collect(),
+            leftover,
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
@@ -513,7 +590,7 @@ impl Engine {
         Ok(ChunkTicket {
             rx,
             engine: self.clone(),
-            write_back,
+            write_back: slot.write_back,
             meta: TicketMeta {
                 session_id,
                 step: req.step,
@@ -526,6 +603,8 @@ impl Engine {
                 cache_tokens: req.cache_tokens,
                 episode: req.episode,
                 action_origin: req.action_origin,
+                rtc_on: slot.rtc.is_some(),
+                rtc: rtc_report,
             },
         })
     }

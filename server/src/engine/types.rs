@@ -24,6 +24,9 @@ pub struct Observation {
     /// Unnormalised proprioceptive state.
     pub state: Vec<f32>,
     pub prompt: Option<String>,
+    /// Real-time chunking: the steps this chunk will arrive late, as the
+    /// client measures it (else the server estimates it).
+    pub rtc_delay: Option<u32>,
 }
 
 /// When an observation is answered with a chunk.
@@ -48,6 +51,9 @@ pub struct OpenSession {
     /// A client-chosen id (Zenoh key expressions, openpi connections);
     /// the engine makes one when absent.
     pub session_id: Option<String>,
+    /// The client's control rate, for the real-time chunking delay.
+    pub control_hz: Option<f32>,
+    pub rtc: super::rtc::RtcOverrides,
 }
 
 /// What the served model expects and how chunks are scheduled.
@@ -106,6 +112,8 @@ pub struct Chunk {
     pub aligned: bool,
     pub cache: CacheReport,
     pub next_step: u64,
+    /// Set when real-time chunking steered the chunk.
+    pub rtc: Option<super::rtc::RtcReport>,
 }
 
 /// What `open_session` returns.

@@ -5,6 +5,7 @@
 
 use super::error::EngineError;
 use super::metrics::Metrics;
+use crate::model::rtc::Leftover;
 use crate::model::{ModelTiming, Pi0Model, PreparedRow, SlotInput};
 use candle_core::Tensor;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -65,6 +66,8 @@ pub struct Job {
     /// Slots whose tokens should be computed one image at a time and
     /// returned (frame stacking caches them per frame).
     pub cache_tokens: Vec<usize>,
+    /// Real-time chunking: what is left of the session's previous chunk.
+    pub leftover: Option<Leftover>,
     pub enqueued: Instant,
     pub span: tracing::Span,
     pub reply: oneshot::Sender<JobResult>,
@@ -238,7 +241,8 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
     }
     let cached_vision_ms = vision_start.elapsed().as_secs_f64() * 1e3;
     let rows: Vec<PreparedRow> = batch.iter().map(|j| j.row.clone()).collect();
-    let (actions, mut timing) = model.sample_actions(&rows, None)?;
+    let leftovers: Vec<Option<&Leftover>> = batch.iter().map(|j| j.leftover.as_ref()).collect();
+    let (actions, mut timing) = model.sample_actions_rtc(&rows, &leftovers, None)?;
     timing.vision_ms += cached_vision_ms;
     let actions = actions.flatten_from(1).and_then(|a| a.to_vec2::<f32>())?;
     let n = batch.len();

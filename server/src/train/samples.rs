@@ -78,6 +78,7 @@ pub fn replay(
         seed: Some(index as u64),
         client: "trainer".into(),
         session_id: Some(id.clone()),
+        ..OpenSession::default()
     };
     let session_error = |step: usize, e: crate::engine::EngineError| TrainError::Replay {
         episode: index,
@@ -106,6 +107,7 @@ pub fn replay(
             images,
             state: episode.states[t].clone(),
             prompt: None,
+            rtc_delay: None,
         };
         let request = session
             .ingest(obs, ctx, true)

@@ -122,10 +122,10 @@ impl Policy for PolicyService {
     ) -> Result<Response<pb::OpenSessionResponse>, Status> {
         let started = Instant::now();
         let client = self.client(&req)?;
-        let r = self
-            .engine
-            .open_session(proto::open_session(req.into_inner(), client, None))
-            .await;
+        let r = match proto::open_session(req.into_inner(), client, None) {
+            Ok(open) => self.engine.open_session(open).await,
+            Err(e) => Err(e),
+        };
         self.record(started, &r);
         let opened = r?;
         let info = proto::session_info(&opened.info, opened.execute_steps);

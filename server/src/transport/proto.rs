@@ -37,6 +37,7 @@ pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineErro
         images,
         state: o.state,
         prompt: o.prompt,
+        rtc_delay: o.rtc_delay,
     })
 }
 
@@ -72,15 +73,35 @@ pub fn open_session(
     r: pb::OpenSessionRequest,
     client: String,
     session_id: Option<String>,
-) -> engine::OpenSession {
-    engine::OpenSession {
+) -> Result<engine::OpenSession, EngineError> {
+    let rtc = r.rtc.unwrap_or_default();
+    let schedule = rtc
+        .schedule
+        .as_deref()
+        .map(|s| {
+            serde_json::from_value(serde_json::Value::String(s.to_string())).map_err(|_| {
+                EngineError::invalid(
+                    "rtc.schedule",
+                    format!("{s:?} is not one of zeros, ones, linear, exp"),
+                )
+            })
+        })
+        .transpose()?;
+    Ok(engine::OpenSession {
         instruction: r.instruction,
         cameras: r.cameras,
         execute_steps: r.execute_steps,
         seed: r.seed,
         client,
         session_id,
-    }
+        control_hz: r.control_hz,
+        rtc: engine::rtc::RtcOverrides {
+            enabled: rtc.enabled,
+            schedule,
+            max_guidance_weight: rtc.max_guidance_weight,
+            execution_horizon: rtc.execution_horizon.map(|e| e as usize),
+        },
+    })
 }
 
 pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
@@ -108,6 +129,11 @@ pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
             pairs_computed: c.cache.pairs_computed,
         }),
         next_step: c.next_step,
+        rtc: c.rtc.map(|r| pb::RtcReport {
+            inference_delay: r.inference_delay,
+            first_fresh_step: r.first_fresh_step,
+            leftover_steps: r.leftover_steps,
+        }),
     }
 }
 

@@ -78,6 +78,7 @@ pub fn open_request(cfg: &PiperConfig) -> pb::OpenSessionRequest {
         cameras: cfg.cameras.iter().map(|c| c.name.clone()).collect(),
         execute_steps: cfg.bridge.execute_steps,
         seed: cfg.bridge.seed,
+        ..pb::OpenSessionRequest::default()
     }
 }
 

@@ -479,6 +479,7 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
             images,
             state,
             prompt: None,
+            rtc_delay: None,
         };
         if self.link.send(obs).map_err(BridgeError::Policy)? {
             self.n.observations_sent += 1;

@@ -44,6 +44,7 @@ fn observation(step: u64) -> Observation {
         }],
         state: vec![0.5, step as f32],
         prompt: None,
+        rtc_delay: None,
     }
 }
 

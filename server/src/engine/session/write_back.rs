@@ -6,9 +6,14 @@
 //! that lock while it decodes), and no timing is lost to a busy session.
 //! The session applies the tokens at its next ingest.
 
+use crate::engine::rtc::SentChunk;
 use crate::engine::types::Timing;
 use candle_core::Tensor;
+use std::collections::VecDeque;
 use std::sync::{Mutex, MutexGuard};
+
+/// Latencies kept for the real-time chunking delay estimate.
+const LATENCY_WINDOW: usize = 32;
 
 /// Image tokens of one stacked frame, computed on the model thread.
 pub struct FrameTokens {
@@ -23,6 +28,10 @@ pub struct FrameTokens {
 struct Pending {
     tokens: Vec<FrameTokens>,
     last_timing: Option<Timing>,
+    /// Only with real-time chunking on: the last chunk sent and the
+    /// latencies of the recent ones (ms).
+    last_chunk: Option<SentChunk>,
+    latencies_ms: VecDeque<f64>,
 }
 
 /// A std lock: held only to push or take, never across an await.
@@ -44,6 +53,24 @@ impl WriteBack {
 
     pub fn last_timing(&self) -> Option<Timing> {
         self.lock().last_timing.clone()
+    }
+
+    /// Keeps a chunk as sent, and its latency, for the next request's
+    /// real-time chunking.
+    pub fn set_last_chunk(&self, chunk: SentChunk, latency_ms: f64) {
+        let mut p = self.lock();
+        p.last_chunk = Some(chunk);
+        if p.latencies_ms.len() == LATENCY_WINDOW {
+            p.latencies_ms.pop_front();
+        }
+        p.latencies_ms.push_back(latency_ms);
+    }
+
+    /// Runs `f` on the last chunk sent and the recent latencies.
+    pub fn with_last_chunk<T>(&self, f: impl FnOnce(Option<&SentChunk>, &[f64]) -> T) -> T {
+        let mut p = self.lock();
+        let p = &mut *p;
+        f(p.last_chunk.as_ref(), p.latencies_ms.make_contiguous())
     }
 
     pub(super) fn take_tokens(&self) -> Vec<FrameTokens> {

@@ -92,6 +92,7 @@ impl ConnSession {
             images: parsed.images,
             state: parsed.state,
             prompt: parsed.prompt,
+            rtc_delay: None,
         };
         let started = Instant::now();
         let chunk = match s.engine.infer(obs.clone()).await {
@@ -132,6 +133,7 @@ impl ConnSession {
             seed: None,
             client: self.client.clone(),
             session_id: Some(self.id.clone()),
+            ..OpenSession::default()
         };
         s.engine.open_session(open.clone()).await?;
         self.opened = Some(open);

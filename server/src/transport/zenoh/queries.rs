@@ -111,7 +111,8 @@ async fn answer(shared: &Shared, kind: Kind, query: &Query) -> Result<Answer, Re
                 "fibvla.v1.OpenSessionRequest",
             )
             .map_err(|e| (e, session))?;
-            let open = proto::open_session(req, client, Some(session.to_string()));
+            let open =
+                proto::open_session(req, client, Some(session.to_string())).map_err(failed)?;
             let opened = engine.open_session(open).await.map_err(failed)?;
             let resp = pb::OpenSessionResponse {
                 info: Some(proto::session_info(&opened.info, opened.execute_steps)),
