@@ -182,6 +182,7 @@ fn open_request(seed: u64) -> pb::OpenSessionRequest {
         cameras: vec![],
         execute_steps: Some(1),
         seed: Some(seed),
+        ..Default::default()
     }
 }
 
@@ -310,6 +311,7 @@ impl Client {
                 .collect(),
             state: p.state.clone(),
             prompt: None,
+            rtc_delay: None,
         };
         match self {
             Self::Grpc {

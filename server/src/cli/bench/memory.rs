@@ -215,6 +215,7 @@ async fn feed(
                     .collect(),
                 state: vec![0.1; info.state_dim as usize],
                 prompt: None,
+                rtc_delay: None,
             };
             async move {
                 if let Some(ticket) = engine.observe(obs, ChunkWhen::Due).await? {
