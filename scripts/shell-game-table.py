@@ -18,7 +18,8 @@ def pct(rate, ci=None):
 
 rows = []
 variants = [("fibvla-64-curriculum", "FibVLA at 64 px, DART + pushes, then pushes without DART (the default model; controls: not yet)"),
-            ("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds (controls: not yet)"),
+            ("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds"),
+            ("pi0-curriculum", "pi0 (no history), the same stages and steps as `fibvla-curriculum`"),
             ("fibvla-64", "FibVLA at 64 px, DART + pushes, from scratch (controls: not yet)"),
             ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),
