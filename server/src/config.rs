@@ -62,7 +62,7 @@ pub enum ConfigError {
     Bound(&'static str),
     /// `[engine.rtc]`, from its own check (which names the key).
     #[error("{0}")]
-    Rtc(String),
+    Rtc(crate::engine::rtc::RtcSettingError),
     #[error("openpi.cameras.{key:?} = {camera:?}: the model's cameras are {cameras:?}")]
     UnknownCamera {
         key: String,

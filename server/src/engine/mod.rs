@@ -25,7 +25,7 @@ use crate::model::normalize::Normalizer;
 use crate::model::relative::to_absolute as relative_to_absolute;
 use crate::model::{LoadedCheckpoint, PreparedRow, SlotInput};
 use crate::temporal::Schedule;
-use rtc::{RtcConfig, RtcReport, SentChunk, SessionRtc};
+use rtc::{RtcConfig, RtcReport, SessionRtc};
 use session::{FrameTokens, PreparedRequest, Session, SessionContext, TokenSlot, WriteBack};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -220,13 +220,13 @@ impl ChunkTicket {
         inner.metrics.record_chunk(&timing, &m.cache, m.aligned);
         self.write_back.set_last_timing(timing.clone());
         if m.rtc_on {
-            let sent = SentChunk {
-                episode: m.episode,
-                start: m.step,
+            self.write_back.set_last_chunk(
+                m.episode,
+                m.step,
                 action_dim,
-                actions: actions.clone(),
-            };
-            self.write_back.set_last_chunk(sent, timing.total_ms);
+                &actions,
+                timing.total_ms,
+            );
         }
         Ok(Chunk {
             session_id: m.session_id,
@@ -441,7 +441,7 @@ impl Engine {
             .config
             .rtc
             .for_session(&open.rtc, open.control_hz)
-            .map_err(|e| EngineError::invalid("rtc", e))?
+            .map_err(|e| EngineError::invalid("rtc", e.to_string()))?
             .map(Arc::new);
         let execute_steps = session.execute_steps();
         let mut sessions = self.sessions();

@@ -8,6 +8,19 @@ use crate::model::normalize::Stats;
 use crate::model::relative::to_relative;
 use crate::model::rtc::{Leftover, PrefixSchedule, RtcParams};
 use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A real-time chunking setting out of range, in the server config or a
+/// session's overrides (the key named as the client or operator wrote it).
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum RtcSettingError {
+    #[error("{key} must be finite and > 0, got {value}")]
+    GuidanceWeight { key: &'static str, value: f32 },
+    #[error("engine.rtc.latency_percentile must be within 0..=100, got {0}")]
+    Percentile(f64),
+    #[error("control_hz must be finite and > 0, got {0}")]
+    ControlHz(f32),
+}
 
 /// The `[engine.rtc]` table. Off by default: a synchronous client gains
 /// nothing from it, and chunks stay what they were without it.
@@ -38,14 +51,12 @@ impl Default for RtcConfig {
 }
 
 impl RtcConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        self.params()
-            .validate()
-            .map_err(|e| format!("engine.rtc: {e}"))?;
+    pub fn validate(&self) -> Result<(), RtcSettingError> {
+        check_weight("engine.rtc.max_guidance_weight", self.max_guidance_weight)?;
         if !(self.latency_percentile.is_finite()
             && (0.0..=100.0).contains(&self.latency_percentile))
         {
-            return Err("engine.rtc.latency_percentile must be within 0..=100".into());
+            return Err(RtcSettingError::Percentile(self.latency_percentile));
         }
         Ok(())
     }
@@ -64,7 +75,7 @@ impl RtcConfig {
         &self,
         overrides: &RtcOverrides,
         control_hz: Option<f32>,
-    ) -> Result<Option<SessionRtc>, String> {
+    ) -> Result<Option<SessionRtc>, RtcSettingError> {
         if !overrides.enabled.unwrap_or(self.enabled) {
             return Ok(None);
         }
@@ -78,12 +89,10 @@ impl RtcConfig {
         if let Some(e) = overrides.execution_horizon {
             params.execution_horizon = e;
         }
-        params
-            .validate()
-            .map_err(|e| format!("rtc.max_guidance_weight: {e}"))?;
+        check_weight("rtc.max_guidance_weight", params.max_guidance_weight)?;
         if let Some(hz) = control_hz {
             if !(hz.is_finite() && hz > 0.0) {
-                return Err(format!("control_hz must be finite and > 0, got {hz}"));
+                return Err(RtcSettingError::ControlHz(hz));
             }
         }
         Ok(Some(SessionRtc {
@@ -92,6 +101,17 @@ impl RtcConfig {
             control_hz,
         }))
     }
+}
+
+/// The sampler's own rule for β, reported under the key it came from.
+fn check_weight(key: &'static str, value: f32) -> Result<(), RtcSettingError> {
+    let params = RtcParams {
+        max_guidance_weight: value,
+        ..RtcParams::default()
+    };
+    params
+        .validate()
+        .map_err(|_| RtcSettingError::GuidanceWeight { key, value })
 }
 
 /// What a client may set for its session (`OpenSessionRequest.rtc`).
@@ -277,15 +297,21 @@ mod tests {
         assert!(server
             .for_session(&bad, None)
             .unwrap_err()
+            .to_string()
             .contains("max_guidance_weight"));
         assert!(server
             .for_session(&on, Some(0.0))
             .unwrap_err()
+            .to_string()
             .contains("control_hz"));
         let cfg = RtcConfig {
             latency_percentile: 101.0,
             ..RtcConfig::default()
         };
-        assert!(cfg.validate().unwrap_err().contains("latency_percentile"));
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("latency_percentile"));
     }
 }

@@ -55,11 +55,29 @@ impl WriteBack {
         self.lock().last_timing.clone()
     }
 
-    /// Keeps a chunk as sent, and its latency, for the next request's
-    /// real-time chunking.
-    pub fn set_last_chunk(&self, chunk: SentChunk, latency_ms: f64) {
+    /// Keeps a chunk as sent (copied into the previous chunk's buffer, so
+    /// a streaming session allocates once), and its latency, for the next
+    /// request's real-time chunking.
+    pub fn set_last_chunk(
+        &self,
+        episode: u64,
+        start: u64,
+        action_dim: usize,
+        actions: &[f32],
+        latency_ms: f64,
+    ) {
         let mut p = self.lock();
-        p.last_chunk = Some(chunk);
+        let kept = p.last_chunk.get_or_insert_with(|| SentChunk {
+            episode,
+            start,
+            action_dim,
+            actions: Vec::with_capacity(actions.len()),
+        });
+        kept.episode = episode;
+        kept.start = start;
+        kept.action_dim = action_dim;
+        kept.actions.clear();
+        kept.actions.extend_from_slice(actions);
         if p.latencies_ms.len() == LATENCY_WINDOW {
             p.latencies_ms.pop_front();
         }
