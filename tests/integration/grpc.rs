@@ -17,10 +17,13 @@ pub(crate) async fn client(url: &str) -> PolicyClient {
         .expect("connect")
 }
 
+/// A seeded session that answers every due step: the tests replay
+/// episodes faster than the model and compare every chunk.
 pub(crate) async fn open(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session {
     c.open_session(pb::OpenSessionRequest {
         instruction: instruction.into(),
         seed: Some(1),
+        every_chunk: Some(true),
         ..Default::default()
     })
     .await
@@ -213,6 +216,142 @@ async fn concurrent_sessions_stay_independent() {
         d < 1e-4,
         "session A's chunks changed by {d} while B streamed"
     );
+    server.stop().await;
+}
+
+/// A server whose model answers no sooner than `latency_ms`, with a small
+/// queue: the pace of a GPU-size model on a robot, with the tiny one.
+async fn slow_server(latency_ms: f64, queue_capacity: usize, max_batch: usize) -> TestServer {
+    let mut config = fibvla_tests::test_config(&fibvla_tests::checkpoint(
+        &fibvla_tests::CkptSpec::tiny("fibvla"),
+    ));
+    config.engine.inject_latency_ms = latency_ms;
+    config.engine.queue_capacity = queue_capacity;
+    config.engine.max_batch = max_batch;
+    TestServer::start(config).await
+}
+
+/// A session as a robot opens it: a newer due observation replaces a
+/// waiting request.
+async fn open_newest_wins(c: &mut PolicyClient, instruction: &str) -> fibvla_client::Session {
+    c.open_session(pb::OpenSessionRequest {
+        instruction: instruction.into(),
+        seed: Some(1),
+        ..Default::default()
+    })
+    .await
+    .expect("open session")
+}
+
+/// Sixteen streams that each send 50 observations without waiting for a
+/// chunk, to a model slower than their pace and a queue of 8: every stream
+/// ends cleanly, each due step is either answered or listed as superseded
+/// by a later chunk, the last due step is always answered, and the
+/// sessions' counts add up to the server's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sixteen_streams_flooding_at_full_speed_all_finish_newest_wins() {
+    let server = slow_server(30.0, 8, 8).await;
+    let mut tasks = Vec::new();
+    for i in 0..16 {
+        let url = server.grpc_url.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut c = client(&url).await;
+            let s = open_newest_wins(&mut c, &format!("flood {i}")).await;
+            let (tx, mut rx) = c.stream().await.unwrap();
+            for step in 0..50 {
+                tx.send(obs_for(&s, step)).await.unwrap();
+            }
+            drop(tx);
+            let mut chunks = Vec::new();
+            while let Some(chunk) = rx
+                .next()
+                .await
+                .unwrap_or_else(|e| panic!("stream {i}: {e}"))
+            {
+                chunks.push(chunk);
+            }
+            (s.id, chunks)
+        }));
+    }
+    let due: Vec<u64> = (0..50).step_by(3).collect();
+    let mut superseded_total = 0;
+    for task in tasks {
+        let (id, chunks) = task.await.unwrap();
+        let starts: Vec<u64> = chunks.iter().map(|c| c.start_step).collect();
+        assert!(
+            starts.windows(2).all(|w| w[0] < w[1]),
+            "{id}: out of order {starts:?}"
+        );
+        assert_eq!(
+            starts.last(),
+            Some(&48),
+            "{id}: the newest due step is answered"
+        );
+        let mut accounted: Vec<u64> = chunks
+            .iter()
+            .flat_map(|c| c.superseded_steps.iter().copied().chain([c.start_step]))
+            .collect();
+        accounted.sort_unstable();
+        assert_eq!(
+            accounted, due,
+            "{id}: every due step answered or superseded, once"
+        );
+        for c in &chunks {
+            assert!(
+                c.superseded_steps.iter().all(|&s| s < c.start_step),
+                "{id}: {c:?}"
+            );
+        }
+        let superseded = (accounted.len() - starts.len()) as u64;
+        let summary = server.engine().session_summary(&id).await.unwrap();
+        assert_eq!(summary.superseded_requests, superseded, "{id}");
+        superseded_total += superseded;
+    }
+    assert!(superseded_total > 0, "the flood never outran the model");
+    assert_eq!(server.engine().metrics().superseded.get(), superseded_total);
+    server.stop().await;
+}
+
+/// Admission control stays for what can wait: with the one model call
+/// busy and the queue full of other sessions' due requests, a unary call
+/// and a new session are refused naming the queue, while a streaming
+/// session's next due request still takes its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_refuses_unary_calls_and_new_sessions_but_not_streams() {
+    let server = slow_server(1500.0, 2, 1).await;
+    let mut c = client(&server.grpc_url).await;
+    let mut streams = Vec::new();
+    for name in ["running", "waiting 1", "waiting 2"] {
+        let s = open_newest_wins(&mut c, name).await;
+        let (tx, rx) = c.stream().await.unwrap();
+        tx.send(obs_for(&s, 0)).await.unwrap();
+        streams.push((s, tx, rx));
+        // The first is taken by the model thread before the others queue.
+        tokio::time::sleep(Duration::from_millis(150)).await;
+    }
+    let refused = c.infer(obs_for(&streams[0].0, 1)).await.unwrap_err();
+    assert_eq!(refused.code(), Some(Code::ResourceExhausted), "{refused}");
+    assert!(
+        refused.to_string().contains("model queue is full"),
+        "{refused}"
+    );
+    let refused = c
+        .open_session(pb::OpenSessionRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Some(Code::ResourceExhausted), "{refused}");
+    assert!(refused.to_string().contains("no new sessions"), "{refused}");
+    // A waiting session's next due step replaces its waiting request.
+    let (s, tx, mut rx) = streams.remove(1);
+    for step in 1..=3 {
+        tx.send(obs_for(&s, step)).await.unwrap();
+    }
+    drop(tx);
+    let chunk = rx.next().await.unwrap().expect("a chunk");
+    assert_eq!((chunk.start_step, chunk.superseded_steps), (3, vec![0]));
+    assert!(rx.next().await.unwrap().is_none());
+    // Shutdown waits for open streams.
+    drop(streams);
     server.stop().await;
 }
 

@@ -145,10 +145,13 @@ pub(crate) async fn close(z: &zenoh::Session, session: &str) -> Result<Vec<u8>, 
     .await
 }
 
+/// A seeded session that answers every due step (the tests replay
+/// episodes at once and compare every chunk).
 pub(crate) fn seeded(instruction: &str) -> pb::OpenSessionRequest {
     pb::OpenSessionRequest {
         instruction: instruction.into(),
         seed: Some(1),
+        every_chunk: Some(true),
         ..Default::default()
     }
 }

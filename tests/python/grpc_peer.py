@@ -27,7 +27,7 @@ def main():
         services = [s.name for s in resp.list_services_response.service]
 
     stub = pb_grpc.PolicyStub(channel)
-    opened = stub.OpenSession(pb.OpenSessionRequest(instruction="python peer"), timeout=30)
+    opened = stub.OpenSession(pb.OpenSessionRequest(instruction="python peer", every_chunk=True), timeout=30)
     info = opened.info
     session = opened.session_id
     chunks = stub.Stream(iter([observation(pb, session, info, t) for t in range(args.steps)]), timeout=120)

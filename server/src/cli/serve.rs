@@ -44,6 +44,10 @@ pub struct ServeArgs {
     /// Largest batch per model call.
     #[arg(long, env = "FIBVLA_MAX_BATCH")]
     pub max_batch: Option<usize>,
+    /// Hold every model answer back this many ms, to emulate a bigger
+    /// model's latency with a small one (latency sweeps, tests).
+    #[arg(long, env = "FIBVLA_INJECT_LATENCY_MS")]
+    pub inject_latency_ms: Option<f64>,
     /// Turn the history caches off (recompute every frame: for comparisons).
     #[arg(long, env = "FIBVLA_NO_CACHE")]
     pub no_cache: bool,
@@ -99,6 +103,9 @@ impl ServeArgs {
         }
         if let Some(v) = self.max_batch {
             c.engine.max_batch = v;
+        }
+        if let Some(v) = self.inject_latency_ms {
+            c.engine.inject_latency_ms = v;
         }
         if self.no_cache {
             c.engine.cache = false;

@@ -212,6 +212,7 @@ pub struct Metrics {
     pub observations: Counter,
     pub dropped_client_gone: Counter,
     pub overloaded: Counter,
+    pub superseded: Counter,
     pub sessions: Gauge,
     pub queue_depth: Gauge,
     pub batch_size: Histogram,
@@ -249,6 +250,7 @@ impl Metrics {
             observations: Counter::default(),
             dropped_client_gone: Counter::default(),
             overloaded: Counter::default(),
+            superseded: Counter::default(),
             sessions: Gauge::default(),
             queue_depth: Gauge::default(),
             batch_size: batch_histogram(),
@@ -315,6 +317,11 @@ impl Metrics {
             "fibvla_overloaded",
             "Requests refused because the model queue was full",
             self.overloaded.clone(),
+        );
+        r.register(
+            "fibvla_superseded",
+            "Streaming requests replaced by a newer one of their session while they waited (newest wins; per session in /v1/sessions)",
+            self.superseded.clone(),
         );
         r.register("fibvla_sessions", "Open sessions", self.sessions.clone());
         r.register(

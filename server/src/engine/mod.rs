@@ -32,7 +32,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, watch};
-use worker::{BatchPolicy, Job, JobResult, SubmitError, Worker};
+use worker::{BatchPolicy, Job, JobError, JobResult, Placed, SubmitError, Waiting, Worker};
 
 /// Engine settings (the `[engine]` table of the server config).
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize, PartialEq)]
@@ -54,6 +54,9 @@ pub struct EngineConfig {
     /// L when neither the session nor the checkpoint sets it.
     pub execute_steps: Option<u32>,
     pub max_prompt_bytes: usize,
+    /// Every model call takes at least this long (ms): emulates a bigger
+    /// model's latency with a small one, for latency sweeps. 0 in service.
+    pub inject_latency_ms: f64,
     /// Real-time chunking (`[engine.rtc]`), per session when enabled.
     pub rtc: RtcConfig,
 }
@@ -71,6 +74,7 @@ impl Default for EngineConfig {
             max_step_gap: 10_000,
             execute_steps: None,
             max_prompt_bytes: 4096,
+            inject_latency_ms: 0.0,
             rtc: RtcConfig::default(),
         }
     }
@@ -90,9 +94,10 @@ impl EngineConfig {
         }
         let wait_ok = self.batch_wait_ms.is_finite() && self.batch_wait_ms >= 0.0;
         let ttl_ok = self.session_ttl_s.is_finite() && self.session_ttl_s > 0.0;
-        if !(wait_ok && ttl_ok) {
+        let inject_ok = (0.0..=60_000.0).contains(&self.inject_latency_ms);
+        if !(wait_ok && ttl_ok && inject_ok) {
             return Err(ConfigError::Bound(
-                "engine.batch_wait_ms must be >= 0 and engine.session_ttl_s > 0",
+                "engine.batch_wait_ms must be >= 0, engine.session_ttl_s > 0 and engine.inject_latency_ms in [0, 60000]",
             ));
         }
         self.rtc.validate().map_err(ConfigError::Rtc)
@@ -130,6 +135,9 @@ struct SessionSlot {
     write_back: Arc<WriteBack>,
     /// The session's real-time chunking, `None` when off.
     rtc: Option<Arc<SessionRtc>>,
+    /// Its place in the model queue (newest wins), `None` when every due
+    /// request queues.
+    waiting: Option<Arc<Waiting>>,
 }
 
 /// What a request needs of its session's slot, taken under the map's lock.
@@ -137,6 +145,7 @@ struct SlotHandles {
     session: Arc<tokio::sync::Mutex<Session>>,
     write_back: Arc<WriteBack>,
     rtc: Option<Arc<SessionRtc>>,
+    waiting: Option<Arc<Waiting>>,
 }
 
 /// Cheap to clone: all clones share one engine.
@@ -172,16 +181,49 @@ struct TicketMeta {
     rtc: Option<RtcReport>,
 }
 
+/// How a streaming request ends.
+#[derive(Debug)]
+pub enum Answer {
+    Chunk(Chunk),
+    /// A newer due observation of the session replaced this request before
+    /// the model reached it; that one's chunk lists this step.
+    Superseded {
+        step: u64,
+        by: u64,
+    },
+}
+
 impl ChunkTicket {
     pub fn step(&self) -> u64 {
         self.meta.step
     }
 
-    /// Waits for the model and returns the unnormalised chunk.
+    /// Waits for the model and returns the unnormalised chunk. A request
+    /// that was superseded (possible only for [`ChunkWhen::Due`] when the
+    /// caller did not wait for the previous chunk) is an error here; use
+    /// [`ChunkTicket::answer`] to tell it apart.
     pub async fn wait(self) -> Result<Chunk, EngineError> {
-        let out = self.rx.await.map_err(|_| {
-            EngineError::Unavailable("the model thread stopped before answering".into())
-        })??;
+        match self.answer().await? {
+            Answer::Chunk(c) => Ok(c),
+            Answer::Superseded { step, by } => Err(JobError::Superseded { step, by }.into()),
+        }
+    }
+
+    /// Waits for the model: the chunk, or word that a newer request of the
+    /// session took this one's place.
+    pub async fn answer(self) -> Result<Answer, EngineError> {
+        let out = match self.rx.await {
+            Ok(Ok(out)) => out,
+            Ok(Err(JobError::Superseded { step, by })) => {
+                return Ok(Answer::Superseded { step, by })
+            }
+            Ok(Err(e)) => return Err(e.into()),
+            Err(_) => {
+                return Err(EngineError::Unavailable(
+                    "the model thread stopped before answering".into(),
+                ))
+            }
+        };
         let inner = &self.engine.inner;
         let m = self.meta;
         if !m.cache_tokens.is_empty() && inner.ctx.cache {
@@ -228,7 +270,7 @@ impl ChunkTicket {
                 timing.total_ms,
             );
         }
-        Ok(Chunk {
+        Ok(Answer::Chunk(Chunk {
             session_id: m.session_id,
             start_step: m.step,
             horizon: horizon as u32,
@@ -240,7 +282,8 @@ impl ChunkTicket {
             cache: m.cache,
             next_step: m.next_step,
             rtc: m.rtc,
-        })
+            superseded_steps: out.superseded,
+        }))
     }
 }
 
@@ -294,6 +337,7 @@ impl Engine {
         let policy = BatchPolicy {
             max_batch: config.max_batch,
             max_wait: Duration::from_secs_f64(config.batch_wait_ms / 1e3),
+            min_latency: Duration::from_secs_f64(config.inject_latency_ms / 1e3),
         };
         let worker = Worker::start(ckpt.model, policy, config.queue_capacity, metrics.clone())
             .map_err(|e| EngineError::Internal(format!("cannot start the model thread: {e}")))?;
@@ -378,6 +422,8 @@ impl Engine {
         };
         let (tx, rx) = oneshot::channel();
         self.submit(Job {
+            step: 0,
+            superseded: Vec::new(),
             row,
             cache_tokens: Vec::new(),
             leftover: None,
@@ -407,6 +453,24 @@ impl Engine {
             }
             SubmitError::Stopped => EngineError::Unavailable(e.to_string()),
         })
+    }
+
+    /// Puts a streaming request in its session's place in the queue.
+    fn submit_newest(
+        &self,
+        slot: &SlotHandles,
+        waiting: &Arc<Waiting>,
+        job: Job,
+    ) -> Result<(), EngineError> {
+        match self.worker().submit_newest(waiting, job) {
+            Ok(Placed::Queued) => Ok(()),
+            Ok(Placed::Replaced(_)) => {
+                self.inner.metrics.superseded.inc();
+                slot.write_back.count_superseded();
+                Ok(())
+            }
+            Err(e) => Err(EngineError::Unavailable(e.to_string())),
+        }
     }
 
     fn check_open(&self) -> Result<(), EngineError> {
@@ -444,6 +508,13 @@ impl Engine {
             .map_err(|e| EngineError::invalid("rtc", e.to_string()))?
             .map(Arc::new);
         let execute_steps = session.execute_steps();
+        if self.worker().is_saturated() {
+            self.inner.metrics.overloaded.inc();
+            return Err(EngineError::ResourceExhausted(format!(
+                "the model queue is full ({} requests waiting): no new sessions until it drains, retry later",
+                self.inner.config.queue_capacity
+            )));
+        }
         let mut sessions = self.sessions();
         if sessions.contains_key(&id) {
             return Err(EngineError::FailedPrecondition(format!(
@@ -473,6 +544,7 @@ impl Engine {
                 write_back: session.write_back(),
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
                 rtc,
+                waiting: (!open.every_chunk).then(Arc::default),
             },
         );
         self.inner.metrics.sessions.set(sessions.len() as i64);
@@ -498,6 +570,7 @@ impl Engine {
                 session: s.handle.clone(),
                 write_back: s.write_back.clone(),
                 rtc: s.rtc.clone(),
+                waiting: s.waiting.clone(),
             })
             .ok_or_else(|| EngineError::unknown_session(id))
     }
@@ -508,6 +581,12 @@ impl Engine {
 
     /// Ingests an observation. Returns a ticket when `when` asks for a
     /// chunk at this step: when one is due, or always (unary inference).
+    ///
+    /// A due request takes its session's one place in the model queue,
+    /// replacing a request of the session still waiting there (newest
+    /// wins), so a stream is never refused for its own pace. A forced one,
+    /// or any of a session opened with `every_chunk`, is a job of its own,
+    /// refused when the queue is full.
     pub async fn observe(
         &self,
         obs: Observation,
@@ -533,7 +612,7 @@ impl Engine {
         let Some(req) = result? else { return Ok(None) };
         let session_id = guard.id.clone();
         drop(guard);
-        self.enqueue(req, session_id, slot, rtc_delay, arrived)
+        self.enqueue(req, session_id, slot, rtc_delay, arrived, when)
             .map(Some)
     }
 
@@ -572,6 +651,7 @@ impl Engine {
         slot: SlotHandles,
         rtc_delay: Option<u32>,
         arrived: Instant,
+        when: ChunkWhen,
     ) -> Result<ChunkTicket, EngineError> {
         let guided = slot
             .rtc
@@ -579,14 +659,20 @@ impl Engine {
             .and_then(|rtc| self.rtc_leftover(&req, &slot.write_back, rtc, rtc_delay));
         let (leftover, rtc_report) = guided.unzip();
         let (tx, rx) = oneshot::channel();
-        self.submit(Job {
+        let job = Job {
+            step: req.step,
+            superseded: Vec::new(),
             row: req.row,
             cache_tokens: req.cache_tokens.iter().map(|t| t.slot).collect(),
             leftover,
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
-        })?;
+        };
+        match (when, &slot.waiting) {
+            (ChunkWhen::Due, Some(waiting)) => self.submit_newest(&slot, waiting, job)?,
+            _ => self.submit(job)?,
+        }
         Ok(ChunkTicket {
             rx,
             engine: self.clone(),

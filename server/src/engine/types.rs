@@ -54,6 +54,9 @@ pub struct OpenSession {
     /// The client's control rate, for the real-time chunking delay.
     pub control_hz: Option<f32>,
     pub rtc: super::rtc::RtcOverrides,
+    /// Queue every due request (replays) instead of keeping only the
+    /// newest waiting (robots).
+    pub every_chunk: bool,
 }
 
 /// What the served model expects and how chunks are scheduled.
@@ -114,6 +117,9 @@ pub struct Chunk {
     pub next_step: u64,
     /// Set when real-time chunking steered the chunk.
     pub rtc: Option<super::rtc::RtcReport>,
+    /// Steps of the session whose requests this chunk's replaced while
+    /// they waited for the model (newest wins), oldest first.
+    pub superseded_steps: Vec<u64>,
 }
 
 /// What `open_session` returns.
@@ -146,6 +152,8 @@ pub struct SessionSummary {
     pub bytes_held: usize,
     pub idle_ms: u64,
     pub last_timing: Option<Timing>,
+    /// Due requests replaced by newer ones while they waited (newest wins).
+    pub superseded_requests: u64,
     pub has_hindsight: bool,
     /// Cameras that have a hindsight image (from the last request).
     pub hindsight_cameras: Vec<String>,

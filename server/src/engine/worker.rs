@@ -1,16 +1,22 @@
 //! The model thread: one OS thread owns the model, takes prepared requests
-//! from a bounded queue, batches the ones that arrive together, and answers
-//! each through its own channel (TEI's backend-thread pattern). candle never
-//! runs on a tokio worker.
+//! from a queue, batches the ones that arrive together, and answers each
+//! through its own channel (TEI's backend-thread pattern). candle never runs
+//! on a tokio worker.
+//!
+//! Two kinds of entries share the queue. A unary request is a job of its
+//! own, refused when `capacity` entries are waiting. A streaming session
+//! has one [`Waiting`] place: a newer due request replaces the one still
+//! waiting there (newest wins), so a session that streams faster than the
+//! model answers holds at most one entry and is never refused for its pace.
 
 use super::error::EngineError;
 use super::metrics::Metrics;
 use crate::model::rtc::Leftover;
 use crate::model::{ModelTiming, Pi0Model, PreparedRow, SlotInput};
 use candle_core::Tensor;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
@@ -26,6 +32,8 @@ pub struct JobOutput {
     /// Image tokens computed for `Image` slots whose tokens the session
     /// caches (frame stacking).
     pub new_tokens: Vec<SlotTokens>,
+    /// Steps of the session whose waiting requests this one replaced.
+    pub superseded: Vec<u64>,
 }
 
 /// The image tokens of one slot of a job's row.
@@ -44,6 +52,10 @@ pub enum JobError {
     /// The model thread is marked unhealthy after this.
     #[error("the model panicked")]
     Panicked,
+    /// A newer due request of the same session took this one's place
+    /// before the model reached it.
+    #[error("the request for step {step} was superseded by the one for step {by}")]
+    Superseded { step: u64, by: u64 },
 }
 
 impl From<candle_core::Error> for JobError {
@@ -52,16 +64,24 @@ impl From<candle_core::Error> for JobError {
     }
 }
 
-/// Both are the server's fault, not the request's.
+/// A failure is the server's fault, not the request's; only a caller that
+/// never asked for newest-wins can meet a superseded job here.
 impl From<JobError> for EngineError {
     fn from(e: JobError) -> Self {
-        EngineError::Internal(e.to_string())
+        match e {
+            JobError::Superseded { .. } => EngineError::FailedPrecondition(e.to_string()),
+            _ => EngineError::Internal(e.to_string()),
+        }
     }
 }
 
 pub type JobResult = Result<JobOutput, JobError>;
 
 pub struct Job {
+    /// The session step it answers.
+    pub step: u64,
+    /// Steps whose waiting requests this one replaced.
+    pub superseded: Vec<u64>,
     pub row: PreparedRow,
     /// Slots whose tokens should be computed one image at a time and
     /// returned (frame stacking caches them per frame).
@@ -73,12 +93,46 @@ pub struct Job {
     pub reply: oneshot::Sender<JobResult>,
 }
 
+/// A streaming session's place in the queue: at most one request waits
+/// there. A std lock, held only to put or take.
+#[derive(Default)]
+pub struct Waiting(Mutex<Option<Job>>);
+
+impl Waiting {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<Job>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn take(&self) -> Option<Job> {
+        self.lock().take()
+    }
+}
+
+/// What the queue holds.
+enum Entry {
+    Job(Job),
+    /// Whatever the session has waiting when the model thread gets here.
+    Session(Arc<Waiting>),
+}
+
+/// What [`Worker::submit_newest`] did.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Placed {
+    /// The session had nothing waiting: the job joined the queue.
+    Queued,
+    /// It replaced the waiting request for this step.
+    Replaced(u64),
+}
+
 /// Batching policy.
 #[derive(Debug, Clone, Copy)]
 pub struct BatchPolicy {
     pub max_batch: usize,
     /// How long the first request of a batch waits for company.
     pub max_wait: Duration,
+    /// Answers are held back until a model call has taken this long
+    /// (latency emulation; zero in service).
+    pub min_latency: Duration,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -93,8 +147,10 @@ pub enum SubmitError {
 
 /// The async side's handle on the model thread.
 pub struct Worker {
-    tx: Option<SyncSender<Job>>,
+    tx: Option<Sender<Entry>>,
     capacity: usize,
+    /// Entries in the queue, for admission control.
+    queued: Arc<AtomicUsize>,
     healthy: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     metrics: Arc<Metrics>,
@@ -107,36 +163,90 @@ impl Worker {
         capacity: usize,
         metrics: Arc<Metrics>,
     ) -> std::io::Result<Self> {
-        let (tx, rx) = mpsc::sync_channel::<Job>(capacity);
+        let (tx, rx) = mpsc::channel::<Entry>();
         let healthy = Arc::new(AtomicBool::new(true));
+        let queued = Arc::new(AtomicUsize::new(0));
+        let queue = Queue {
+            rx,
+            queued: queued.clone(),
+            metrics: metrics.clone(),
+        };
         let h = healthy.clone();
-        let m = metrics.clone();
         let thread = std::thread::Builder::new()
             .name("fibvla-model".into())
-            .spawn(move || run(model, rx, policy, m, h))?;
+            .spawn(move || run(model, queue, policy, h))?;
         Ok(Self {
             tx: Some(tx),
             capacity,
+            queued,
             healthy,
             thread: Some(thread),
             metrics,
         })
     }
 
-    /// Enqueues without waiting: a full queue is an immediate error.
+    /// Enqueues a job of its own without waiting: a full queue is an
+    /// immediate error.
     pub fn submit(&self, job: Job) -> Result<(), SubmitError> {
-        let tx = self.tx.as_ref().ok_or(SubmitError::Stopped)?;
-        self.metrics.queue_depth.inc();
-        match tx.try_send(job) {
-            Ok(()) => Ok(()),
-            Err(e) => {
-                self.metrics.queue_depth.dec();
-                match e {
-                    TrySendError::Full(_) => Err(SubmitError::Full(self.capacity)),
-                    TrySendError::Disconnected(_) => Err(SubmitError::Stopped),
+        if self.is_saturated() {
+            return Err(SubmitError::Full(self.capacity));
+        }
+        self.push(Entry::Job(job))
+    }
+
+    /// Puts a streaming session's due request in its place: beside nothing,
+    /// it joins the queue; beside a request still waiting, it takes that
+    /// one's place and inherits its list of superseded steps, and the
+    /// replaced request is answered [`JobError::Superseded`]. Never refused
+    /// for a full queue: each session holds at most one entry.
+    pub fn submit_newest(
+        &self,
+        waiting: &Arc<Waiting>,
+        mut job: Job,
+    ) -> Result<Placed, SubmitError> {
+        if self.tx.is_none() {
+            return Err(SubmitError::Stopped);
+        }
+        let mut place = waiting.lock();
+        match place.take() {
+            Some(old) => {
+                job.superseded = old.superseded;
+                job.superseded.push(old.step);
+                let by = job.step;
+                *place = Some(job);
+                drop(place);
+                let step = old.step;
+                let _ = old.reply.send(Err(JobError::Superseded { step, by }));
+                Ok(Placed::Replaced(step))
+            }
+            None => {
+                *place = Some(job);
+                // Pushed under the place's lock: the model thread takes
+                // from the place only after popping this entry.
+                let pushed = self.push(Entry::Session(waiting.clone()));
+                if pushed.is_err() {
+                    place.take();
                 }
+                pushed.map(|()| Placed::Queued)
             }
         }
+    }
+
+    /// Whether the queue holds `capacity` entries: unary calls and new
+    /// sessions are refused then.
+    pub fn is_saturated(&self) -> bool {
+        self.queued.load(Ordering::Relaxed) >= self.capacity
+    }
+
+    fn push(&self, entry: Entry) -> Result<(), SubmitError> {
+        let tx = self.tx.as_ref().ok_or(SubmitError::Stopped)?;
+        self.queued.fetch_add(1, Ordering::Relaxed);
+        self.metrics.queue_depth.inc();
+        tx.send(entry).map_err(|_| {
+            self.queued.fetch_sub(1, Ordering::Relaxed);
+            self.metrics.queue_depth.dec();
+            SubmitError::Stopped
+        })
     }
 
     pub fn is_healthy(&self) -> bool {
@@ -160,25 +270,54 @@ impl Drop for Worker {
     }
 }
 
-fn run(
-    model: Pi0Model,
-    rx: mpsc::Receiver<Job>,
-    policy: BatchPolicy,
+/// The model thread's end of the queue.
+struct Queue {
+    rx: mpsc::Receiver<Entry>,
+    queued: Arc<AtomicUsize>,
     metrics: Arc<Metrics>,
-    healthy: Arc<AtomicBool>,
-) {
-    while let Ok(first) = rx.recv() {
-        metrics.queue_depth.dec();
+}
+
+impl Queue {
+    /// The next job, waiting at most `timeout` (forever when `None`);
+    /// `None` when the time is up or every sender is gone. A session's
+    /// entry whose place was emptied (its job taken with an earlier entry)
+    /// is skipped.
+    fn next(&self, timeout: Option<Duration>) -> Option<Job> {
+        let deadline = timeout.map(|t| Instant::now() + t);
+        loop {
+            let entry = match deadline {
+                None => self.rx.recv().ok()?,
+                Some(d) => match self
+                    .rx
+                    .recv_timeout(d.saturating_duration_since(Instant::now()))
+                {
+                    Ok(e) => e,
+                    Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => return None,
+                },
+            };
+            self.queued.fetch_sub(1, Ordering::Relaxed);
+            self.metrics.queue_depth.dec();
+            let job = match entry {
+                Entry::Job(job) => Some(job),
+                Entry::Session(place) => place.take(),
+            };
+            if job.is_some() {
+                return job;
+            }
+        }
+    }
+}
+
+fn run(model: Pi0Model, queue: Queue, policy: BatchPolicy, healthy: Arc<AtomicBool>) {
+    let metrics = queue.metrics.clone();
+    while let Some(first) = queue.next(None) {
         let mut batch = vec![first];
         let deadline = Instant::now() + policy.max_wait;
         while batch.len() < policy.max_batch {
             let left = deadline.saturating_duration_since(Instant::now());
-            match rx.recv_timeout(left) {
-                Ok(job) => {
-                    metrics.queue_depth.dec();
-                    batch.push(job);
-                }
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+            match queue.next(Some(left)) {
+                Some(job) => batch.push(job),
+                None => break,
             }
         }
         // Work for clients that have gone away is dropped.
@@ -190,9 +329,14 @@ fn run(
         if batch.is_empty() {
             continue;
         }
+        let started = Instant::now();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             run_batch(&model, &mut batch)
         }));
+        let short = policy.min_latency.saturating_sub(started.elapsed());
+        if !short.is_zero() {
+            std::thread::sleep(short);
+        }
         match outcome {
             Ok(Ok(outputs)) => {
                 for (job, out) in batch.into_iter().zip(outputs) {
@@ -241,6 +385,10 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
     }
     let cached_vision_ms = vision_start.elapsed().as_secs_f64() * 1e3;
     let rows: Vec<PreparedRow> = batch.iter().map(|j| j.row.clone()).collect();
+    let superseded: Vec<Vec<u64>> = batch
+        .iter_mut()
+        .map(|j| std::mem::take(&mut j.superseded))
+        .collect();
     let leftovers: Vec<Option<&Leftover>> = batch.iter().map(|j| j.leftover.as_ref()).collect();
     let (actions, mut timing) = model.sample_actions_rtc(&rows, &leftovers, None)?;
     timing.vision_ms += cached_vision_ms;
@@ -250,12 +398,16 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
         .into_iter()
         .zip(queue_ms)
         .zip(new_tokens)
-        .map(|((actions, queue_ms), new_tokens)| JobOutput {
-            actions,
-            timing: timing.clone(),
-            queue_ms,
-            batch_size: n,
-            new_tokens,
-        })
+        .zip(superseded)
+        .map(
+            |(((actions, queue_ms), new_tokens), superseded)| JobOutput {
+                actions,
+                timing: timing.clone(),
+                queue_ms,
+                batch_size: n,
+                new_tokens,
+                superseded,
+            },
+        )
         .collect())
 }

@@ -3,7 +3,7 @@
 
 use super::auth::ApiKeys;
 use super::proto;
-use crate::engine::{ChunkTicket, ChunkWhen, Engine, EngineError, ErrorCode, Transport};
+use crate::engine::{Answer, ChunkTicket, ChunkWhen, Engine, EngineError, ErrorCode, Transport};
 use fibvla_proto::v1 as pb;
 use fibvla_proto::v1::policy_server::{Policy, PolicyServer};
 use prost::Message;
@@ -172,8 +172,13 @@ impl Policy for PolicyService {
         let waiter = tokio::spawn(async move {
             while let Some(item) = pending_rx.recv().await {
                 let result = match item {
-                    StreamItem::Pending(ticket, arrived) => match ticket.wait().await {
-                        Ok(c) => {
+                    StreamItem::Pending(ticket, arrived) => match ticket.answer().await {
+                        // Its step is listed in the chunk that replaced it.
+                        Ok(Answer::Superseded { .. }) => {
+                            metrics.record_request(Transport::grpc, None, None);
+                            continue;
+                        }
+                        Ok(Answer::Chunk(c)) => {
                             metrics.record_request(Transport::grpc, None, Some(arrived.elapsed()));
                             Ok(proto::chunk(c))
                         }

@@ -95,6 +95,7 @@ pub fn open_session(
         client,
         session_id,
         control_hz: r.control_hz,
+        every_chunk: r.every_chunk.unwrap_or(false),
         rtc: engine::rtc::RtcOverrides {
             enabled: rtc.enabled,
             schedule,
@@ -134,6 +135,7 @@ pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
             first_fresh_step: r.first_fresh_step,
             leftover_steps: r.leftover_steps,
         }),
+        superseded_steps: c.superseded_steps,
     }
 }
 

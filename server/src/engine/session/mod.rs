@@ -286,6 +286,7 @@ impl Session {
             bytes_held: held.bytes,
             idle_ms: self.last_active.elapsed().as_millis() as u64,
             last_timing: self.write_back.last_timing(),
+            superseded_requests: self.write_back.superseded(),
             has_hindsight: self.last_hindsight.iter().any(|h| h.is_some()),
             hindsight_cameras: ctx
                 .cameras

@@ -32,6 +32,8 @@ struct Pending {
     /// latencies of the recent ones (ms).
     last_chunk: Option<SentChunk>,
     latencies_ms: VecDeque<f64>,
+    /// Requests replaced by newer ones while they waited for the model.
+    superseded: u64,
 }
 
 /// A std lock: held only to push or take, never across an await.
@@ -53,6 +55,14 @@ impl WriteBack {
 
     pub fn last_timing(&self) -> Option<Timing> {
         self.lock().last_timing.clone()
+    }
+
+    pub fn count_superseded(&self) {
+        self.lock().superseded += 1;
+    }
+
+    pub fn superseded(&self) -> u64 {
+        self.lock().superseded
     }
 
     /// Keeps a chunk as sent (copied into the previous chunk's buffer, so

@@ -17,7 +17,7 @@ use super::error::{RequestError, ZenohError};
 use super::keys::Op;
 use super::queries::{self, Kind};
 use super::shared::Shared;
-use crate::engine::{ChunkTicket, ChunkWhen, OpenSession};
+use crate::engine::{Answer, ChunkTicket, ChunkWhen, OpenSession};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -374,8 +374,13 @@ async fn publish(shared: Arc<Shared>, session: String, mut rx: mpsc::Receiver<Ou
         let (error, step, arrived) = match item {
             Outgoing::Chunk(ticket, arrived) => {
                 let step = ticket.step();
-                match ticket.wait().await {
-                    Ok(chunk) => {
+                match ticket.answer().await {
+                    // Its step is listed in the chunk that replaced it.
+                    Ok(Answer::Superseded { .. }) => {
+                        shared.record(None, None);
+                        continue;
+                    }
+                    Ok(Answer::Chunk(chunk)) => {
                         let bytes = codec::encode(&super::super::proto::chunk(chunk));
                         let put = send(&actions, bytes, "fibvla.v1.ActionChunk");
                         if let Err(e) = put {
