@@ -20,6 +20,8 @@ rows = []
 variants = [("fibvla-64-curriculum", "FibVLA at 64 px, DART + pushes, then pushes without DART (the default model; controls: not yet)"),
             ("fibvla-curriculum", "FibVLA, continued on pushes, no DART, holds"),
             ("pi0-curriculum", "pi0 (no history), the same stages and steps as `fibvla-curriculum`"),
+            ("wo-cte-curriculum", "w/o CTE (state history only), the same stages and steps"),
+            ("wo-sampling-curriculum", "w/o sampling (CTE over a dense window), the same stages and steps"),
             ("fibvla-64", "FibVLA at 64 px, DART + pushes, from scratch (controls: not yet)"),
             ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),
