@@ -59,22 +59,35 @@ impl Merge {
     }
 }
 
+impl Merge {
+    pub const ALL: [Merge; 6] = [
+        Merge::Index,
+        Merge::Rtc,
+        Merge::WeightedAverage,
+        Merge::LatestOnly,
+        Merge::Average,
+        Merge::Conservative,
+    ];
+
+    /// The name `from_str` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Merge::Index => "index",
+            Merge::Rtc => "rtc",
+            Merge::WeightedAverage => "weighted_average",
+            Merge::LatestOnly => "latest_only",
+            Merge::Average => "average",
+            Merge::Conservative => "conservative",
+        }
+    }
+}
+
 impl std::str::FromStr for Merge {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Ok(match s {
-            "index" => Merge::Index,
-            "rtc" => Merge::Rtc,
-            "weighted_average" => Merge::WeightedAverage,
-            "latest_only" => Merge::LatestOnly,
-            "average" => Merge::Average,
-            "conservative" => Merge::Conservative,
-            other => {
-                return Err(format!(
-                    "unknown merge {other:?}: index, rtc, weighted_average, latest_only, average or conservative"
-                ))
-            }
+        Merge::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            format!("unknown merge {s:?}: index, rtc, weighted_average, latest_only, average or conservative")
         })
     }
 }
@@ -194,6 +207,16 @@ impl ActionQueue {
                 let i = (step - c.start) as usize * self.action_dim;
                 &c.actions[i..i + self.action_dim]
             })
+    }
+
+    /// The start step of the chunk [`ActionQueue::action_at`] takes the
+    /// action for `step` from.
+    pub fn source_at(&self, step: u64) -> Option<u64> {
+        self.chunks
+            .iter()
+            .rev()
+            .find(|c| c.start <= step && step < c.start + c.horizon)
+            .map(|c| c.start)
     }
 
     /// Drops chunks no future step will use (superseded or exhausted).

@@ -3,6 +3,7 @@
 //! environments, episode recording) and the Agilex Piper bridge.
 
 pub mod action_queue;
+pub mod clocked;
 pub mod link;
 pub mod piper;
 pub mod policy;

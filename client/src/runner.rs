@@ -121,7 +121,7 @@ pub struct MissSummary {
 }
 
 impl MissSummary {
-    fn of(episodes: &[EpisodeReport]) -> Option<Self> {
+    pub(crate) fn of(episodes: &[EpisodeReport]) -> Option<Self> {
         let misses: Vec<GoalGap> = episodes
             .iter()
             .filter(|e| !e.success)
@@ -317,6 +317,9 @@ pub(crate) mod fake {
     struct Fake {
         info: pb::PolicyInfo,
         script: Script,
+        /// Each chunk is sent this long after its observation is read (the
+        /// stream reads nothing meanwhile: one request at a time).
+        delay: std::time::Duration,
         streams: Streams,
         sessions: Arc<AtomicUsize>,
     }
@@ -329,12 +332,21 @@ pub(crate) mod fake {
 
     impl FakeServer {
         pub async fn start(info: pb::PolicyInfo, script: Script) -> Self {
+            Self::start_with_delay(info, script, std::time::Duration::ZERO).await
+        }
+
+        pub async fn start_with_delay(
+            info: pb::PolicyInfo,
+            script: Script,
+            delay: std::time::Duration,
+        ) -> Self {
             let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
             let url = format!("http://{}", listener.local_addr().unwrap());
             let streams = Streams::default();
             let fake = Fake {
                 info,
                 script,
+                delay,
                 streams: streams.clone(),
                 sessions: Arc::default(),
             };
@@ -440,6 +452,7 @@ pub(crate) mod fake {
                         }
                     };
                     if let Some(r) = reply {
+                        tokio::time::sleep(me.delay).await;
                         let failed = r.is_err();
                         if tx.send(r).await.is_err() || failed {
                             break;

@@ -4,6 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use fibvla_client::clocked::{run_clocked, ClockOptions, ClockedReport, Execution};
 use fibvla_client::link::Link;
 use fibvla_client::probe::{probe, ProbeOptions, ProbeReport};
 use fibvla_client::runner::{run_episodes, RunOptions, RunReport};
@@ -11,6 +12,7 @@ use fibvla_client::sim::{
     env_names, make_env, make_shell_game, record_episodes_with, EnvOptions, Environment,
     Perturbations, RecordOptions,
 };
+use fibvla_client::Merge;
 use fibvla_proto::v1 as pb;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -62,11 +64,36 @@ struct EpisodeArgs {
     seed: u64,
     #[arg(long)]
     max_steps: Option<usize>,
-    /// Put each episode's states and executed actions in the JSON report.
+    /// Put each episode's states and executed actions in the JSON report
+    /// (lockstep only).
     #[arg(long)]
     trace: bool,
+    /// lockstep: the world waits for every due chunk (results do not depend
+    /// on the machine's speed). sync / async: a virtual clock at --hz, where
+    /// a chunk that takes X ms arrives X·hz steps after its observation;
+    /// sync holds the arm meanwhile, async executes its queue.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    execution: ExecutionArg,
+    /// Shorthand for --execution async.
+    #[arg(long = "async", conflicts_with = "execution")]
+    asynchronous: bool,
+    /// How an arriving chunk joins the queue (async): index, rtc (the
+    /// session turns on server-side real-time chunking), weighted_average,
+    /// latest_only, average or conservative.
+    #[arg(long, default_value = "index")]
+    merge: Merge,
+    /// The virtual clock's control rate (default: the environment's).
+    #[arg(long)]
+    hz: Option<f64>,
     #[command(flatten)]
     sim: SimArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ExecutionArg {
+    Lockstep,
+    Sync,
+    Async,
 }
 
 /// What every command that plays episodes against a server shares.
@@ -116,6 +143,10 @@ struct ServedArgs {
     /// The `fibvla` binary (default: next to this one, else on PATH).
     #[arg(long)]
     fibvla: Option<PathBuf>,
+    /// Hold every answer of the started server back to at least this many
+    /// ms: a GPU-size model's latency with a small one.
+    #[arg(long)]
+    inject_latency_ms: Option<f64>,
 }
 
 #[derive(Debug, Args)]
@@ -227,6 +258,43 @@ impl EpisodeArgs {
         env.reset(self.seed);
         Ok(env.spec().instruction)
     }
+
+    /// The virtual clock, `None` for lockstep.
+    fn clock(&self) -> Result<Option<ClockOptions>> {
+        let execution = match (self.asynchronous, self.execution) {
+            (true, _) | (false, ExecutionArg::Async) => Execution::Async(self.merge),
+            (false, ExecutionArg::Sync) => Execution::Sync,
+            (false, ExecutionArg::Lockstep) => return Ok(None),
+        };
+        let hz = match self.hz {
+            Some(hz) => hz,
+            None => f64::from(make_env(&self.env, &self.env_options()?)?.spec().control_hz),
+        };
+        if !(hz.is_finite() && hz > 0.0) {
+            bail!("--hz {hz}: must be a positive rate");
+        }
+        Ok(Some(ClockOptions { hz, execution }))
+    }
+
+    /// The session to open: seeded, with the control rate on a virtual
+    /// clock and real-time chunking for `--merge rtc`.
+    fn open_request(&self) -> Result<pb::OpenSessionRequest> {
+        let clock = self.clock()?;
+        let rtc = matches!(
+            clock.map(|c| c.execution),
+            Some(Execution::Async(Merge::Rtc))
+        );
+        Ok(pb::OpenSessionRequest {
+            instruction: self.first_instruction()?,
+            seed: Some(0),
+            control_hz: clock.map(|c| c.hz as f32),
+            rtc: rtc.then(|| pb::RtcOptions {
+                enabled: Some(true),
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+    }
 }
 
 fn bar(n: usize, show: bool) -> ProgressBar {
@@ -244,7 +312,13 @@ fn bar(n: usize, show: bool) -> ProgressBar {
     b
 }
 
-async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
+/// Either report, printed by [`print`].
+enum Report {
+    Lockstep(RunReport),
+    Clocked(ClockedReport),
+}
+
+async fn run_against(link: &mut Link, info: &pb::PolicyInfo, args: &EpisodeArgs) -> Result<Report> {
     let mut env = make_env(&args.env, &args.env_options()?)?;
     let opts = RunOptions {
         episodes: args.episodes,
@@ -256,18 +330,65 @@ async fn run_against(link: &mut Link, args: &EpisodeArgs) -> Result<RunReport> {
     let pb = bar(args.episodes, args.sim.progress);
     pb.set_prefix(args.env.clone());
     let (mut done, mut ok) = (0usize, 0usize);
-    let report = run_episodes(link, env.as_mut(), &opts, |e| {
+    let mut progress = |success: bool| {
         done += 1;
-        ok += e.success as usize;
+        ok += success as usize;
         pb.set_message(format!("success {ok}/{done}"));
         pb.inc(1);
-    })
-    .await?;
+    };
+    let report = match args.clock()? {
+        None => Report::Lockstep(
+            run_episodes(link, env.as_mut(), &opts, |e| progress(e.success)).await?,
+        ),
+        Some(clock) => Report::Clocked(
+            run_clocked(link, env.as_mut(), &opts, &clock, info.execute_steps, |e| {
+                progress(e.success)
+            })
+            .await?,
+        ),
+    };
     pb.finish_and_clear();
     Ok(report)
 }
 
-fn print(report: &RunReport, json: bool) -> Result<()> {
+fn print(report: &Report, json: bool) -> Result<()> {
+    match report {
+        Report::Lockstep(r) => print_lockstep(r, json),
+        Report::Clocked(r) => print_clocked(r, json),
+    }
+}
+
+fn print_clocked(r: &ClockedReport, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(r)?);
+        return Ok(());
+    }
+    println!(
+        "{} {} at {} Hz: {}/{} successes ({:.1} %, 95 % CI {:.1}–{:.1} %), paused {:.1} steps per episode ({:.1} %), latency p50 {:.1} ms (d = {} steps), {} chunks, {} superseded",
+        r.env,
+        r.execution,
+        r.hz,
+        r.successes,
+        r.episodes,
+        r.success_rate * 100.0,
+        r.success_ci95[0] * 100.0,
+        r.success_ci95[1] * 100.0,
+        r.paused_steps_per_episode,
+        r.paused_fraction * 100.0,
+        r.latency_ms.p50,
+        r.delay_steps.p50,
+        r.chunks,
+        r.superseded
+    );
+    let b = &r.boundary;
+    println!(
+        "chunk boundaries: {}, |Δa| mean {:.4} p99 {:.4}, jerk mean {:.4} p99 {:.4}",
+        b.boundaries, b.delta_mean, b.delta_p99, b.jerk_mean, b.jerk_p99
+    );
+    Ok(())
+}
+
+fn print_lockstep(report: &RunReport, json: bool) -> Result<()> {
     if json {
         println!("{}", serde_json::to_string(report)?);
     } else {
@@ -303,18 +424,21 @@ async fn open_link(
     transport: TransportArg,
     prefix: &str,
     api_key: Option<String>,
-    instruction: String,
-) -> Result<Link> {
-    let open = pb::OpenSessionRequest {
+    open: pb::OpenSessionRequest,
+) -> Result<(Link, pb::PolicyInfo)> {
+    Ok(match transport {
+        TransportArg::Grpc => Link::grpc(server, api_key, open).await?,
+        TransportArg::Zenoh => Link::zenoh(server, prefix, api_key, open).await?,
+    })
+}
+
+/// A seeded session for `instruction`.
+fn seeded(instruction: String) -> pb::OpenSessionRequest {
+    pb::OpenSessionRequest {
         instruction,
         seed: Some(0),
         ..Default::default()
-    };
-    let (link, _info) = match transport {
-        TransportArg::Grpc => Link::grpc(server, api_key, open).await?,
-        TransportArg::Zenoh => Link::zenoh(server, prefix, api_key, open).await?,
-    };
-    Ok(link)
+    }
 }
 
 fn fibvla_binary(explicit: Option<PathBuf>) -> PathBuf {
@@ -341,21 +465,19 @@ impl Drop for Served {
 }
 
 /// `url` if given, else a `fibvla serve` of `checkpoint` started here.
-fn server_for(
-    checkpoint: &std::path::Path,
-    url: Option<&str>,
-    fibvla: Option<PathBuf>,
-) -> Result<(Option<Served>, String)> {
+fn server_for(served: &ServedArgs) -> Result<(Option<Served>, String)> {
+    let checkpoint = &served.checkpoint;
     if !checkpoint.join("config.json").exists() {
         bail!(
             "{} is not a checkpoint directory (no config.json)",
             checkpoint.display()
         );
     }
-    Ok(match url {
-        Some(url) => (None, url.to_string()),
+    Ok(match &served.server {
+        Some(url) => (None, url.clone()),
         None => {
-            let (s, url) = serve(&fibvla_binary(fibvla), checkpoint)?;
+            let bin = fibvla_binary(served.fibvla.clone());
+            let (s, url) = serve(&bin, checkpoint, served.inject_latency_ms)?;
             (Some(s), url)
         }
     })
@@ -408,13 +530,20 @@ fn print_probe(r: &ProbeReport, json: bool) -> Result<()> {
     Ok(())
 }
 
-fn serve(bin: &std::path::Path, checkpoint: &std::path::Path) -> Result<(Served, String)> {
+fn serve(
+    bin: &std::path::Path,
+    checkpoint: &std::path::Path,
+    inject_latency_ms: Option<f64>,
+) -> Result<(Served, String)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
-    let child = Command::new(bin)
-        .args(["serve", "--checkpoint"])
-        .arg(checkpoint)
+    let mut command = Command::new(bin);
+    command.args(["serve", "--checkpoint"]).arg(checkpoint);
+    if let Some(ms) = inject_latency_ms {
+        command.arg("--inject-latency-ms").arg(ms.to_string());
+    }
+    let child = command
         .args([
             "--grpc-addr",
             &format!("127.0.0.1:{port}"),
@@ -451,29 +580,26 @@ async fn main() -> Result<()> {
             }
         }
         Cmd::Run(a) => {
-            let instruction = a.episodes.first_instruction()?;
-            let mut link = open_link(
+            let open = a.episodes.open_request()?;
+            let (mut link, info) = open_link(
                 &a.server,
                 a.transport,
                 &a.zenoh_prefix,
                 a.api_key.clone(),
-                instruction,
+                open,
             )
             .await?;
-            let report = run_against(&mut link, &a.episodes).await;
+            let report = run_against(&mut link, &info, &a.episodes).await;
             link.close().await;
             print(&report?, a.episodes.sim.json)?;
         }
         Cmd::Eval(a) => {
             // Fail on a bad --env-config before starting a server.
-            let instruction = a.episodes.first_instruction()?;
-            let (_served, url) = server_for(
-                &a.served.checkpoint,
-                a.served.server.as_deref(),
-                a.served.fibvla,
-            )?;
-            let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
-            let report = run_against(&mut link, &a.episodes).await;
+            let open = a.episodes.open_request()?;
+            let (_served, url) = server_for(&a.served)?;
+            let (mut link, info) =
+                open_link(&url, TransportArg::Grpc, "fibvla", None, open).await?;
+            let report = run_against(&mut link, &info, &a.episodes).await;
             link.close().await;
             print(&report?, a.episodes.sim.json)?;
         }
@@ -520,13 +646,16 @@ async fn main() -> Result<()> {
                 hold_step: a.hold_step,
                 chunk_timeout: seconds(a.sim.chunk_timeout)?,
             };
-            let (_served, url) = server_for(
-                &a.served.checkpoint,
-                a.served.server.as_deref(),
-                a.served.fibvla,
-            )?;
+            let (_served, url) = server_for(&a.served)?;
             let instruction = env.spec().instruction;
-            let mut link = open_link(&url, TransportArg::Grpc, "fibvla", None, instruction).await?;
+            let (mut link, _) = open_link(
+                &url,
+                TransportArg::Grpc,
+                "fibvla",
+                None,
+                seeded(instruction),
+            )
+            .await?;
             let pb = bar(a.episodes, a.sim.progress);
             pb.set_prefix("probe");
             let report = probe(&mut link, &mut env, &opts, |_| pb.inc(1)).await;

@@ -619,6 +619,11 @@ fn a_policy_that_does_not_fit_is_refused() {
     check_policy(&info, &cfg).unwrap();
     let req = open_request(&cfg);
     assert_eq!(req.cameras, ["cam_high"]);
+    assert_eq!((req.control_hz, req.rtc), (Some(30.0), None));
+    let mut rtc = cfg.clone();
+    rtc.bridge.rtc = true;
+    let req = open_request(&rtc);
+    assert_eq!(req.rtc.and_then(|r| r.enabled), Some(true));
     for bad in [
         pb::PolicyInfo {
             state_dim: 8,

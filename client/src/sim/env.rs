@@ -89,6 +89,9 @@ pub trait Environment: Send {
     fn step(&mut self, action: &[f32]) -> Result<StepOutcome, EnvError>;
     /// The scripted expert's action for the current observation.
     fn expert_action(&self) -> Vec<f32>;
+    /// The action that keeps the arm where it is (what a robot does while
+    /// it waits for a chunk).
+    fn hold_action(&self) -> Vec<f32>;
     /// How far the episode is from its goal now, for evaluation reports
     /// (privileged, like `expert_action`); `None` where there is no goal.
     fn goal_gap(&self) -> Option<GoalGap> {

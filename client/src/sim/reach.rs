@@ -201,6 +201,11 @@ impl Environment for ReachEnv {
         GoalGap::among(self.arm.ee, &self.targets, self.goal)
     }
 
+    fn hold_action(&self) -> Vec<f32> {
+        // Actions are end-effector targets: the current position holds.
+        vec![self.arm.ee.x, self.arm.ee.y]
+    }
+
     fn expert_action(&self) -> Vec<f32> {
         // One max-speed step straight at the named target.
         let p = self

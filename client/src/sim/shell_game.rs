@@ -302,6 +302,11 @@ impl Environment for ShellGameEnv {
         })
     }
 
+    fn hold_action(&self) -> Vec<f32> {
+        // Actions are end-effector targets: the current position holds.
+        vec![self.arm.ee.x, self.arm.ee.y]
+    }
+
     fn expert_action(&self) -> Vec<f32> {
         let goal = if self.t < self.cfg.decide_step {
             self.cfg.ready_point

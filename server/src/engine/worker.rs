@@ -110,7 +110,8 @@ impl Waiting {
 
 /// What the queue holds.
 enum Entry {
-    Job(Job),
+    /// Boxed: a session's entry is one pointer.
+    Job(Box<Job>),
     /// Whatever the session has waiting when the model thread gets here.
     Session(Arc<Waiting>),
 }
@@ -191,7 +192,7 @@ impl Worker {
         if self.is_saturated() {
             return Err(SubmitError::Full(self.capacity));
         }
-        self.push(Entry::Job(job))
+        self.push(Entry::Job(Box::new(job)))
     }
 
     /// Puts a streaming session's due request in its place: beside nothing,
@@ -298,7 +299,7 @@ impl Queue {
             self.queued.fetch_sub(1, Ordering::Relaxed);
             self.metrics.queue_depth.dec();
             let job = match entry {
-                Entry::Job(job) => Some(job),
+                Entry::Job(job) => Some(*job),
                 Entry::Session(place) => place.take(),
             };
             if job.is_some() {

@@ -37,6 +37,11 @@ pub struct BridgeConfig {
     pub reconnect_window_ms: u64,
     /// Wait after the first failed reconnection attempt; doubles up to 2 s.
     pub reconnect_backoff_ms: u64,
+    /// Real-time chunking: the session declares `observation_hz` and asks
+    /// the server to steer each chunk towards what is left of the previous
+    /// one; a chunk then joins the queue at its first fresh step, so the
+    /// arm never jumps where chunks meet.
+    pub rtc: bool,
 }
 
 impl Default for BridgeConfig {
@@ -55,6 +60,7 @@ impl Default for BridgeConfig {
             max_chunk_age_ms: 1000,
             reconnect_window_ms: 10_000,
             reconnect_backoff_ms: 100,
+            rtc: false,
         }
     }
 }

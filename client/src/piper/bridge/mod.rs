@@ -78,6 +78,11 @@ pub fn open_request(cfg: &PiperConfig) -> pb::OpenSessionRequest {
         cameras: cfg.cameras.iter().map(|c| c.name.clone()).collect(),
         execute_steps: cfg.bridge.execute_steps,
         seed: cfg.bridge.seed,
+        control_hz: Some(cfg.bridge.observation_hz as f32),
+        rtc: cfg.bridge.rtc.then(|| pb::RtcOptions {
+            enabled: Some(true),
+            ..Default::default()
+        }),
         ..pb::OpenSessionRequest::default()
     }
 }

@@ -10,7 +10,7 @@ use fibvla_proto::v1 as pb;
 use super::config::BridgeConfig;
 use super::report::{ArmReport, BridgeReport, Counters, EndReason};
 use super::BridgeError;
-use crate::action_queue::ActionQueue;
+use crate::action_queue::{ActionQueue, Merge};
 use crate::piper::bus::CanBus;
 use crate::piper::camera::{grab_image, CameraSource};
 use crate::piper::clock::Clock;
@@ -102,7 +102,10 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         Ok(Self {
             cfg: cfg.clone(),
             control_period: Duration::from_secs_f64(1.0 / control_hz),
-            queue: ActionQueue::new(arms.state_dim()),
+            queue: ActionQueue::with_merge(
+                arms.state_dim(),
+                if cfg.rtc { Merge::Rtc } else { Merge::Index },
+            ),
             arms: ArmGuard::new(arms, ms(cfg.stop_settle_ms)),
             spans: Vec::new(),
             t0: Duration::ZERO,
@@ -441,7 +444,8 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         // The schedule advances even for a refused chunk, so a lock-step run
         // does not wait for a chunk the server will never send.
         self.next_due = self.next_due.max(c.next_step.max(c.start_step + 1));
-        if let Err(e) = self.queue.push(&c) {
+        let fresh = c.rtc.map_or(c.start_step, |r| r.first_fresh_step);
+        if let Err(e) = self.queue.push_fresh_from(&c, fresh) {
             self.n.chunks_rejected += 1;
             tracing::warn!(error = %e, "chunk refused: none of its actions is executed");
             return;
