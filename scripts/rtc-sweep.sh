@@ -34,7 +34,8 @@ for ms in $LATENCIES; do
 done
 
 run_cell() {
-  local mode=$1 ms=$2 out="$OUT/$ENV-$mode-${ms}ms.json" execution
+  local mode=$1 ms=$2
+  local out="$OUT/$ENV-$mode-${ms}ms.json" execution
   [ -s "$out" ] && return 0
   if [ "$mode" = sync ]; then
     execution=(--execution sync)

@@ -320,3 +320,51 @@ async fn bursts_of_chunks_are_never_dropped() {
     z.close().await.unwrap();
     server.stop().await;
 }
+
+/// A Zenoh session opened implicitly by its first observation is a robot's:
+/// replayed at once to a model held to 40 ms, its due requests that wait
+/// are replaced by newer ones, and every due step is either answered or
+/// listed by the chunk that replaced it, the last one always answered, with
+/// no error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_faster_than_the_model_gets_the_newest_chunks_and_no_error() {
+    let mut config = fibvla_tests::test_config(&fibvla_tests::checkpoint(
+        &fibvla_tests::CkptSpec::tiny("fibvla"),
+    ));
+    config.engine.inject_latency_ms = 40.0;
+    let server = TestServer::start(config).await;
+    let z = peer(&server.zenoh_endpoint).await;
+    let s = "newest-wins";
+    let actions = subscribe(&z, s, "actions").await;
+    let errors = subscribe(&z, s, "error").await;
+    let publisher = z
+        .declare_publisher(key(s, "obs"))
+        .encoding(protobuf())
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    for step in 0..60 {
+        publisher
+            .put(tiny_obs(s, step).encode_to_vec())
+            .await
+            .unwrap();
+    }
+    let mut accounted = Vec::new();
+    let mut answered = 0;
+    while accounted.last() != Some(&57) {
+        let Some((c, _)) = next::<pb::ActionChunk>(&actions, WAIT).await else {
+            panic!("{s}: steps {accounted:?}, then no chunk within {WAIT:?}");
+        };
+        accounted.extend(c.superseded_steps.iter().copied());
+        accounted.push(c.start_step);
+        answered += 1;
+    }
+    assert_eq!(accounted, (0..60).step_by(3).collect::<Vec<u64>>());
+    assert!(
+        answered < accounted.len(),
+        "the replay never outran the model"
+    );
+    assert!(errors.try_recv().unwrap().is_none(), "an error");
+    z.close().await.unwrap();
+    server.stop().await;
+}
