@@ -129,7 +129,7 @@ async fn endpoints_metrics_and_dashboard_while_a_session_streams() {
     .unwrap();
     let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(v["ok"], true, "{v}");
-    assert!(v["session_rows"].as_u64().unwrap() >= 1);
+    assert!(v["session_rows"].as_u64().unwrap() >= 1, "{v}");
     assert!(v["charts"]["latency"].as_u64().unwrap() >= 2, "{v}");
     assert!(!v["hindsight"].as_array().unwrap().is_empty());
     assert!(shot.exists());

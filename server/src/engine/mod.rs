@@ -13,6 +13,8 @@ pub mod worker;
 #[cfg(test)]
 pub(crate) mod cache_tests;
 #[cfg(test)]
+mod listing_tests;
+#[cfg(test)]
 mod rtc_tests;
 
 pub use error::{EngineError, ErrorCode};
@@ -138,6 +140,9 @@ struct SessionSlot {
     /// Its place in the model queue (newest wins), `None` when every due
     /// request queues.
     waiting: Option<Arc<Waiting>>,
+    /// The last summary listed, shown while the session is busy ingesting
+    /// (so a dashboard row does not blink out during an observation).
+    listed: Arc<Mutex<Option<SessionSummary>>>,
 }
 
 /// What a request needs of its session's slot, taken under the map's lock.
@@ -545,6 +550,7 @@ impl Engine {
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
                 rtc,
                 waiting: (!open.every_chunk).then(Arc::default),
+                listed: Arc::default(),
             },
         );
         self.inner.metrics.sessions.set(sessions.len() as i64);
@@ -720,13 +726,24 @@ impl Engine {
         Ok(())
     }
 
-    /// Summaries of every session not busy right now (busy ones are skipped
-    /// rather than waited for).
+    /// Summaries of every session, never waiting: a session busy ingesting
+    /// right now shows its last listed summary (one busy since it opened is
+    /// left out).
     pub fn list_sessions(&self) -> Vec<SessionSummary> {
-        let handles: Vec<_> = self.sessions().values().map(|s| s.handle.clone()).collect();
-        let mut out: Vec<SessionSummary> = handles
+        let slots: Vec<_> = self
+            .sessions()
+            .values()
+            .map(|s| (s.handle.clone(), s.listed.clone()))
+            .collect();
+        let mut out: Vec<SessionSummary> = slots
             .iter()
-            .filter_map(|h| h.try_lock().ok().map(|s| s.summary(&self.inner.ctx)))
+            .filter_map(|(handle, listed)| {
+                let mut listed = listed.lock().unwrap_or_else(|p| p.into_inner());
+                if let Ok(s) = handle.try_lock() {
+                    *listed = Some(s.summary(&self.inner.ctx));
+                }
+                listed.clone()
+            })
             .collect();
         out.sort_by(|a, b| a.session_id.cmp(&b.session_id));
         out
