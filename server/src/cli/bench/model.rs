@@ -6,6 +6,7 @@ use anyhow::Result;
 use clap::Args;
 use fibvla::imaging::PlanarImage;
 use fibvla::model::make::Preset;
+use fibvla::model::rtc::{Leftover, RtcParams};
 use fibvla::model::{Kernels, LoadedCheckpoint, PreparedRow, SlotInput};
 use serde_json::json;
 use std::path::PathBuf;
@@ -34,6 +35,52 @@ pub struct ModelArgs {
     pub dir: PathBuf,
     #[arg(long)]
     pub json: bool,
+    /// Also time each call with real-time chunking at this delay (a
+    /// leftover of the chunk minus 3 steps, LeRobot's defaults otherwise),
+    /// interleaved with the plain calls; reports the ratio with a 95 %
+    /// bootstrap interval over the paired rounds.
+    #[arg(long)]
+    pub rtc_delay: Option<usize>,
+}
+
+/// A previous chunk's remainder in model space, as the engine would hand it.
+fn synthetic_leftover(ckpt: &LoadedCheckpoint, delay: usize) -> Leftover {
+    let spec = ckpt.model.spec();
+    let steps = spec.chunk.saturating_sub(3).max(1);
+    Leftover {
+        actions: fibvla::model::flow::gaussian(7, steps * spec.action_dim),
+        steps,
+        dims: spec.action_dim,
+        inference_delay: delay.min(steps),
+        params: RtcParams::default(),
+    }
+}
+
+/// The mean of `a` over the mean of `b` (paired samples) and its 95 %
+/// bootstrap interval (2000 resamples of the pairs, a fixed seed).
+fn ratio_ci(a: &[f64], b: &[f64]) -> (f64, [f64; 2]) {
+    let ratio = |idx: &mut dyn Iterator<Item = usize>| {
+        let (mut sa, mut sb) = (0.0, 0.0);
+        for i in idx {
+            sa += a[i];
+            sb += b[i];
+        }
+        sa / sb
+    };
+    let n = a.len().min(b.len());
+    let point = ratio(&mut (0..n));
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % n.max(1) as u64) as usize
+    };
+    let mut draws: Vec<f64> = (0..2000)
+        .map(|_| ratio(&mut (0..n).map(|_| next())))
+        .collect();
+    draws.sort_by(f64::total_cmp);
+    (point, [draws[50], draws[1949]])
 }
 
 /// A request with every slot filled with a random-ish image.
@@ -91,18 +138,55 @@ pub fn run(args: ModelArgs) -> Result<()> {
     let rows: Vec<PreparedRow> = (0..args.batch)
         .map(|i| synthetic_row(&ckpt, i as u64))
         .collect();
+    let leftover = args.rtc_delay.map(|d| synthetic_leftover(&ckpt, d));
+    let leftovers: Vec<Option<&Leftover>> = rows.iter().map(|_| leftover.as_ref()).collect();
     let (mut vision, mut prefix, mut denoise, mut total) = (vec![], vec![], vec![], vec![]);
+    let mut guided = Vec::new();
     for i in 0..args.warmup + args.iters {
-        let t = Instant::now();
-        let (_, timing) = ckpt.model.sample_actions(&rows, None)?;
-        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let plain = || -> Result<(f64, fibvla::model::ModelTiming)> {
+            let t = Instant::now();
+            let (_, timing) = ckpt.model.sample_actions(&rows, None)?;
+            Ok((t.elapsed().as_secs_f64() * 1e3, timing))
+        };
+        let steered = || -> Result<f64> {
+            let t = Instant::now();
+            ckpt.model.sample_actions_rtc(&rows, &leftovers, None)?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        };
+        // Alternating which goes first cancels a drift between the two.
+        let (ms, timing, rtc_ms) = match (leftover.is_some(), i % 2) {
+            (false, _) => {
+                let (ms, timing) = plain()?;
+                (ms, timing, None)
+            }
+            (true, 0) => {
+                let (ms, timing) = plain()?;
+                (ms, timing, Some(steered()?))
+            }
+            (true, _) => {
+                let rtc = steered()?;
+                let (ms, timing) = plain()?;
+                (ms, timing, Some(rtc))
+            }
+        };
         if i >= args.warmup {
             vision.push(timing.vision_ms);
             prefix.push(timing.prefix_ms);
             denoise.push(timing.denoise_total_ms());
             total.push(ms);
+            guided.extend(rtc_ms);
         }
     }
+    let rtc = leftover.as_ref().map(|l| {
+        let (ratio, ci) = ratio_ci(&guided, &total);
+        json!({
+            "inference_delay": l.inference_delay,
+            "leftover_steps": l.steps,
+            "total": stats(&guided),
+            "rtc_over_plain": ratio,
+            "rtc_over_plain_ci95": ci,
+        })
+    });
     let out = json!({
         "checkpoint": dir.display().to_string(),
         "batch": args.batch,
@@ -111,6 +195,7 @@ pub fn run(args: ModelArgs) -> Result<()> {
         "prefix": stats(&prefix),
         "denoise": stats(&denoise),
         "total": stats(&total),
+        "rtc": rtc,
     });
     print(&out, args.json)
 }
