@@ -34,7 +34,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, watch};
-use worker::{BatchPolicy, Job, JobError, JobResult, Placed, SubmitError, Waiting, Worker};
+use worker::{
+    BatchPolicy, Job, JobError, JobResult, Placed, RtcHook, SubmitError, Waiting, Worker,
+};
 
 /// Engine settings (the `[engine]` table of the server config).
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize, PartialEq)]
@@ -180,10 +182,6 @@ struct TicketMeta {
     cache_tokens: Vec<TokenSlot>,
     episode: u64,
     action_origin: Option<Vec<f32>>,
-    /// Whether the session keeps its chunks for real-time chunking, and
-    /// what guided this one.
-    rtc_on: bool,
-    rtc: Option<RtcReport>,
 }
 
 /// How a streaming request ends.
@@ -244,17 +242,8 @@ impl ChunkTicket {
                     })
                 }));
         }
-        let (horizon, action_pad, action_dim) =
-            (inner.ctx.chunk, inner.ctx.action_pad, inner.action_dim);
-        let mut actions = Vec::with_capacity(horizon * action_dim);
-        for row in out.actions.chunks_exact(action_pad).take(horizon) {
-            let mut a = row[..action_dim].to_vec();
-            inner.action_normalizer.action.unnormalize(&mut a);
-            if let Some(origin) = &m.action_origin {
-                relative_to_absolute(&mut a, origin);
-            }
-            actions.extend(a);
-        }
+        let (horizon, action_dim) = (inner.ctx.chunk, inner.action_dim);
+        let actions = robot_actions(inner, &out.actions, m.action_origin.as_deref());
         let timing = Timing {
             queue_ms: out.queue_ms,
             preprocess_ms: m.preprocess_ms,
@@ -266,15 +255,6 @@ impl ChunkTicket {
         };
         inner.metrics.record_chunk(&timing, &m.cache, m.aligned);
         self.write_back.set_last_timing(timing.clone());
-        if m.rtc_on {
-            self.write_back.set_last_chunk(
-                m.episode,
-                m.step,
-                action_dim,
-                &actions,
-                timing.total_ms,
-            );
-        }
         Ok(Answer::Chunk(Chunk {
             session_id: m.session_id,
             start_step: m.step,
@@ -286,7 +266,7 @@ impl ChunkTicket {
             aligned: m.aligned,
             cache: m.cache,
             next_step: m.next_step,
-            rtc: m.rtc,
+            rtc: out.rtc,
             superseded_steps: out.superseded,
         }))
     }
@@ -431,7 +411,7 @@ impl Engine {
             superseded: Vec::new(),
             row,
             cache_tokens: Vec::new(),
-            leftover: None,
+            rtc: None,
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
@@ -622,34 +602,6 @@ impl Engine {
             .map(Some)
     }
 
-    /// What is left of the session's last chunk at this request's step, in
-    /// model space, and what the chunk will report of it.
-    fn rtc_leftover(
-        &self,
-        req: &PreparedRequest,
-        write_back: &WriteBack,
-        rtc: &SessionRtc,
-        requested_delay: Option<u32>,
-    ) -> Option<(crate::model::rtc::Leftover, RtcReport)> {
-        write_back.with_last_chunk(|sent, latencies| {
-            let delay = rtc.delay(requested_delay, latencies);
-            let left = sent?.leftover(
-                req.step,
-                req.episode,
-                req.action_origin.as_deref(),
-                &self.inner.action_normalizer.action,
-                delay,
-                rtc.params,
-            )?;
-            let report = RtcReport {
-                inference_delay: delay as u32,
-                first_fresh_step: req.step + delay as u64,
-                leftover_steps: left.steps as u32,
-            };
-            Some((left, report))
-        })
-    }
-
     fn enqueue(
         &self,
         req: PreparedRequest,
@@ -659,18 +611,25 @@ impl Engine {
         arrived: Instant,
         when: ChunkWhen,
     ) -> Result<ChunkTicket, EngineError> {
-        let guided = slot
-            .rtc
-            .as_deref()
-            .and_then(|rtc| self.rtc_leftover(&req, &slot.write_back, rtc, rtc_delay));
-        let (leftover, rtc_report) = guided.unzip();
+        let rtc = slot.rtc.clone().map(|session| {
+            Box::new(SessionSteer {
+                engine: self.clone(),
+                write_back: slot.write_back.clone(),
+                session,
+                requested_delay: rtc_delay,
+                step: req.step,
+                episode: req.episode,
+                origin: req.action_origin.clone(),
+                arrived,
+            }) as Box<dyn RtcHook>
+        });
         let (tx, rx) = oneshot::channel();
         let job = Job {
             step: req.step,
             superseded: Vec::new(),
             row: req.row,
             cache_tokens: req.cache_tokens.iter().map(|t| t.slot).collect(),
-            leftover,
+            rtc,
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
@@ -695,8 +654,6 @@ impl Engine {
                 cache_tokens: req.cache_tokens,
                 episode: req.episode,
                 action_origin: req.action_origin,
-                rtc_on: slot.rtc.is_some(),
-                rtc: rtc_report,
             },
         })
     }
@@ -790,6 +747,76 @@ impl Engine {
     pub fn shutdown(&self) {
         self.begin_shutdown();
         self.worker().shutdown();
+    }
+}
+
+/// A chunk's normalised model output (`chunk × action_pad`) as the robot
+/// takes it: unnormalised, and absolute for a checkpoint with relative
+/// actions (`origin`: the request's state).
+fn robot_actions(inner: &Inner, out: &[f32], origin: Option<&[f32]>) -> Vec<f32> {
+    let (horizon, action_pad, action_dim) =
+        (inner.ctx.chunk, inner.ctx.action_pad, inner.action_dim);
+    let mut actions = Vec::with_capacity(horizon * action_dim);
+    for row in out.chunks_exact(action_pad).take(horizon) {
+        let start = actions.len();
+        actions.extend_from_slice(&row[..action_dim]);
+        let a = &mut actions[start..];
+        inner.action_normalizer.action.unnormalize(a);
+        if let Some(origin) = origin {
+            relative_to_absolute(a, origin);
+        }
+    }
+    actions
+}
+
+/// Real-time chunking for one request of a session, run on the model
+/// thread (see [`RtcHook`]).
+struct SessionSteer {
+    engine: Engine,
+    write_back: Arc<WriteBack>,
+    session: Arc<SessionRtc>,
+    requested_delay: Option<u32>,
+    step: u64,
+    episode: u64,
+    origin: Option<Vec<f32>>,
+    arrived: Instant,
+}
+
+impl RtcHook for SessionSteer {
+    /// What is left of the session's last finished chunk at this request's
+    /// step, in model space.
+    fn leftover(&mut self) -> Option<(crate::model::rtc::Leftover, RtcReport)> {
+        let norm = &self.engine.inner.action_normalizer.action;
+        self.write_back.with_last_chunk(|sent, latencies| {
+            let delay = self.session.delay(self.requested_delay, latencies);
+            let left = sent?.leftover(
+                self.step,
+                self.episode,
+                self.origin.as_deref(),
+                norm,
+                delay,
+                self.session.params,
+            )?;
+            let report = RtcReport {
+                inference_delay: delay as u32,
+                first_fresh_step: self.step + delay as u64,
+                leftover_steps: left.steps as u32,
+            };
+            Some((left, report))
+        })
+    }
+
+    fn finished(&mut self, actions: &[f32]) {
+        let inner = &self.engine.inner;
+        let actions = robot_actions(inner, actions, self.origin.as_deref());
+        let latency_ms = self.arrived.elapsed().as_secs_f64() * 1e3;
+        self.write_back.set_last_chunk(
+            self.episode,
+            self.step,
+            inner.action_dim,
+            &actions,
+            latency_ms,
+        );
     }
 }
 

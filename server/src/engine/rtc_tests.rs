@@ -138,3 +138,43 @@ async fn a_session_can_turn_rtc_on_and_bad_settings_are_refused() {
         .unwrap_err();
     assert!(bad.to_string().contains("control_hz"), "{bad}");
 }
+
+/// A request sent while its session's previous chunk is still computing is
+/// steered towards that chunk once it is done: the leftover is resolved on
+/// the model thread when the request's batch starts, not at its arrival.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_sent_while_the_previous_chunk_computes_is_steered_towards_it() {
+    let dir = tiny_checkpoint("fibvla", &["image"]);
+    let ckpt = LoadedCheckpoint::load(dir.path(), &Device::Cpu, Kernels::Fast).unwrap();
+    let config = EngineConfig {
+        max_batch: 1,
+        inject_latency_ms: 300.0,
+        rtc: RtcConfig {
+            enabled: true,
+            ..RtcConfig::default()
+        },
+        ..EngineConfig::default()
+    };
+    let e = Engine::start(ckpt, config).unwrap();
+    let id = open(&e).await;
+    // Steps 0..=3 sent at once: the chunk for 3 is due while 0's computes.
+    let mut tickets = Vec::new();
+    for step in 0..4 {
+        let mut obs = observation(&id, step, &["image"], 8);
+        obs.rtc_delay = Some(2);
+        if let Some(t) = e.observe(obs, ChunkWhen::Due).await.unwrap() {
+            tickets.push(t);
+        }
+    }
+    assert_eq!(tickets.len(), 2);
+    let mut chunks = Vec::new();
+    for t in tickets {
+        chunks.push(t.wait().await.unwrap());
+    }
+    assert_eq!(chunks[0].rtc, None, "nothing before the first chunk");
+    let r = chunks[1]
+        .rtc
+        .expect("steered towards the chunk in flight at its arrival");
+    assert_eq!((r.inference_delay, r.first_fresh_step), (2, 5));
+    assert_eq!(r.leftover_steps, 10 - 3, "chunk 0 from step 3 on");
+}

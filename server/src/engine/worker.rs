@@ -11,6 +11,7 @@
 
 use super::error::EngineError;
 use super::metrics::Metrics;
+use super::rtc::RtcReport;
 use crate::model::rtc::Leftover;
 use crate::model::{ModelTiming, Pi0Model, PreparedRow, SlotInput};
 use candle_core::Tensor;
@@ -34,6 +35,20 @@ pub struct JobOutput {
     pub new_tokens: Vec<SlotTokens>,
     /// Steps of the session whose waiting requests this one replaced.
     pub superseded: Vec<u64>,
+    /// What real-time chunking steered this chunk with.
+    pub rtc: Option<RtcReport>,
+}
+
+/// Real-time chunking for one job, resolved on the model thread: the
+/// leftover is taken just before the job's batch runs, and the finished
+/// chunk is kept as the session's last before it is answered, so a request
+/// sent while its session's previous chunk was computing is steered towards
+/// that chunk once it is done (unless both run in one batch).
+pub trait RtcHook: Send {
+    /// The leftover to steer towards and what the chunk will report.
+    fn leftover(&mut self) -> Option<(Leftover, RtcReport)>;
+    /// The finished chunk, normalised (`chunk × action_pad`).
+    fn finished(&mut self, actions: &[f32]);
 }
 
 /// The image tokens of one slot of a job's row.
@@ -86,8 +101,8 @@ pub struct Job {
     /// Slots whose tokens should be computed one image at a time and
     /// returned (frame stacking caches them per frame).
     pub cache_tokens: Vec<usize>,
-    /// Real-time chunking: what is left of the session's previous chunk.
-    pub leftover: Option<Leftover>,
+    /// Real-time chunking for the job's session, `None` when off.
+    pub rtc: Option<Box<dyn RtcHook>>,
     pub enqueued: Instant,
     pub span: tracing::Span,
     pub reply: oneshot::Sender<JobResult>,
@@ -340,7 +355,10 @@ fn run(model: Pi0Model, queue: Queue, policy: BatchPolicy, healthy: Arc<AtomicBo
         }
         match outcome {
             Ok(Ok(outputs)) => {
-                for (job, out) in batch.into_iter().zip(outputs) {
+                for (mut job, out) in batch.into_iter().zip(outputs) {
+                    if let Some(hook) = &mut job.rtc {
+                        hook.finished(&out.actions);
+                    }
                     let _ = job.reply.send(Ok(out));
                 }
             }
@@ -390,7 +408,11 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
         .iter_mut()
         .map(|j| std::mem::take(&mut j.superseded))
         .collect();
-    let leftovers: Vec<Option<&Leftover>> = batch.iter().map(|j| j.leftover.as_ref()).collect();
+    let (owned, reports): (Vec<Option<Leftover>>, Vec<Option<RtcReport>>) = batch
+        .iter_mut()
+        .map(|j| j.rtc.as_mut().and_then(|h| h.leftover()).unzip())
+        .unzip();
+    let leftovers: Vec<Option<&Leftover>> = owned.iter().map(Option::as_ref).collect();
     let (actions, mut timing) = model.sample_actions_rtc(&rows, &leftovers, None)?;
     timing.vision_ms += cached_vision_ms;
     let actions = actions.flatten_from(1).and_then(|a| a.to_vec2::<f32>())?;
@@ -400,14 +422,16 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
         .zip(queue_ms)
         .zip(new_tokens)
         .zip(superseded)
+        .zip(reports)
         .map(
-            |(((actions, queue_ms), new_tokens), superseded)| JobOutput {
+            |((((actions, queue_ms), new_tokens), superseded), rtc)| JobOutput {
                 actions,
                 timing: timing.clone(),
                 queue_ms,
                 batch_size: n,
                 new_tokens,
                 superseded,
+                rtc,
             },
         )
         .collect())
