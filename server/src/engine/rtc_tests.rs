@@ -156,7 +156,16 @@ async fn a_request_sent_while_the_previous_chunk_computes_is_steered_towards_it(
         ..EngineConfig::default()
     };
     let e = Engine::start(ckpt, config).unwrap();
-    let id = open(&e).await;
+    // Every due request queues (no newest-wins race with step 0's).
+    let id = e
+        .open_session(OpenSession {
+            seed: Some(1),
+            every_chunk: true,
+            ..OpenSession::default()
+        })
+        .await
+        .unwrap()
+        .session_id;
     // Steps 0..=3 sent at once: the chunk for 3 is due while 0's computes.
     let mut tickets = Vec::new();
     for step in 0..4 {
