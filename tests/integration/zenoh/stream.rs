@@ -125,10 +125,13 @@ async fn implicit_open_on_first_observation() {
     for step in 1..7 {
         put_obs(&z, s, &tiny_obs(s, step), None).await;
     }
-    for _ in 0..3 {
+    // An implicitly opened session is a robot's (newest wins): a due step
+    // may be superseded, and the chunk that replaced it says so.
+    while t.last() != Some(&6) {
         let (c, _) = next::<pb::ActionChunk>(&actions, WAIT)
             .await
             .expect("a chunk");
+        t.extend(c.superseded_steps.iter().copied());
         t.push(c.start_step);
     }
     assert_eq!(t, [0, 3, 6]);
