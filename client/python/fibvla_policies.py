@@ -297,7 +297,10 @@ class ZenohPolicy:
                       self.z.declare_subscriber(f"{base}/error", self._on_error)]
         self._pub = self.z.declare_publisher(f"{base}/obs", encoding=self.zenoh.Encoding.APPLICATION_PROTOBUF,
                                              congestion_control=self.zenoh.CongestionControl.BLOCK)
-        req = self.pb.OpenSessionRequest(instruction=instruction, cameras=self.cameras)
+        # An evaluation wants a chunk at every due step however slow the
+        # model is (results must not depend on the machine's speed), not a
+        # robot's newest-wins.
+        req = self.pb.OpenSessionRequest(instruction=instruction, cameras=self.cameras, every_chunk=True)
         if self.seed is not None:
             req.seed = int(self.seed)
         if self.execute_steps_override:
