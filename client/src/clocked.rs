@@ -270,17 +270,6 @@ pub async fn run_clocked(
     }
     let n = per_episode.len();
     let successes = per_episode.iter().filter(|e| e.success).count();
-    let missed: Vec<_> = per_episode
-        .iter()
-        .map(|e| crate::runner::EpisodeReport {
-            seed: e.seed,
-            steps: e.steps,
-            success: e.success,
-            chunks: e.chunks,
-            final_gap: e.final_gap,
-            trace: None,
-        })
-        .collect();
     Ok(ClockedReport {
         env: spec.name,
         execution: clock.execution.name(),
@@ -298,7 +287,7 @@ pub async fn run_clocked(
         chunks: tally.chunks,
         superseded: tally.superseded,
         wall_s: started.elapsed().as_secs_f64(),
-        misses: MissSummary::of(&missed),
+        misses: MissSummary::of_outcomes(per_episode.iter().map(|e| (e.success, e.final_gap))),
         per_episode,
     })
 }
@@ -479,16 +468,23 @@ mod tests {
         }
     }
 
+    /// A scripted server `delay_ms` late with step-stamped chunks of 20,
+    /// a reach env and a link to it.
+    async fn rig(delay_ms: u64) -> (fake::FakeServer, Box<dyn Environment>, Link) {
+        let delay = Duration::from_millis(delay_ms);
+        let server =
+            fake::FakeServer::start_with_delay(fake::info(4, 20), step_stamped(20), delay).await;
+        let env = make_env("reach", &EnvOptions::default()).unwrap();
+        let link = server.link("reach").await;
+        (server, env, link)
+    }
+
     /// Synchronous on the clock: every chunk costs the steps its latency
     /// spans, the arm holding; the server sees one observation per executed
     /// step, numbered without gaps.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn synchronous_execution_pauses_for_each_chunk() {
-        let delay = Duration::from_millis(50);
-        let server =
-            fake::FakeServer::start_with_delay(fake::info(4, 20), step_stamped(20), delay).await;
-        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
-        let mut link = server.link("reach").await;
+        let (server, mut env, mut link) = rig(50).await;
         let clock = ClockOptions {
             hz: 100.0,
             execution: Execution::Sync,
@@ -521,11 +517,7 @@ mod tests {
     /// every world step.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn asynchronous_execution_takes_each_action_for_its_own_step() {
-        let delay = Duration::from_millis(20);
-        let server =
-            fake::FakeServer::start_with_delay(fake::info(4, 20), step_stamped(20), delay).await;
-        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
-        let mut link = server.link("reach").await;
+        let (server, mut env, mut link) = rig(20).await;
         let clock = ClockOptions {
             hz: 100.0,
             execution: Execution::Async(Merge::Index),

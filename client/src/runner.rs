@@ -121,11 +121,19 @@ pub struct MissSummary {
 }
 
 impl MissSummary {
-    pub(crate) fn of(episodes: &[EpisodeReport]) -> Option<Self> {
+    fn of(episodes: &[EpisodeReport]) -> Option<Self> {
+        Self::of_outcomes(episodes.iter().map(|e| (e.success, e.final_gap)))
+    }
+
+    /// From each episode's success and final goal gap; `None` when a
+    /// failed episode's env has no goal.
+    pub(crate) fn of_outcomes(
+        episodes: impl IntoIterator<Item = (bool, Option<GoalGap>)>,
+    ) -> Option<Self> {
         let misses: Vec<GoalGap> = episodes
-            .iter()
-            .filter(|e| !e.success)
-            .map(|e| e.final_gap)
+            .into_iter()
+            .filter(|(success, _)| !success)
+            .map(|(_, gap)| gap)
             .collect::<Option<_>>()?;
         let mut short: Vec<f32> = misses
             .iter()
