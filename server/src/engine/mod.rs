@@ -243,7 +243,10 @@ impl ChunkTicket {
                 }));
         }
         let (horizon, action_dim) = (inner.ctx.chunk, inner.action_dim);
-        let actions = robot_actions(inner, &out.actions, m.action_origin.as_deref());
+        let actions = match out.robot_actions {
+            Some(a) => a,
+            None => robot_actions(inner, &out.actions, m.action_origin.as_deref()),
+        };
         let timing = Timing {
             queue_ms: out.queue_ms,
             preprocess_ms: m.preprocess_ms,
@@ -806,7 +809,7 @@ impl RtcHook for SessionSteer {
         })
     }
 
-    fn finished(&mut self, actions: &[f32]) {
+    fn finished(&mut self, actions: &[f32]) -> Vec<f32> {
         let inner = &self.engine.inner;
         let actions = robot_actions(inner, actions, self.origin.as_deref());
         let latency_ms = self.arrived.elapsed().as_secs_f64() * 1e3;
@@ -817,6 +820,7 @@ impl RtcHook for SessionSteer {
             &actions,
             latency_ms,
         );
+        actions
     }
 }
 

@@ -37,6 +37,9 @@ pub struct JobOutput {
     pub superseded: Vec<u64>,
     /// What real-time chunking steered this chunk with.
     pub rtc: Option<RtcReport>,
+    /// The chunk as the robot takes it, when the job's [`RtcHook`] already
+    /// made it (so the engine does not unnormalise it twice).
+    pub robot_actions: Option<Vec<f32>>,
 }
 
 /// Real-time chunking for one job, resolved on the model thread: the
@@ -47,8 +50,9 @@ pub struct JobOutput {
 pub trait RtcHook: Send {
     /// The leftover to steer towards and what the chunk will report.
     fn leftover(&mut self) -> Option<(Leftover, RtcReport)>;
-    /// The finished chunk, normalised (`chunk × action_pad`).
-    fn finished(&mut self, actions: &[f32]);
+    /// The finished chunk, normalised (`chunk × action_pad`); returns it
+    /// as the robot takes it (`chunk × action_dim`).
+    fn finished(&mut self, actions: &[f32]) -> Vec<f32>;
 }
 
 /// The image tokens of one slot of a job's row.
@@ -355,9 +359,9 @@ fn run(model: Pi0Model, queue: Queue, policy: BatchPolicy, healthy: Arc<AtomicBo
         }
         match outcome {
             Ok(Ok(outputs)) => {
-                for (mut job, out) in batch.into_iter().zip(outputs) {
+                for (mut job, mut out) in batch.into_iter().zip(outputs) {
                     if let Some(hook) = &mut job.rtc {
-                        hook.finished(&out.actions);
+                        out.robot_actions = Some(hook.finished(&out.actions));
                     }
                     let _ = job.reply.send(Ok(out));
                 }
@@ -432,6 +436,7 @@ fn run_batch(model: &Pi0Model, batch: &mut [Job]) -> Result<Vec<JobOutput>, JobE
                 new_tokens,
                 superseded,
                 rtc,
+                robot_actions: None,
             },
         )
         .collect())
