@@ -304,6 +304,40 @@ def make_inputs() -> dict[str, torch.Tensor]:
     return inputs
 
 
+def lerobot_batch_dtypes(config, stats, inputs) -> dict[str, torch.dtype]:
+    """The dtype of each observation tensor as LeRobot's own pi0 preprocessor outputs it.
+
+    Runs a fresh `make_pi0_pre_post_processors` pipeline on row 0 of the batch (unbatched, plus a
+    task string). Offline, the tokenizer is a stand-in returning what a Hugging Face tokenizer
+    returns with return_tensors="pt" (int64 input_ids and attention_mask); every other step,
+    including TokenizerProcessorStep's cast of the mask, is LeRobot's. Draws no random numbers.
+    """
+    from lerobot.policies.pi0.processor_pi0 import make_pi0_pre_post_processors
+
+    class _HfLikeTokenizer:
+        def __call__(self, text, max_length, **_):
+            ids = torch.zeros((len(text), max_length), dtype=torch.int64)
+            mask = torch.zeros((len(text), max_length), dtype=torch.int64)
+            ids[:, 0], mask[:, 0] = 2, 1
+            return {"input_ids": ids, "attention_mask": mask}
+
+    with offline_tokenizer_stub():
+        pre, _ = make_pi0_pre_post_processors(config, dataset_stats=stats)
+    (tok_step,) = [s for s in pre.steps if type(s).__name__ == "TokenizerProcessorStep"]
+    tok_step.input_tokenizer = _HfLikeTokenizer()
+    raw = {k: v[0].clone() for k, v in inputs.items() if k.startswith("observation.images.") or k == "observation.state"}
+    raw["task"] = "pick up the cube"
+    out = pre(raw)
+    return {k: v.dtype for k, v in out.items() if k.startswith("observation.") and isinstance(v, torch.Tensor)}
+
+
+def check_native_dtypes(batch: dict[str, torch.Tensor], lerobot: dict[str, torch.dtype]) -> None:
+    """Each observation tensor of the fixture batch has the dtype LeRobot's preprocessor gives it."""
+    obs = {k: v.dtype for k, v in batch.items() if k.startswith("observation.")}
+    if obs != lerobot:
+        raise RuntimeError(f"fixture batch dtypes {obs} differ from LeRobot's preprocessor output {lerobot}")
+
+
 def make_dataset_stats() -> dict[str, dict[str, torch.Tensor]]:
     s = torch.arange(STATE_DIM, dtype=torch.float32)
     a = torch.arange(ACTION_DIM, dtype=torch.float32)
@@ -750,11 +784,11 @@ def main():
         print(f"WARNING: from_pretrained reload differs by {reload_max_diff}", file=sys.stderr)
 
     # ---------------- write tensors ----------------
-    inputs_out = {}
-    for k, v in inputs.items():
-        if v.dtype == torch.bool:
-            v = v.to(torch.uint8)
-        inputs_out[k] = v.contiguous()
+    # The batch keeps the dtypes LeRobot's preprocessor gives it (bool attention mask, int64
+    # tokens, float32 images/state): inputs.safetensors is what a user's save_file(batch) holds.
+    inputs_out = {k: v.contiguous() for k, v in inputs.items()}
+    native_dtypes = lerobot_batch_dtypes(policy.config, stats, inputs)
+    check_native_dtypes(inputs_out, native_dtypes)
     save_file(inputs_out, str(tiny / "inputs.safetensors"))
     save_file(expected, str(tiny / "expected.safetensors"))
 
@@ -809,7 +843,10 @@ def main():
         "n_valid_prefix_per_row": prefix_pad.sum(1).tolist(),
         "prefix_att_masks": "all 0 (bool) for every prefix token",
         "suffix_len": 51,
-        "bool_storage": "observation.language.attention_mask, prefix_pad_masks and image_masks are stored as uint8 (1 = valid)",
+        "bool_storage": "inputs keep LeRobot's dtypes (observation.language.attention_mask is bool); the expected prefix_pad_masks and image_masks are stored as uint8 (1 = valid)",
+        "inputs_dtypes_checked_against_lerobot_preprocessor": {
+            k: str(v).replace("torch.", "") for k, v in sorted(native_dtypes.items())
+        },
         "kv_cache_shape": list(kv[0][0].shape),
         "kv_cache_note": "[B, num_kv_heads, Np, head_dim]; K after RoPE (prefix positions cumsum(pad)-1), V as projected",
         "time_values": [float(expected[f"time_step_{s}"][0]) for s in range(n_steps)],

@@ -3,6 +3,7 @@
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
+use fibvla::model::batch_file::read_batch;
 use fibvla::model::config::{HistoryConfig, HISTORY_PRESETS};
 use fibvla::model::lerobot::rows_from_batch;
 use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
@@ -82,10 +83,11 @@ pub struct InferArgs {
     /// A LeRobot pi0 checkpoint directory (config.json + model.safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// A LeRobot-style batch: observation.images.<camera> f32 [B,3,H,W] in
-    /// [0,1], observation.state f32 [B,S], observation.language.tokens i64
-    /// [B,T], observation.language.attention_mask bool/u8 [B,T], optional
-    /// noise f32 [B,chunk,32].
+    /// A LeRobot batch as LeRobot saves it: observation.images.<camera>
+    /// [B,3,H,W] in [0,1], observation.state [B,S] (any float dtype),
+    /// observation.language.tokens [B,T] (int64 or any integer),
+    /// observation.language.attention_mask [B,T] (bool or u8), optional
+    /// noise [B,chunk,32].
     #[arg(long)]
     pub inputs: PathBuf,
     /// Where to write `actions` [B,chunk,action_dim] and `actions_padded`.
@@ -151,8 +153,7 @@ pub fn infer(args: InferArgs) -> Result<()> {
     let device = Device::Cpu;
     let ckpt = LoadedCheckpoint::load(&args.checkpoint, &device, Kernels::Fast)
         .with_context(|| format!("loading {}", args.checkpoint.display()))?;
-    let batch = candle_core::safetensors::load(&args.inputs, &device)
-        .with_context(|| format!("reading {}", args.inputs.display()))?;
+    let batch = read_batch(&args.inputs, &device)?;
     let rows = rows_from_batch(ckpt.model.spec(), &batch, args.seed)?;
     let leftovers = leftovers_from_batch(&batch, rows.len(), &args)?;
     let guides: Vec<Option<&Leftover>> = leftovers.iter().map(Some).collect();

@@ -1,7 +1,8 @@
 //! LeRobot-style batches (what `PI0Policy.predict_action_chunk` receives,
 //! after its preprocessor) to prepared rows: per-camera resize-with-pad to
 //! model resolution, missing cameras as masked slots, language tokens by
-//! their attention mask. `fibvla infer` and the parity tests use this.
+//! their attention mask. `fibvla infer` and the parity tests use this, on
+//! batches read by [`super::batch_file::read_batch`].
 
 use super::config::{Fusion, IMAGE_FEATURE_PREFIX, STATE_FEATURE};
 use super::flow::gaussian;
@@ -64,6 +65,28 @@ fn rows_of(t: &Tensor, name: &str, b: usize) -> Result<Vec<Vec<f32>>, ModelError
     Ok(t.to_vec2::<f32>()?)
 }
 
+/// Token ids per row from any integer (or integral float) dtype; an id
+/// outside `0..=u32::MAX` is refused rather than wrapped.
+fn token_rows(t: &Tensor, b: usize) -> Result<Vec<Vec<u32>>, ModelError> {
+    if t.rank() != 2 || t.dim(0)? != b {
+        return Err(input(format!(
+            "{TOKENS} has shape {:?}, expected [{b}, T]",
+            t.dims()
+        )));
+    }
+    let ids = t.to_dtype(DType::I64)?.to_vec2::<i64>()?;
+    ids.into_iter()
+        .map(|row| {
+            row.into_iter()
+                .map(|id| {
+                    u32::try_from(id)
+                        .map_err(|_| input(format!("{TOKENS} holds {id}, not a token id")))
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// Converts a LeRobot batch to prepared rows for `spec`.
 pub fn rows_from_batch(
     spec: &ModelSpec,
@@ -111,15 +134,18 @@ pub fn rows_from_batch(
     let tokens = batch
         .get(TOKENS)
         .ok_or_else(|| input(format!("missing {TOKENS}")))?;
-    let tokens = rows_of(
-        &tokens.to_dtype(DType::I64)?.to_dtype(DType::F64)?,
-        TOKENS,
-        b,
-    )?;
+    let tokens = token_rows(tokens, b)?;
     let mask = match batch.get(TOKEN_MASK) {
         Some(m) => rows_of(&m.to_dtype(DType::F32)?, TOKEN_MASK, b)?,
         None => tokens.iter().map(|r| vec![1.0; r.len()]).collect(),
     };
+    if mask.first().map(Vec::len) != tokens.first().map(Vec::len) {
+        return Err(input(format!(
+            "{TOKEN_MASK} has shape {:?} unlike {TOKENS} {:?}",
+            batch.get(TOKEN_MASK).map(|m| m.dims().to_vec()),
+            batch.get(TOKENS).map(|t| t.dims().to_vec()),
+        )));
+    }
     let states: Vec<Vec<Vec<f32>>> = if spec.state_tokens > 1 {
         let hist = batch.get(STATE_HISTORY).ok_or_else(|| {
             input(format!(
@@ -197,7 +223,7 @@ pub fn rows_from_batch(
             .iter()
             .zip(&mask[i])
             .filter(|(_, &m)| m != 0.0)
-            .map(|(&t, _)| t as u32)
+            .map(|(&t, _)| t)
             .collect();
         rows.push(PreparedRow {
             slots,

@@ -3,6 +3,7 @@
 //! sampler, tokenisation and normalisation. Knows nothing of sessions or
 //! transports: it takes prepared rows and returns action chunks.
 
+pub mod batch_file;
 pub mod config;
 pub mod flow;
 pub mod gemma;

@@ -4,6 +4,7 @@
 //! float32 time embedding) does to the actions, 4e-5–7e-5, and well above
 //! the f32 noise of a correct port (~1e-6).
 
+use super::batch_file::read_batch;
 use super::flow::time_embedding;
 use super::lerobot::rows_from_batch;
 use super::pi0::Trace;
@@ -21,6 +22,12 @@ fn fixture_dir() -> PathBuf {
 
 fn load(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture_dir().join(name), &Device::Cpu).expect("fixture file")
+}
+
+/// The batch, stored in LeRobot's own dtypes (bool mask, int64 tokens),
+/// read as `fibvla infer` reads it.
+fn load_inputs() -> HashMap<String, Tensor> {
+    read_batch(&fixture_dir().join("inputs.safetensors"), &Device::Cpu).expect("inputs")
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -69,7 +76,7 @@ fn run() -> Run {
     .expect("load");
     Run {
         ckpt,
-        inputs: load("inputs.safetensors"),
+        inputs: load_inputs(),
         expected: load("expected.safetensors"),
     }
 }
@@ -166,7 +173,7 @@ fn training_loss_matches_lerobot() {
         Kernels::Autograd,
     )
     .unwrap();
-    let inputs = load("inputs.safetensors");
+    let inputs = load_inputs();
     let expected = load("expected.safetensors");
     let mut batch = inputs.clone();
     batch.insert("noise".into(), inputs["train_noise"].clone());
