@@ -8,6 +8,8 @@
 pub mod config;
 pub mod embedded;
 pub mod engine;
+#[cfg(any(test, fuzzing))]
+pub mod fuzzing;
 pub mod http;
 pub mod imaging;
 pub mod model;
