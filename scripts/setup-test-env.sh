@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the integration tests need besides the Rust toolchain:
-# Debian's Chromium (the dashboard's browser test) and a Python virtualenv
+# Debian's Chromium (the dashboard's browser test), HAProxy (the fleet
+# test's balancer) and a Python virtualenv
 # (.venv-test) with the independent peers: grpcio, eclipse-zenoh,
 # openpi-client, prometheus_client, Playwright. Idempotent.
 set -euo pipefail
@@ -9,17 +10,21 @@ cd "$root"
 
 say() { printf 'setup-test-env: %s\n' "$*"; }
 
-if ! command -v chromium >/dev/null 2>&1; then
+# Debian packages: Chromium (the dashboard's browser test) and HAProxy (the
+# gRPC fleet test's load balancer).
+need=()
+command -v chromium >/dev/null 2>&1 || need+=(chromium chromium-driver)
+command -v haproxy >/dev/null 2>&1 || [ -x /usr/sbin/haproxy ] || need+=(haproxy)
+if [ "${#need[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-    say "installing chromium (apt)"
+    say "installing ${need[*]} (apt)"
     apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
   else
-    say "WARNING: chromium is missing and cannot be installed here (need root + apt); the browser test will fail"
+    say "WARNING: ${need[*]} missing and cannot be installed here (need root + apt); the browser and fleet tests will fail"
   fi
-else
-  say "chromium present: $(chromium --version 2>/dev/null | head -1)"
 fi
+say "chromium: $(chromium --version 2>/dev/null | head -1); haproxy: $( (haproxy -v 2>/dev/null || /usr/sbin/haproxy -v 2>/dev/null) | head -1)"
 
 py="${FIBVLA_PYTHON:-python3}"
 venv="$root/.venv-test"

@@ -127,7 +127,7 @@ impl Link {
         match self {
             Self::Grpc(g) => {
                 if g.stream.is_none() {
-                    g.stream = Some(g.client.stream().await?);
+                    g.stream = Some(g.client.stream_session(&g.session).await?);
                 }
                 let (tx, _) = g.stream.as_ref().ok_or(LinkError::Closed)?;
                 Ok(tx.send(obs).await?)

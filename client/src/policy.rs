@@ -85,11 +85,18 @@ pub struct PolicyClient {
     raw: Raw<InterceptedService<Channel, ApiKey>>,
 }
 
+/// Attempts of an OpenSession answered UNAVAILABLE, and the first pause.
+const OPEN_ATTEMPTS: u32 = 5;
+const OPEN_RETRY_DELAY: Duration = Duration::from_millis(100);
+
 /// An open session.
 #[derive(Debug, Clone)]
 pub struct Session {
     pub id: String,
     pub info: pb::PolicyInfo,
+    /// The replica that opened it (`x-fibvla-replica`), when the server
+    /// names itself.
+    pub replica: Option<String>,
 }
 
 /// The sending half of an observation stream.
@@ -162,45 +169,89 @@ impl PolicyClient {
         Ok(self.raw.get_info(pb::GetInfoRequest {}).await?.into_inner())
     }
 
+    /// Opens a session. UNAVAILABLE (a replica still warming up, or one
+    /// draining that a balancer has not taken out yet) is retried a few
+    /// times within about 1.5 s: a refused open left nothing behind.
     pub async fn open_session(
         &mut self,
         req: pb::OpenSessionRequest,
     ) -> Result<Session, ClientError> {
-        let r = self.raw.open_session(req).await?.into_inner();
+        let mut delay = OPEN_RETRY_DELAY;
+        let mut attempt = 1;
+        let reply = loop {
+            match self.raw.open_session(req.clone()).await {
+                Err(s) if s.code() == tonic::Code::Unavailable && attempt < OPEN_ATTEMPTS => {
+                    tokio::time::sleep(delay).await;
+                    delay *= 2;
+                    attempt += 1;
+                }
+                r => break r?,
+            }
+        };
+        let replica = reply
+            .metadata()
+            .get(fibvla_proto::REPLICA_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        let r = reply.into_inner();
         Ok(Session {
             id: r.session_id,
             info: r.info.unwrap_or_default(),
+            replica,
         })
     }
 
     pub async fn infer(&mut self, obs: pb::Observation) -> Result<pb::ActionChunk, ClientError> {
-        Ok(self.raw.infer(obs).await?.into_inner())
+        let session = obs.session_id.clone();
+        Ok(self
+            .raw
+            .infer(for_session(obs, &session))
+            .await?
+            .into_inner())
     }
 
     pub async fn reset(&mut self, session_id: &str) -> Result<(), ClientError> {
-        self.raw
-            .reset_session(pb::ResetSessionRequest {
-                session_id: session_id.to_string(),
-            })
-            .await?;
+        let req = pb::ResetSessionRequest {
+            session_id: session_id.to_string(),
+        };
+        self.raw.reset_session(for_session(req, session_id)).await?;
         Ok(())
     }
 
     pub async fn close(&mut self, session_id: &str) -> Result<(), ClientError> {
-        self.raw
-            .close_session(pb::CloseSessionRequest {
-                session_id: session_id.to_string(),
-            })
-            .await?;
+        let req = pb::CloseSessionRequest {
+            session_id: session_id.to_string(),
+        };
+        self.raw.close_session(for_session(req, session_id)).await?;
         Ok(())
     }
 
     /// Opens a bidirectional stream: send an observation every control
     /// step, receive chunks when they are due.
     pub async fn stream(&mut self) -> Result<(ObservationSender, ChunkReceiver), ClientError> {
+        self.open_stream(None).await
+    }
+
+    /// A stream for one session's observations, marked with its id so that
+    /// a balancer sends it to the replica holding the session.
+    pub async fn stream_session(
+        &mut self,
+        session_id: &str,
+    ) -> Result<(ObservationSender, ChunkReceiver), ClientError> {
+        self.open_stream(Some(session_id)).await
+    }
+
+    async fn open_stream(
+        &mut self,
+        session_id: Option<&str>,
+    ) -> Result<(ObservationSender, ChunkReceiver), ClientError> {
         let (tx, rx) = mpsc::channel(64);
         let inbound = tokio_stream::wrappers::ReceiverStream::new(rx);
-        let resp = self.raw.stream(inbound).await?;
+        let req = match session_id {
+            Some(id) => for_session(inbound, id),
+            None => Request::new(inbound),
+        };
+        let resp = self.raw.stream(req).await?;
         Ok((
             ObservationSender { tx },
             ChunkReceiver {
@@ -208,4 +259,16 @@ impl PolicyClient {
             },
         ))
     }
+}
+
+/// A request carrying the session header (`x-fibvla-session`), which a
+/// load balancer in front of several replicas routes on. An id that is not
+/// a valid header value goes without it; the server then names the id as
+/// wrong.
+fn for_session<T>(msg: T, session_id: &str) -> Request<T> {
+    let mut req = Request::new(msg);
+    if let Ok(v) = session_id.parse() {
+        req.metadata_mut().insert(fibvla_proto::SESSION_HEADER, v);
+    }
+    req
 }

@@ -5,6 +5,16 @@
 
 pub mod codec;
 
+/// gRPC metadata naming the session a call belongs to: the server sets it
+/// on the OpenSession reply, clients repeat it on every later call, so a
+/// load balancer in front of several replicas keeps a session on the one
+/// that holds its history.
+pub const SESSION_HEADER: &str = "x-fibvla-session";
+
+/// gRPC metadata on the OpenSession reply naming the replica that opened
+/// the session.
+pub const REPLICA_HEADER: &str = "x-fibvla-replica";
+
 pub mod v1 {
     #![allow(clippy::all, missing_docs)]
     tonic::include_proto!("fibvla.v1");

@@ -10,6 +10,13 @@ use std::net::{AddrParseError, SocketAddr};
 use std::path::PathBuf;
 use thiserror::Error;
 
+/// A name that travels in an HTTP header and a Zenoh key unchanged.
+fn is_header_safe(s: &str) -> bool {
+    s.len() <= 64
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.'))
+}
+
 /// The embedded default configuration (what `fibvla serve` uses with no
 /// `--config`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
@@ -90,6 +97,7 @@ pub struct ServerConfig {
     pub zenoh: ZenohConfig,
     pub log: LogConfig,
     pub auth: AuthConfig,
+    pub fleet: FleetConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -272,6 +280,42 @@ impl Default for LogConfig {
     }
 }
 
+/// One replica among several behind a balancer or a Zenoh router.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct FleetConfig {
+    /// This replica's name in logs, `/v1/info` and the `x-fibvla-replica`
+    /// reply header; empty: the host name.
+    pub replica: String,
+    /// After SIGTERM the replica drains: not ready, no new sessions, its
+    /// open sessions still served until they close or this many seconds
+    /// pass (a second signal stops at once).
+    pub drain_timeout_s: f64,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        Self {
+            replica: String::new(),
+            drain_timeout_s: 30.0,
+        }
+    }
+}
+
+impl FleetConfig {
+    /// The configured name, else the host name, else "fibvla".
+    pub fn replica_name(&self) -> String {
+        if !self.replica.is_empty() {
+            return self.replica.clone();
+        }
+        std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .ok()
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty())
+            .unwrap_or_else(|| "fibvla".into())
+    }
+}
+
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
@@ -345,6 +389,16 @@ impl ServerConfig {
     /// Checks every section; returns the parsed listen addresses.
     pub fn validate(&self) -> Result<Addresses, ConfigError> {
         self.engine.validate()?;
+        if !(self.fleet.drain_timeout_s.is_finite() && self.fleet.drain_timeout_s >= 0.0) {
+            return Err(ConfigError::Bound(
+                "fleet.drain_timeout_s must be a finite number of seconds, 0 or more",
+            ));
+        }
+        if !self.fleet.replica.is_empty() && !is_header_safe(&self.fleet.replica) {
+            return Err(ConfigError::Bound(
+                "fleet.replica must be at most 64 characters of A-Z, a-z, 0-9, '-', '_' or '.'",
+            ));
+        }
         let addrs = Addresses {
             grpc: parse_addr("grpc", &self.grpc.listen)?,
             http: parse_addr("http", &self.http.listen)?,

@@ -8,8 +8,10 @@ use crate::engine::{Engine, EngineError};
 use crate::model::{Kernels, LoadedCheckpoint, ModelError};
 use crate::transport::auth::ApiKeys;
 use crate::transport::openpi::OpenpiError;
+use std::future::Future;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -92,6 +94,29 @@ pub fn load_checkpoint(
     })
 }
 
+/// How often a drain looks at the number of open sessions.
+const DRAIN_POLL: Duration = Duration::from_millis(50);
+
+/// [`RunningServer::drain`], on the engine alone (so that the server's
+/// tasks can be watched meanwhile).
+async fn drain(engine: &Engine, timeout: Duration) -> usize {
+    engine.begin_drain();
+    let deadline = tokio::time::Instant::now() + timeout;
+    let mut open = engine.session_count();
+    if open > 0 {
+        tracing::info!(
+            sessions = open,
+            timeout_s = timeout.as_secs_f64(),
+            "draining: waiting for the open sessions to close (a second signal stops now)"
+        );
+    }
+    while open > 0 && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(DRAIN_POLL.min(deadline - tokio::time::Instant::now())).await;
+        open = engine.session_count();
+    }
+    open
+}
+
 /// A server started in this process.
 pub struct RunningServer {
     pub engine: Engine,
@@ -101,6 +126,8 @@ pub struct RunningServer {
     /// The Zenoh endpoints the server listens on.
     pub zenoh: Vec<String>,
     pub checkpoint: PathBuf,
+    /// How long a drain waits for the open sessions to close.
+    pub drain_timeout: Duration,
     stop: watch::Sender<bool>,
     tasks: JoinSet<Result<(), ServeError>>,
     /// Which door each task serves, to name one that panics.
@@ -178,10 +205,15 @@ impl RunningServer {
                     tonic::transport::ServerTlsConfig::new()
                         .identity(tonic::transport::Identity::from_pem(c, k))
                 });
-            let (e, k, n) = (engine.clone(), keys.clone(), config.grpc.max_message_bytes);
+            let options = crate::transport::grpc::GrpcOptions {
+                max_message_bytes: config.grpc.max_message_bytes,
+                tls: tls_cfg,
+                replica: config.fleet.replica_name(),
+            };
+            let (e, k) = (engine.clone(), keys.clone());
             let shutdown = stopped(&stop_rx);
             let task = tasks.spawn(async move {
-                crate::transport::grpc::serve(e, k, n, tls_cfg, listener, shutdown)
+                crate::transport::grpc::serve(e, k, options, listener, shutdown)
                     .await
                     .map_err(failed("gRPC"))
             });
@@ -237,6 +269,7 @@ impl RunningServer {
             openpi,
             zenoh,
             checkpoint,
+            drain_timeout: Duration::from_secs_f64(config.fleet.drain_timeout_s),
             stop,
             tasks,
             doors,
@@ -254,15 +287,30 @@ impl RunningServer {
         signalled && self.engine.is_ready()
     }
 
-    /// Runs until `signal` resolves or a transport fails, then shuts down.
+    /// Runs until `signal` resolves or a transport fails. After the
+    /// signal the replica drains ([`Self::drain`], cut short when
+    /// `stop_now` resolves), then shuts down.
     pub async fn run_until(
         mut self,
-        signal: impl std::future::Future<Output = ()>,
+        signal: impl Future<Output = ()>,
+        stop_now: impl Future<Output = ()>,
     ) -> Result<(), ServeError> {
-        let failed = tokio::select! {
+        let mut failed = tokio::select! {
             _ = signal => None,
             Some(r) = self.tasks.join_next() => Some(r),
         };
+        if failed.is_none() {
+            let engine = self.engine.clone();
+            tokio::select! {
+                left = drain(&engine, self.drain_timeout) => {
+                    if left > 0 {
+                        tracing::warn!(sessions = left, "drain timed out; closing the sessions still open");
+                    }
+                }
+                _ = stop_now => tracing::warn!("second signal: stopping without waiting for open sessions"),
+                Some(r) = self.tasks.join_next() => failed = Some(r),
+            }
+        }
         let result = match failed {
             Some(Ok(Err(e))) => Err(e),
             Some(Err(source)) => {
@@ -277,6 +325,15 @@ impl RunningServer {
         };
         self.shutdown().await;
         result
+    }
+
+    /// Drains this replica: readiness turns false (a balancer stops
+    /// sending it new sessions), opening a session is refused as
+    /// UNAVAILABLE naming the drain, and the open sessions are still
+    /// served until their clients close them or `timeout` passes. Returns
+    /// how many sessions were still open at the end.
+    pub async fn drain(&self, timeout: Duration) -> usize {
+        drain(&self.engine, timeout).await
     }
 
     /// Graceful shutdown: stop accepting, let in-flight requests finish,

@@ -667,5 +667,8 @@ async fn health_reflection_and_python_grpcio_peer() {
         serde_json::json!([0, 3, 6, 9, 12, 15, 18, 21, 24, 27])
     );
     assert_eq!(v["bad_code"], "INVALID_ARGUMENT");
+    // The fleet's affinity headers, as grpcio sees them.
+    assert_eq!(v["session_header"], true, "{v}");
+    assert!(!v["replica_header"].as_str().unwrap().is_empty(), "{v}");
     server.stop().await;
 }

@@ -1,5 +1,6 @@
 //! The integration tests: one binary (fast to link), one module per area.
 
+mod fleet;
 mod grpc;
 mod http;
 mod openpi;

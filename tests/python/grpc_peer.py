@@ -27,10 +27,14 @@ def main():
         services = [s.name for s in resp.list_services_response.service]
 
     stub = pb_grpc.PolicyStub(channel)
-    opened = stub.OpenSession(pb.OpenSessionRequest(instruction="python peer", every_chunk=True), timeout=30)
+    opened, call = stub.OpenSession.with_call(pb.OpenSessionRequest(instruction="python peer", every_chunk=True), timeout=30)
     info = opened.info
     session = opened.session_id
-    chunks = stub.Stream(iter([observation(pb, session, info, t) for t in range(args.steps)]), timeout=120)
+    # What a balancer keeps the session's calls together by (docs/fleet.md).
+    reply_headers = dict(call.initial_metadata())
+    sticky = (("x-fibvla-session", session),)
+    chunks = stub.Stream(iter([observation(pb, session, info, t) for t in range(args.steps)]), timeout=120,
+                         metadata=sticky)
     steps = []
     for c in chunks:
         assert len(c.actions) == c.horizon * c.action_dim, "chunk shape"
@@ -38,13 +42,15 @@ def main():
     bad = observation(pb, session, info, args.steps + 1)
     bad.state[0] = float("nan")
     try:
-        stub.Infer(bad, timeout=30)
+        stub.Infer(bad, timeout=30, metadata=sticky)
         bad_code = "OK"
     except grpc.RpcError as e:
         bad_code = e.code().name
-    stub.CloseSession(pb.CloseSessionRequest(session_id=session), timeout=10)
+    stub.CloseSession(pb.CloseSessionRequest(session_id=session), timeout=10, metadata=sticky)
     print(json.dumps({"health": health_pb2.HealthCheckResponse.ServingStatus.Name(health.status), "services": services,
-                      "chunk_steps": steps, "bad_code": bad_code, "cameras": list(info.cameras)}))
+                      "chunk_steps": steps, "bad_code": bad_code, "cameras": list(info.cameras),
+                      "session_header": reply_headers.get("x-fibvla-session") == session,
+                      "replica_header": reply_headers.get("x-fibvla-replica", "")}))
 
 
 if __name__ == "__main__":

@@ -116,7 +116,7 @@ async fn main() -> Result<()> {
             }
         }
     } else {
-        let (tx, mut rx) = client.stream().await?;
+        let (tx, mut rx) = client.stream_session(&session.id).await?;
         let (stamp_tx, mut stamp_rx) = tokio::sync::mpsc::unbounded_channel::<(u64, Instant)>();
         let json = args.json;
         let printer = tokio::spawn(async move {

@@ -72,7 +72,7 @@ impl Opened {
     ) -> Result<Self, ClientError> {
         let mut client = PolicyClient::connect(url, opts).await?;
         let session = client.open_session(req).await?;
-        let (tx, mut rx) = client.stream().await?;
+        let (tx, mut rx) = client.stream_session(&session.id).await?;
         let (obs_tx, mut obs_rx) = mpsc::channel::<pb::Observation>(OBSERVATION_BUFFER);
         let (chunk_tx, chunk_rx) = std_mpsc::channel();
         let forward = tokio::spawn(async move {

@@ -65,6 +65,13 @@ pub struct ServeArgs {
     /// Log filter, e.g. info or fibvla=debug.
     #[arg(long, env = "FIBVLA_LOG")]
     pub log_level: Option<String>,
+    /// This replica's name in a fleet (default: the host name).
+    #[arg(long, env = "FIBVLA_REPLICA")]
+    pub replica: Option<String>,
+    /// Seconds a SIGTERM waits for the open sessions to close (no new
+    /// ones meanwhile) before stopping.
+    #[arg(long, env = "FIBVLA_DRAIN_TIMEOUT_S")]
+    pub drain_timeout_s: Option<f64>,
 }
 
 impl ServeArgs {
@@ -118,6 +125,12 @@ impl ServeArgs {
         }
         if let Some(v) = &self.log_level {
             c.log.level = v.clone();
+        }
+        if let Some(v) = &self.replica {
+            c.fleet.replica = v.clone();
+        }
+        if let Some(v) = self.drain_timeout_s {
+            c.fleet.drain_timeout_s = v;
         }
         c.validate().map_err(anyhow::Error::msg)?;
         Ok(c)
@@ -187,10 +200,11 @@ pub fn run(args: ServeArgs) -> Result<()> {
             openpi = %show(server.openpi),
             zenoh = ?server.zenoh,
             auth = !config.auth.api_keys.is_empty(),
+            replica = %config.fleet.replica_name(),
             "listening (gRPC fibvla.v1.Policy, HTTP dashboard and /metrics, openpi websocket, Zenoh prefix {:?})",
             config.zenoh.prefix
         );
-        server.run_until(shutdown_signal()).await?;
+        server.run_until(shutdown_signal(), shutdown_signal()).await?;
         tracing::info!("stopped");
         Ok::<(), anyhow::Error>(())
     })

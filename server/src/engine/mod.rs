@@ -124,6 +124,9 @@ struct Inner {
     /// True once warmed up, false again when shutdown begins; transports
     /// wait on it instead of polling.
     ready: watch::Sender<bool>,
+    /// No new sessions; open ones are still served (a replica leaving).
+    draining: AtomicBool,
+    /// No requests at all (shutdown).
     closing: AtomicBool,
     next_id: AtomicU64,
     id_salt: u64,
@@ -344,6 +347,7 @@ impl Engine {
                 action_dim: spec.action_dim,
                 slot_count: spec.slot_count(),
                 ready: watch::Sender::new(false),
+                draining: AtomicBool::new(false),
                 closing: AtomicBool::new(false),
                 next_id: AtomicU64::new(1),
                 id_salt: salt,
@@ -369,9 +373,17 @@ impl Engine {
 
     /// Whether the model is loaded, warmed up and its thread alive.
     pub fn is_ready(&self) -> bool {
-        *self.inner.ready.borrow()
-            && !self.inner.closing.load(Ordering::Relaxed)
-            && self.worker().is_healthy()
+        *self.inner.ready.borrow() && !self.is_draining() && self.worker().is_healthy()
+    }
+
+    /// Whether the engine refuses new sessions (draining or shutting down).
+    pub fn is_draining(&self) -> bool {
+        self.inner.draining.load(Ordering::Relaxed) || self.inner.closing.load(Ordering::Relaxed)
+    }
+
+    /// Sessions open now.
+    pub fn session_count(&self) -> usize {
+        self.sessions().len()
     }
 
     /// Readiness as a channel: true once warmed up, false again when
@@ -422,11 +434,10 @@ impl Engine {
         rx.await
             .map_err(|_| EngineError::Unavailable("model thread stopped during warm-up".into()))?
             .map_err(|e| EngineError::Internal(format!("warm-up inference failed: {e}")))?;
-        // Checked under the channel's lock, which `begin_shutdown` also
-        // takes after setting `closing`: a late warm-up cannot undo it.
-        let closing = &self.inner.closing;
+        // Checked under the channel's lock, which `begin_drain` also takes
+        // after setting `draining`: a late warm-up cannot undo it.
         self.inner.ready.send_if_modified(|ready| {
-            let becomes = !*ready && !closing.load(Ordering::Relaxed);
+            let becomes = !*ready && !self.is_draining();
             *ready |= becomes;
             becomes
         });
@@ -480,6 +491,12 @@ impl Engine {
 
     pub async fn open_session(&self, open: OpenSession) -> Result<SessionOpened, EngineError> {
         self.check_open()?;
+        if self.inner.draining.load(Ordering::Relaxed) {
+            return Err(EngineError::Unavailable(
+                "this replica is draining (shutting down): open the session on another replica"
+                    .into(),
+            ));
+        }
         let id = match &open.session_id {
             Some(id) => {
                 validate_session_id(id)?;
@@ -740,10 +757,17 @@ impl Engine {
             .map_err(|e| EngineError::Internal(e.to_string()))
     }
 
+    /// Stops taking new sessions and reports not ready; the open sessions
+    /// are still served, so their episodes can end here.
+    pub fn begin_drain(&self) {
+        self.inner.draining.store(true, Ordering::Relaxed);
+        self.inner.ready.send_replace(false);
+    }
+
     /// Stops taking requests; queued work still completes.
     pub fn begin_shutdown(&self) {
         self.inner.closing.store(true, Ordering::Relaxed);
-        self.inner.ready.send_replace(false);
+        self.begin_drain();
     }
 
     /// Waits for the model thread to finish its queue and stop.

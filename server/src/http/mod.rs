@@ -189,16 +189,41 @@ async fn require_key(
     }
 }
 
-async fn readyz(State(s): State<AppState>) -> Response {
+#[derive(Deserialize)]
+struct ReadyQuery {
+    /// The status a draining replica answers instead of 503: a balancer
+    /// with HAProxy's `http-check disable-on-404` then keeps sending the
+    /// replica its own sessions' calls but no new sessions.
+    draining: Option<u16>,
+}
+
+async fn readyz(State(s): State<AppState>, Query(q): Query<ReadyQuery>) -> Response {
     if s.engine.is_ready() {
-        (StatusCode::OK, "ready\n").into_response()
+        return (StatusCode::OK, "ready\n").into_response();
+    }
+    let (status, error) = if s.engine.is_draining() {
+        let status = match q.draining.map(StatusCode::from_u16) {
+            None => StatusCode::SERVICE_UNAVAILABLE,
+            Some(Ok(code)) if code.is_client_error() || code.is_server_error() => code,
+            Some(_) => {
+                return (
+                    StatusCode::BAD_REQUEST,
+                    Json(json!({"error": "draining: give an HTTP status from 400 to 599", "code": "invalid_argument"})),
+                )
+                    .into_response()
+            }
+        };
+        (
+            status,
+            "the replica is draining: no new sessions, open ones are still served",
+        )
     } else {
         (
             StatusCode::SERVICE_UNAVAILABLE,
-            Json(json!({"error": "the model is loading or warming up", "code": "unavailable"})),
+            "the model is loading or warming up",
         )
-            .into_response()
-    }
+    };
+    (status, Json(json!({"error": error, "code": "unavailable"}))).into_response()
 }
 
 async fn metrics(State(s): State<AppState>) -> Response {

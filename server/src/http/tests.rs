@@ -214,3 +214,45 @@ async fn api_keys_guard_everything_but_health() {
         "the dashboard's ?key="
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_draining_replica_is_not_ready_refuses_new_sessions_and_serves_open_ones() {
+    let dir = tiny_checkpoint("fibvla", &["image", "wrist"]);
+    let e = engine(dir.path(), true);
+    let app = router(e.clone(), ApiKeys::default());
+    e.warm_up().await.unwrap();
+    let open = || OpenSession {
+        instruction: "touch it".into(),
+        client: "test".into(),
+        ..OpenSession::default()
+    };
+    let id = e.open_session(open()).await.unwrap().session_id;
+
+    e.begin_drain();
+    let (s, _, body) = get(&app, "/readyz", None).await;
+    assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(json(&body)["error"].as_str().unwrap().contains("draining"));
+    // What HAProxy's `http-check disable-on-404` reads.
+    assert_eq!(
+        get(&app, "/readyz?draining=404", None).await.0,
+        StatusCode::NOT_FOUND
+    );
+    let (s, _, body) = get(&app, "/readyz?draining=200", None).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    assert!(json(&body)["error"].as_str().unwrap().contains("draining"));
+
+    let refused = e.open_session(open()).await.unwrap_err();
+    assert_eq!(refused.code(), crate::engine::ErrorCode::Unavailable);
+    assert!(refused.to_string().contains("draining"), "{refused}");
+    // The open session is still answered, every step as before.
+    let t = e
+        .observe(
+            observation(&id, 0, &["image", "wrist"], 8),
+            ChunkWhen::Always,
+        )
+        .await
+        .unwrap()
+        .expect("a forced request");
+    assert_eq!(t.wait().await.unwrap().start_step, 0);
+    assert_eq!(e.session_count(), 1);
+}

@@ -11,6 +11,7 @@ use std::net::SocketAddr;
 use std::time::Instant;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::{Ascii, MetadataValue};
 use tonic::{Code, Request, Response, Status, Streaming};
 
 /// An engine error as its gRPC status, message unchanged; handlers use `?`.
@@ -28,18 +29,30 @@ impl From<EngineError> for Status {
     }
 }
 
+/// What the gRPC door is configured with besides the engine and the keys.
+pub struct GrpcOptions {
+    pub max_message_bytes: usize,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// This replica's name, sent back as `x-fibvla-replica`.
+    pub replica: String,
+}
+
 pub struct PolicyService {
     engine: Engine,
     keys: ApiKeys,
     max_message_bytes: usize,
+    /// `x-fibvla-replica` on every OpenSession reply; None if the name is
+    /// not a valid header value (the config check keeps it one).
+    replica: Option<MetadataValue<Ascii>>,
 }
 
 impl PolicyService {
-    pub fn new(engine: Engine, keys: ApiKeys, max_message_bytes: usize) -> Self {
+    pub fn new(engine: Engine, keys: ApiKeys, max_message_bytes: usize, replica: &str) -> Self {
         Self {
             engine,
             keys,
             max_message_bytes,
+            replica: replica.parse().ok(),
         }
     }
 
@@ -129,10 +142,23 @@ impl Policy for PolicyService {
         self.record(started, &r);
         let opened = r?;
         let info = proto::session_info(&opened.info, opened.execute_steps);
-        Ok(Response::new(pb::OpenSessionResponse {
+        // A balancer in front of several replicas learns from this header
+        // which one holds the session (docs/fleet.md); the client repeats
+        // it on every later call.
+        let header = opened.session_id.parse::<MetadataValue<Ascii>>().ok();
+        let mut reply = Response::new(pb::OpenSessionResponse {
             session_id: opened.session_id,
             info: Some(info),
-        }))
+        });
+        if let Some(v) = header {
+            reply.metadata_mut().insert(fibvla_proto::SESSION_HEADER, v);
+        }
+        if let Some(v) = &self.replica {
+            reply
+                .metadata_mut()
+                .insert(fibvla_proto::REPLICA_HEADER, v.clone());
+        }
+        Ok(reply)
     }
 
     async fn infer(
@@ -290,8 +316,7 @@ impl Policy for PolicyService {
 pub async fn serve(
     engine: Engine,
     keys: ApiKeys,
-    max_message_bytes: usize,
-    tls: Option<tonic::transport::ServerTlsConfig>,
+    options: GrpcOptions,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), tonic::transport::Error> {
@@ -317,9 +342,10 @@ pub async fn serve(
             reporter.set_serving::<PolicyServer<PolicyService>>().await;
         }
     });
-    let service = PolicyService::new(engine, keys, max_message_bytes).into_server();
+    let service =
+        PolicyService::new(engine, keys, options.max_message_bytes, &options.replica).into_server();
     let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = tls {
+    if let Some(tls) = options.tls {
         builder = builder.tls_config(tls)?;
     }
     // Small request/response messages: without TCP_NODELAY, Nagle plus
