@@ -27,8 +27,11 @@ const STATE_DIM: usize = 8;
 const IMAGE_SIZE: usize = 16;
 const CHUNK: usize = 10;
 
+/// A fuzz target's body: one input, any outcome but a panic.
+pub type Target = fn(&[u8]);
+
 /// The fuzz targets, by the names `scripts/fuzz.sh` builds.
-pub const TARGETS: [(&str, fn(&[u8])); 3] = [
+pub const TARGETS: [(&str, Target); 3] = [
     ("image_decode", image_decode),
     ("proto_observation", proto_observation),
     ("openpi_msgpack", openpi_msgpack),
