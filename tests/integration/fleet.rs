@@ -12,7 +12,9 @@ use fibvla::config::ServerConfig;
 use fibvla_client::{ConnectOptions, PolicyClient};
 use fibvla_proto::v1 as pb;
 use fibvla_tests::observation::tiny_obs;
-use fibvla_tests::{checkpoint, free_port, repo_root, scratch, test_config, CkptSpec, TestServer};
+use fibvla_tests::{
+    checkpoint, free_port, repo_root, run_python, scratch, test_config, CkptSpec, TestServer,
+};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -472,6 +474,30 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
         );
     }
     report.insert("per_replica".into(), serde_json::json!(spread));
+
+    // An independent client through the same balancer: grpcio marks its
+    // calls with the header from the OpenSession reply (an Infer that
+    // reached another replica would answer NOT_FOUND, not the NaN error).
+    let addr = lb.url.trim_start_matches("http://").to_string();
+    let out = tokio::task::spawn_blocking(move || {
+        let script = repo_root().join("tests/python/grpc_peer.py");
+        run_python(
+            &script,
+            &["--server", &addr, "--steps", "12"],
+            Duration::from_secs(120),
+        )
+    })
+    .await
+    .expect("the Python peer");
+    let v: serde_json::Value =
+        serde_json::from_str(out.lines().last().unwrap_or_default()).expect("the peer's JSON");
+    assert_eq!(v["chunk_steps"], serde_json::json!([0, 3, 6, 9]), "{v}");
+    assert_eq!(v["bad_code"], "INVALID_ARGUMENT", "{v}");
+    assert_eq!(v["session_header"], true, "{v}");
+    assert!(
+        ["r1", "r2", "r3"].contains(&v["replica_header"].as_str().unwrap_or_default()),
+        "{v}"
+    );
 
     // 2. A replica killed mid-episode: the others' sessions never see an
     //    error; the killed one's clients open a new session (a new episode)
