@@ -103,15 +103,18 @@ INIT = {
 
 
 @contextlib.contextmanager
-def shrink_pi0(dims: dict | None):
+def shrink_pi0(dims: dict | None, module: str = "lerobot.policies.pi0.modeling_pi0"):
     """While active, PI0Policy(...) / PI0Policy.from_pretrained(...) build a model with `dims`.
 
-    dims=None is a no-op (full size). Restores LeRobot's module globals on exit.
+    dims=None is a no-op (full size). Restores LeRobot's module globals on exit. `module` is the
+    modeling module whose globals are replaced (pi05's has the same three names).
     """
     if dims is None:
         yield
         return
-    import lerobot.policies.pi0.modeling_pi0 as mp
+    import importlib
+
+    mp = importlib.import_module(module)
 
     orig_get = mp.get_gemma_config
     orig_pali = mp.PaliGemmaForConditionalGenerationWithPiGemma
