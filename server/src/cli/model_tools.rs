@@ -8,7 +8,7 @@ use fibvla::model::config::{HistoryConfig, HISTORY_PRESETS};
 use fibvla::model::lerobot::rows_from_batch;
 use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
 use fibvla::model::rtc::{Leftover, PrefixSchedule, RtcParams};
-use fibvla::model::{Kernels, LoadedCheckpoint};
+use fibvla::model::{Kernels, LoadedCheckpoint, Policy};
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
@@ -16,6 +16,9 @@ pub struct MakeArgs {
     /// Model size.
     #[arg(long, value_enum, default_value = "tiny")]
     pub preset: Preset,
+    /// LeRobot policy type written to config.json (its weights and processors).
+    #[arg(long, value_enum, default_value = "pi0")]
+    pub policy: Policy,
     /// Seed of the random weights (same seed, same checkpoint).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -69,10 +72,12 @@ pub fn make(args: MakeArgs) -> Result<()> {
     opts.action_dim = args.action_dim;
     opts.chunk = args.chunk;
     opts.history = history_from_arg(&args.history)?;
+    opts.policy = args.policy;
     make_checkpoint(&opts, &args.out)?;
     println!(
-        "wrote {:?} checkpoint to {}",
+        "wrote {:?} {} checkpoint to {}",
         args.preset,
+        args.policy.name(),
         args.out.display()
     );
     Ok(())
@@ -80,7 +85,7 @@ pub fn make(args: MakeArgs) -> Result<()> {
 
 #[derive(Debug, Args)]
 pub struct InferArgs {
-    /// A LeRobot pi0 checkpoint directory (config.json + model.safetensors).
+    /// A LeRobot pi0 or pi05 checkpoint directory (config.json + model.safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// A LeRobot batch as LeRobot saves it: observation.images.<camera>

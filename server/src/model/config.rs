@@ -228,6 +228,64 @@ impl Serialize for OrderedFeatures {
     }
 }
 
+/// The policy a checkpoint holds, from `config.json`'s `type`: both share
+/// SigLIP, the Gemma prefix, joint attention and the Euler loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    /// LeRobot `policies/pi0`: a state token, time mixed into the action
+    /// tokens.
+    #[default]
+    Pi0,
+    /// LeRobot `policies/pi05`: no state token (the state is discretised
+    /// into the prompt), the time embedding conditions the expert's norms
+    /// (adaRMS).
+    Pi05,
+}
+
+impl Policy {
+    pub fn from_type(kind: &str) -> Result<Self, ConfigError> {
+        match kind {
+            "pi0" => Ok(Self::Pi0),
+            "pi05" => Ok(Self::Pi05),
+            other => Err(invalid(
+                CONFIG_FILE,
+                format!("type is {other:?}; supported policies are \"pi0\" and \"pi05\""),
+            )),
+        }
+    }
+
+    /// LeRobot's `type` string.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pi0 => "pi0",
+            Self::Pi05 => "pi05",
+        }
+    }
+
+    /// Whether the expert sees a state token (pi0) or the prompt holds the
+    /// state (pi0.5).
+    pub fn has_state_token(self) -> bool {
+        self == Self::Pi0
+    }
+
+    /// LeRobot's default `tokenizer_max_length`.
+    pub fn default_max_tokens(self) -> usize {
+        match self {
+            Self::Pi0 => 48,
+            Self::Pi05 => 200,
+        }
+    }
+
+    /// LeRobot's default STATE / ACTION normalisation mode.
+    pub fn default_normalization(self) -> &'static str {
+        match self {
+            Self::Pi0 => "MEAN_STD",
+            Self::Pi05 => "QUANTILES",
+        }
+    }
+}
+
 /// The fields of LeRobot's PI0Config that inference depends on. Unknown
 /// fields are kept so a checkpoint written back stays LeRobot-loadable.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -338,17 +396,14 @@ impl Pi0Config {
             .and_then(|(_, f)| f.shape.first().copied())
     }
 
+    /// Which policy `type` names (pi0 or pi05).
+    pub fn policy(&self) -> Result<Policy, ConfigError> {
+        Policy::from_type(&self.kind)
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = "config.json";
-        if self.kind != "pi0" {
-            return Err(invalid(
-                f,
-                format!(
-                    "type is {:?}; only \"pi0\" checkpoints are supported",
-                    self.kind
-                ),
-            ));
-        }
+        self.policy()?;
         if self.image_resolution.len() != 2 || self.image_resolution[0] != self.image_resolution[1]
         {
             return Err(invalid(
@@ -625,6 +680,12 @@ impl CheckpointConfig {
             HistoryConfig::default()
         };
         history.validate()?;
+        if pi0.policy()? == Policy::Pi05 && !history.is_plain_pi0() {
+            return Err(invalid(
+                HISTORY_FILE,
+                "FibVLA history extensions are built on pi0 only; a pi05 checkpoint takes no history",
+            ));
+        }
         Ok(Self {
             pi0,
             dims,
@@ -653,6 +714,21 @@ mod tests {
         let back = serde_json::to_string(&c).unwrap();
         assert!(back.find("observation.images.z") < back.find("observation.images.a"));
         c.validate().unwrap();
+    }
+
+    #[test]
+    fn type_picks_the_policy_and_an_unknown_type_is_named() {
+        let parse = |t: &str| -> Pi0Config {
+            serde_json::from_str(&format!(
+                r#"{{"type":"{t}","input_features":{{"observation.images.a":{{"type":"VISUAL","shape":[3,224,224]}}}}}}"#
+            ))
+            .unwrap()
+        };
+        assert_eq!(parse("pi0").policy().unwrap(), Policy::Pi0);
+        assert_eq!(parse("pi05").policy().unwrap(), Policy::Pi05);
+        parse("pi05").validate().unwrap();
+        let err = parse("smolvla").validate().unwrap_err().to_string();
+        assert!(err.contains("\"smolvla\"") && err.contains("pi05"), "{err}");
     }
 
     #[test]

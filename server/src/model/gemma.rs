@@ -16,14 +16,93 @@ use candle_nn::Linear;
 
 const RMS_EPS: f32 = 1e-6;
 
+/// A Gemma RMSNorm: a learned scale (pi0, the pi0.5 VLM), or pi0.5's
+/// adaRMS, whose scale, shift and residual gate come from a dense layer of
+/// the time conditioning (LeRobot `PiGemmaRMSNorm` with `cond_dim`).
+enum Norm {
+    /// `1 + weight`.
+    Scale(Tensor),
+    /// `dense: cond [B, w] → [B, 3w]` = (scale, shift, gate); `ones` is the
+    /// unit scale the plain RMS kernel is given.
+    Ada { dense: Linear, ones: Tensor },
+}
+
+/// A norm's output and the gate its residual is multiplied by (adaRMS).
+struct Normed {
+    y: Tensor,
+    gate: Option<Tensor>,
+}
+
+impl Norm {
+    fn load(w: &Weights, name: &str, adaptive: bool) -> std::result::Result<Self, WeightsError> {
+        if !adaptive {
+            let t = w.get(&format!("{name}.weight"))?;
+            let scale = (t + 1.0).map_err(|source| WeightsError::Candle {
+                name: name.to_string(),
+                source,
+            })?;
+            return Ok(Self::Scale(scale));
+        }
+        let weight = w.get(&format!("{name}.dense.weight"))?;
+        let width = weight.dim(1).map_err(|source| WeightsError::Candle {
+            name: name.to_string(),
+            source,
+        })?;
+        let ones = Tensor::ones(width, weight.dtype(), weight.device()).map_err(|source| {
+            WeightsError::Candle {
+                name: name.to_string(),
+                source,
+            }
+        })?;
+        Ok(Self::Ada {
+            dense: linear(weight, Some(w.get(&format!("{name}.dense.bias"))?)),
+            ones,
+        })
+    }
+
+    /// `x [B, T, w]`; `cond [B, w]` is required by an adaptive norm.
+    fn forward(&self, x: &Tensor, cond: Option<&Tensor>, k: Kernels) -> Result<Normed> {
+        match self {
+            Self::Scale(scale) => Ok(Normed {
+                y: rms_norm(x, scale, RMS_EPS, k)?,
+                gate: None,
+            }),
+            Self::Ada { dense, ones } => {
+                let Some(cond) = cond else {
+                    candle_core::bail!("an adaRMS norm needs the time conditioning");
+                };
+                let m = apply(dense, cond)?.unsqueeze(1)?; // [B, 1, 3w]
+                let w = ones.dim(0)?;
+                let scale = (m.narrow(2, 0, w)? + 1.0)?;
+                let shift = m.narrow(2, w, w)?;
+                let gate = m.narrow(2, 2 * w, w)?;
+                let y = rms_norm(x, ones, RMS_EPS, k)?
+                    .broadcast_mul(&scale)?
+                    .broadcast_add(&shift)?;
+                Ok(Normed {
+                    y,
+                    gate: Some(gate),
+                })
+            }
+        }
+    }
+}
+
+/// `x + y`, or `x + y · gate` after an adaRMS norm (LeRobot `_gated_residual`).
+fn residual(x: &Tensor, y: Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
+    match gate {
+        Some(g) => x + y.broadcast_mul(g)?,
+        None => x + y,
+    }
+}
+
 struct Layer {
-    /// `1 + input_layernorm.weight`.
-    input_norm: Tensor,
+    input_norm: Norm,
     q: Linear,
     k: Linear,
     v: Linear,
     o: Linear,
-    post_norm: Tensor,
+    post_norm: Norm,
     gate: Linear,
     up: Linear,
     down: Linear,
@@ -32,7 +111,7 @@ struct Layer {
 /// One weight set (VLM or expert) over all layers.
 pub struct Stream {
     layers: Vec<Layer>,
-    final_norm: Tensor,
+    final_norm: Norm,
     dims: GemmaDims,
     kernels: Kernels,
 }
@@ -99,23 +178,31 @@ impl Stream {
         dims: GemmaDims,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
+        Self::with_norms(w, prefix, dims, kernels, false)
+    }
+
+    /// A stream whose norms are adaRMS when `adaptive` (the pi0.5 expert).
+    pub fn with_norms(
+        w: &Weights,
+        prefix: &str,
+        dims: GemmaDims,
+        kernels: Kernels,
+        adaptive: bool,
+    ) -> std::result::Result<Self, WeightsError> {
         let lin = |name: String| -> std::result::Result<Linear, WeightsError> {
             Ok(linear(w.get(&name)?, None))
         };
-        let scale = |name: String| -> std::result::Result<Tensor, WeightsError> {
-            let t = w.get(&name)?;
-            (t + 1.0).map_err(|source| WeightsError::Candle { name, source })
-        };
+        let norm = |name: String| Norm::load(w, &name, adaptive);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let l = format!("{prefix}.layers.{i}");
             layers.push(Layer {
-                input_norm: scale(format!("{l}.input_layernorm.weight"))?,
+                input_norm: norm(format!("{l}.input_layernorm"))?,
                 q: lin(format!("{l}.self_attn.q_proj.weight"))?,
                 k: lin(format!("{l}.self_attn.k_proj.weight"))?,
                 v: lin(format!("{l}.self_attn.v_proj.weight"))?,
                 o: lin(format!("{l}.self_attn.o_proj.weight"))?,
-                post_norm: scale(format!("{l}.post_attention_layernorm.weight"))?,
+                post_norm: norm(format!("{l}.post_attention_layernorm"))?,
                 gate: lin(format!("{l}.mlp.gate_proj.weight"))?,
                 up: lin(format!("{l}.mlp.up_proj.weight"))?,
                 down: lin(format!("{l}.mlp.down_proj.weight"))?,
@@ -123,7 +210,7 @@ impl Stream {
         }
         Ok(Self {
             layers,
-            final_norm: scale(format!("{prefix}.norm.weight"))?,
+            final_norm: norm(format!("{prefix}.norm"))?,
             dims,
             kernels,
         })
@@ -137,7 +224,9 @@ impl Stream {
     /// `[B, T, head_dim/2]`, attending to `past` then to itself, with an
     /// optional additive mask over all keys (`[B|1, 1, T|1, past + T]`).
     /// With `need_hidden = false` the last layer stops after its K/V (its
-    /// outputs are unused when only the cache matters).
+    /// outputs are unused when only the cache matters). `cond [B, width]`
+    /// conditions adaRMS norms (pi0.5's expert; `None` elsewhere).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         x: &Tensor,
@@ -146,6 +235,7 @@ impl Stream {
         past: Past<'_>,
         mask: Option<&Tensor>,
         need_hidden: bool,
+        cond: Option<&Tensor>,
     ) -> Result<PassOutput> {
         let (b, t, _) = x.dims3()?;
         let d = &self.dims;
@@ -155,7 +245,7 @@ impl Stream {
         let mut kv = Vec::with_capacity(self.layers.len());
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            let h = rms_norm(&x, &layer.input_norm, RMS_EPS, k)?;
+            let Normed { y: h, gate } = layer.input_norm.forward(&x, cond, k)?;
             let heads = |lin: &Linear, n: usize| -> Result<Tensor> {
                 apply(lin, &h)?
                     .reshape((b, t, n, d.head_dim))?
@@ -182,15 +272,15 @@ impl Stream {
                 return Ok(PassOutput { hidden: None, kv });
             }
             let att = attention(&q, &keys, &values, mask, scale, k)?;
-            x = (x + apply(&layer.o, &att)?)?;
-            let h = rms_norm(&x, &layer.post_norm, RMS_EPS, k)?;
+            x = residual(&x, apply(&layer.o, &att)?, gate.as_ref())?;
+            let Normed { y: h, gate } = layer.post_norm.forward(&x, cond, k)?;
             let mlp = apply(
                 &layer.down,
                 &(apply(&layer.gate, &h)?.gelu()? * apply(&layer.up, &h)?)?,
             )?;
-            x = (x + mlp)?;
+            x = residual(&x, mlp, gate.as_ref())?;
         }
-        let hidden = rms_norm(&x, &self.final_norm, RMS_EPS, k)?;
+        let hidden = self.final_norm.forward(&x, cond, k)?.y;
         Ok(PassOutput {
             hidden: Some(hidden),
             kv,

@@ -4,14 +4,14 @@
 //! `tokenizer.json` and identity normalisation statistics.
 
 use super::config::{
-    Feature, FeatureType, GemmaDims, HistoryConfig, ModelDims, OrderedFeatures, Pi0Config,
+    Feature, FeatureType, GemmaDims, HistoryConfig, ModelDims, OrderedFeatures, Pi0Config, Policy,
     VisionDims, ACTION_FEATURE, CONFIG_FILE, DIMS_FILE, HISTORY_FILE, IMAGE_FEATURE_PREFIX,
     STATE_FEATURE, WEIGHTS_FILE,
 };
 use super::flow::gaussian;
 use super::normalize::{write_stats, Stats};
 use super::text::{byte_level_tokenizer_json, TOKENIZER_FILE};
-use super::weights::{manifest, ParamSpec};
+use super::weights::{policy_manifest, ParamSpec};
 use super::ModelError;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
@@ -106,6 +106,8 @@ pub struct MakeOptions {
     pub history: HistoryConfig,
     /// Write dims.json even for the standard sizes.
     pub standard_dims: bool,
+    /// pi0 or pi0.5 (config.json `type`, weights and processor defaults).
+    pub policy: Policy,
 }
 
 impl MakeOptions {
@@ -119,10 +121,11 @@ impl MakeOptions {
             chunk: 50,
             history: HistoryConfig::default(),
             standard_dims: preset == Preset::Full,
+            policy: Policy::Pi0,
         }
     }
 
-    /// LeRobot's PI0Config for these options.
+    /// LeRobot's PI0Config (or PI05Config) for these options.
     pub fn pi0_config(&self) -> Pi0Config {
         let s = self.dims.image_size;
         let mut inputs: Vec<(String, Feature)> = self
@@ -155,12 +158,13 @@ impl MakeOptions {
         let mut rest = serde_json::Map::new();
         rest.insert("n_obs_steps".into(), 1.into());
         rest.insert("dtype".into(), "float32".into());
+        let norm = self.policy.default_normalization();
         rest.insert(
             "normalization_mapping".into(),
-            serde_json::json!({"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"}),
+            serde_json::json!({"VISUAL": "IDENTITY", "STATE": norm, "ACTION": norm}),
         );
         Pi0Config {
-            kind: "pi0".into(),
+            kind: self.policy.name().into(),
             input_features: OrderedFeatures(inputs),
             output_features: OrderedFeatures(outputs),
             paligemma_variant: "gemma_2b".into(),
@@ -174,7 +178,7 @@ impl MakeOptions {
             max_period: 4.0,
             image_resolution: vec![s, s],
             empty_cameras: 0,
-            tokenizer_max_length: 48,
+            tokenizer_max_length: self.policy.default_max_tokens(),
             rest,
         }
     }
@@ -244,7 +248,8 @@ fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<(), ModelErr
 /// The manifest of a checkpoint made with these options.
 pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError> {
     let set = opts.history.sampling_set()?;
-    Ok(manifest(
+    Ok(policy_manifest(
+        opts.policy,
         &opts.dims,
         &opts.history,
         opts.history.state_tokens(&set),
@@ -256,6 +261,11 @@ pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError
 pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
     opts.dims.validate()?;
     opts.history.validate()?;
+    if opts.policy == Policy::Pi05 && !opts.history.is_plain_pi0() {
+        return Err(ModelError::Input(
+            "a pi05 checkpoint takes no FibVLA history (use --history none)".into(),
+        ));
+    }
     std::fs::create_dir_all(dir)
         .map_err(|e| ModelError::Io(dir.display().to_string(), e.to_string()))?;
     write_json(&dir.join(CONFIG_FILE), &opts.pi0_config())?;
@@ -272,11 +282,15 @@ pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> 
     let tok = dir.join(TOKENIZER_FILE);
     std::fs::write(&tok, byte_level_tokenizer_json())
         .map_err(|e| ModelError::Io(tok.display().to_string(), e.to_string()))?;
-    write_stats(
-        dir,
-        &Stats::identity(opts.state_dim),
-        &Stats::identity(opts.action_dim),
-    )
+    // Identity statistics in the policy's own mode.
+    let identity = |dim: usize| match opts.policy {
+        Policy::Pi0 => Stats::identity(dim),
+        Policy::Pi05 => Stats::Quantiles {
+            q01: vec![-1.0; dim],
+            q99: vec![1.0; dim],
+        },
+    };
+    write_stats(dir, &identity(opts.state_dim), &identity(opts.action_dim))
 }
 
 /// Writes a complete random checkpoint.

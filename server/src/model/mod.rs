@@ -1,4 +1,4 @@
-//! The pi0 / FibVLA model in candle: configuration, weights, the vision
+//! The pi0 / pi0.5 / FibVLA model in candle: configuration, weights, the vision
 //! tower, the two Gemma streams with joint attention, the flow-matching
 //! sampler, tokenisation and normalisation. Knows nothing of sessions or
 //! transports: it takes prepared rows and returns action chunks.
@@ -12,13 +12,14 @@ pub mod lerobot;
 pub mod make;
 pub mod normalize;
 pub mod pi0;
+pub mod pi05;
 pub mod relative;
 pub mod rtc;
 pub mod siglip;
 pub mod text;
 pub mod weights;
 
-pub use config::{CheckpointConfig, Fusion, HistoryConfig, ModelDims};
+pub use config::{CheckpointConfig, Fusion, HistoryConfig, ModelDims, Policy};
 pub use layers::Kernels;
 pub use pi0::{ModelSpec, ModelTiming, Pi0Model, PreparedRow, SlotInput};
 
@@ -54,24 +55,32 @@ pub struct LoadedCheckpoint {
 }
 
 impl LoadedCheckpoint {
+    /// Loads a LeRobot checkpoint directory; `config.json`'s `type` (pi0 or
+    /// pi05) picks the model.
     pub fn load(dir: &Path, device: &Device, kernels: Kernels) -> Result<Self, ModelError> {
         let config = CheckpointConfig::load(dir)?;
         let spec = ModelSpec::new(config)?;
         let cfg = &spec.config;
-        let expected = weights::manifest(
+        let expected = weights::policy_manifest(
+            spec.policy,
             &cfg.dims,
             &cfg.history,
             spec.state_tokens,
             (spec.state_pad, spec.action_pad),
         );
-        let w = weights::Weights::load(&dir.join(config::WEIGHTS_FILE), &expected, device)?;
+        let w = weights::Weights::load_policy(
+            spec.policy,
+            &dir.join(config::WEIGHTS_FILE),
+            &expected,
+            device,
+        )?;
         let tok_path = dir.join(text::TOKENIZER_FILE);
         let tokenizer = if tok_path.exists() {
             Some(text::PromptTokenizer::load(&tok_path, spec.max_tokens)?)
         } else {
             None
         };
-        let modes = normalization_modes(&cfg.pi0);
+        let modes = normalization_modes(&cfg.pi0, spec.policy);
         let normalizer = normalize::Normalizer::load(dir, spec.state_dim, spec.action_dim, modes)?;
         let model = Pi0Model::new(spec, &w, kernels, device)?;
         Ok(Self {
@@ -83,16 +92,19 @@ impl LoadedCheckpoint {
     }
 }
 
-/// (STATE, ACTION) modes from config.json's `normalization_mapping`.
-fn normalization_modes(cfg: &config::Pi0Config) -> (&str, &str) {
+/// (STATE, ACTION) modes from config.json's `normalization_mapping`, else
+/// the policy's LeRobot defaults.
+fn normalization_modes(cfg: &config::Pi0Config, policy: Policy) -> (&str, &str) {
     let map = cfg.rest.get("normalization_mapping");
     let mode = |k: &str| {
         map.and_then(|m| m.get(k))
             .and_then(|v| v.as_str())
-            .unwrap_or("MEAN_STD")
+            .unwrap_or(policy.default_normalization())
     };
     (mode("STATE"), mode("ACTION"))
 }
 
+#[cfg(test)]
+mod parity_pi05_tests;
 #[cfg(test)]
 mod parity_tests;

@@ -26,8 +26,20 @@ pub enum NormalizeError {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Stats {
     Identity,
-    MeanStd { mean: Vec<f32>, std: Vec<f32> },
-    MinMax { min: Vec<f32>, max: Vec<f32> },
+    MeanStd {
+        mean: Vec<f32>,
+        std: Vec<f32>,
+    },
+    MinMax {
+        min: Vec<f32>,
+        max: Vec<f32>,
+    },
+    /// LeRobot QUANTILES (pi0.5's default): the 1st and 99th percentiles map
+    /// to −1 and 1; a zero range divides by `EPS` instead.
+    Quantiles {
+        q01: Vec<f32>,
+        q99: Vec<f32>,
+    },
 }
 
 impl Stats {
@@ -41,6 +53,11 @@ impl Stats {
 
     pub fn normalize(&self, x: &mut [f32]) {
         match self {
+            Self::Quantiles { q01, q99 } => {
+                for ((v, lo), hi) in x.iter_mut().zip(q01).zip(q99) {
+                    *v = 2.0 * (*v - lo) / quantile_range(*lo, *hi) - 1.0;
+                }
+            }
             Self::Identity => {}
             Self::MeanStd { mean, std } => {
                 for ((v, m), s) in x.iter_mut().zip(mean).zip(std) {
@@ -57,6 +74,11 @@ impl Stats {
 
     pub fn unnormalize(&self, x: &mut [f32]) {
         match self {
+            Self::Quantiles { q01, q99 } => {
+                for ((v, lo), hi) in x.iter_mut().zip(q01).zip(q99) {
+                    *v = (*v + 1.0) * quantile_range(*lo, *hi) / 2.0 + lo;
+                }
+            }
             Self::Identity => {}
             Self::MeanStd { mean, std } => {
                 for ((v, m), s) in x.iter_mut().zip(mean).zip(std) {
@@ -76,6 +98,7 @@ impl Stats {
             Self::Identity => return Ok(()),
             Self::MeanStd { mean, std } => (mean.len(), std.len()),
             Self::MinMax { min, max } => (min.len(), max.len()),
+            Self::Quantiles { q01, q99 } => (q01.len(), q99.len()),
         };
         if len.0 != dim || len.1 != dim {
             return Err(NormalizeError::Invalid(format!(
@@ -84,6 +107,16 @@ impl Stats {
             )));
         }
         Ok(())
+    }
+}
+
+/// `q99 − q01`, or `EPS` where the quantiles coincide (LeRobot's guard).
+fn quantile_range(q01: f32, q99: f32) -> f32 {
+    let d = q99 - q01;
+    if d == 0.0 {
+        EPS
+    } else {
+        d
     }
 }
 
@@ -203,8 +236,14 @@ fn read_stats(
                 "{feature}: MIN_MAX needs {feature}.min and {feature}.max"
             ))),
         },
+        "QUANTILES" => match (get("q01")?, get("q99")?) {
+            (Some(q01), Some(q99)) => Ok(Stats::Quantiles { q01, q99 }),
+            _ => Err(NormalizeError::Invalid(format!(
+                "{feature}: QUANTILES needs {feature}.q01 and {feature}.q99"
+            ))),
+        },
         other => Err(NormalizeError::Invalid(format!(
-            "{feature}: normalisation mode {other} is not supported (IDENTITY, MEAN_STD, MIN_MAX)"
+            "{feature}: normalisation mode {other} is not supported (IDENTITY, MEAN_STD, MIN_MAX, QUANTILES)"
         ))),
     }
 }
@@ -215,19 +254,17 @@ pub fn write_stats(dir: &Path, state: &Stats, action: &Stats) -> Result<(), supe
     let file = "policy_preprocessor_step_5_normalizer_processor.safetensors";
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     for (name, stats) in [("observation.state", state), ("action", action)] {
-        let (mean, std) = match stats {
-            Stats::MeanStd { mean, std } => (mean.clone(), std.clone()),
+        let pairs = match stats {
+            Stats::MeanStd { mean, std } => [("mean", mean), ("std", std)],
+            Stats::Quantiles { q01, q99 } => [("q01", q01), ("q99", q99)],
             _ => continue,
         };
-        let n = mean.len();
-        tensors.insert(
-            format!("{name}.mean"),
-            Tensor::from_vec(mean, n, &Device::Cpu)?,
-        );
-        tensors.insert(
-            format!("{name}.std"),
-            Tensor::from_vec(std, n, &Device::Cpu)?,
-        );
+        for (key, values) in pairs {
+            tensors.insert(
+                format!("{name}.{key}"),
+                Tensor::from_vec(values.clone(), values.len(), &Device::Cpu)?,
+            );
+        }
     }
     if !tensors.is_empty() {
         candle_core::safetensors::save(&tensors, dir.join(file))?;
@@ -259,6 +296,25 @@ mod tests {
         assert!((x[0] - 1.0).abs() < 1e-6 && (x[1] - 2.0).abs() < 1e-6);
         s.unnormalize(&mut x);
         assert!((x[0] - 3.0).abs() < 1e-5 && (x[1] + 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn quantiles_round_trip_and_guard_a_zero_range() {
+        let s = Stats::Quantiles {
+            q01: vec![-2.0, 1.0],
+            q99: vec![2.0, 1.0],
+        };
+        let mut x = [1.0, 1.0];
+        s.normalize(&mut x);
+        assert_eq!(x, [0.5, -1.0]);
+        s.unnormalize(&mut x);
+        assert_eq!(x, [1.0, 1.0]);
+        let dir = tempfile::tempdir().unwrap();
+        write_stats(dir.path(), &s, &s).unwrap();
+        let n = Normalizer::load(dir.path(), 2, 2, ("QUANTILES", "QUANTILES")).unwrap();
+        assert_eq!(n.state, s);
+        let err = Normalizer::load(dir.path(), 2, 2, ("MEAN_STD", "QUANTILES")).unwrap_err();
+        assert!(err.to_string().contains("observation.state.mean"), "{err}");
     }
 
     #[test]

@@ -30,7 +30,7 @@ fn load_inputs() -> HashMap<String, Tensor> {
     read_batch(&fixture_dir().join("inputs.safetensors"), &Device::Cpu).expect("inputs")
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+pub(super) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     assert_eq!(a.dims(), b.dims(), "shapes differ");
     let a = a.to_dtype(DType::F32).unwrap();
     let b = b.to_dtype(DType::F32).unwrap();
@@ -49,7 +49,7 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 /// LeRobot's prefix tensors hold masked slots and padding; ours only the
 /// valid tokens, in the same order. Selects LeRobot's valid rows of `t`
 /// (sequence on `dim`) for batch row `b`.
-fn valid_rows(t: &Tensor, mask: &Tensor, b: usize, dim: usize) -> Tensor {
+pub(super) fn valid_rows(t: &Tensor, mask: &Tensor, b: usize, dim: usize) -> Tensor {
     let m: Vec<u8> = mask.get(b).unwrap().to_vec1::<u8>().unwrap();
     let idx: Vec<u32> = m
         .iter()

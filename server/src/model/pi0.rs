@@ -1,5 +1,9 @@
 //! pi0 as LeRobot implements it, with FibVLA's temporal extensions:
-//! state-history tokens and the hindsight image fused into the vision input.
+//! state-history tokens and the hindsight image fused into the vision input;
+//! and pi0.5 (LeRobot `policies/pi05`) on the same vision tower, prefix pass,
+//! attention and Euler loop: no state token, and the time embedding, through
+//! its own MLP, conditions the expert's adaRMS norms instead of being mixed
+//! into the action tokens.
 //!
 //! Inference per request: vision over every present image slot, one VLM
 //! pass over the prefix (its K/V cached), one expert pass over the state
@@ -8,7 +12,7 @@
 //! numbers, less work), then `num_inference_steps` Euler steps, each one
 //! expert pass over the action tokens attending to the cache.
 
-use super::config::{CheckpointConfig, Fusion};
+use super::config::{CheckpointConfig, Fusion, Policy};
 use super::flow::{euler_dt, euler_grid, time_embedding};
 use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
 use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
@@ -48,7 +52,8 @@ pub struct PreparedRow {
     /// Valid language token ids (no padding).
     pub tokens: Vec<u32>,
     /// Normalised states, one per state token, each `state_dim` long (zero
-    /// padding to max_state_dim happens here).
+    /// padding to max_state_dim happens here). pi0.5 ignores them: its
+    /// tokens already hold the state.
     pub states: Vec<Vec<f32>>,
     /// `chunk × max_action_dim` standard-normal noise.
     pub noise: Vec<f32>,
@@ -74,12 +79,15 @@ pub struct Trace {
     pub prefix_embeddings: Option<Tensor>,
     pub prefix_kv_layer0: Option<LayerKv>,
     pub velocities: Vec<Tensor>,
+    /// pi0.5: the expert's adaRMS conditioning at each Euler step.
+    pub conditions: Vec<Tensor>,
 }
 
 /// The sizes the model was built with.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelSpec {
     pub config: CheckpointConfig,
+    pub policy: Policy,
     pub cameras: Vec<String>,
     pub chunk: usize,
     pub steps: usize,
@@ -97,6 +105,7 @@ impl ModelSpec {
         let set = config.history.sampling_set()?;
         let p = &config.pi0;
         Ok(Self {
+            policy: p.policy()?,
             cameras: p.cameras(),
             chunk: p.chunk_size,
             steps: p.num_inference_steps,
@@ -141,10 +150,13 @@ pub struct Pi0Model {
     embed_scale: f64,
     vlm: Stream,
     expert: Stream,
-    state_proj: Linear,
+    /// pi0 only.
+    state_proj: Option<Linear>,
     action_in_proj: Linear,
-    action_time_mlp_in: Linear,
-    action_time_mlp_out: Linear,
+    /// pi0: `action_time_mlp_{in,out}` over [action, time] (2w → w → w);
+    /// pi0.5: `time_mlp_{in,out}` over the time embedding (w → w → w).
+    time_mlp_in: Linear,
+    time_mlp_out: Linear,
     action_out_proj: Linear,
     state_offset: Option<Tensor>,
     rope: Rope,
@@ -166,17 +178,23 @@ impl Pi0Model {
         device: &Device,
     ) -> std::result::Result<Self, WeightsError> {
         let dims = spec.config.dims;
+        let pi05 = spec.policy == Policy::Pi05;
+        let time_mlp = if pi05 { "time_mlp" } else { "action_time_mlp" };
         Ok(Self {
             vision: VisionTower::new(w, &dims, kernels)?,
             embed_tokens: w.get(EMBED_TOKENS)?,
             // transformers keeps √width as a float32 scalar.
             embed_scale: (dims.vlm.width as f64).sqrt() as f32 as f64,
             vlm: Stream::new(w, LANGUAGE, dims.vlm, kernels)?,
-            expert: Stream::new(w, EXPERT, dims.expert, kernels)?,
-            state_proj: head(w, "state_proj")?,
+            expert: Stream::with_norms(w, EXPERT, dims.expert, kernels, pi05)?,
+            state_proj: if pi05 {
+                None
+            } else {
+                Some(head(w, "state_proj")?)
+            },
             action_in_proj: head(w, "action_in_proj")?,
-            action_time_mlp_in: head(w, "action_time_mlp_in")?,
-            action_time_mlp_out: head(w, "action_time_mlp_out")?,
+            time_mlp_in: head(w, &format!("{time_mlp}_in"))?,
+            time_mlp_out: head(w, &format!("{time_mlp}_out"))?,
             action_out_proj: head(w, "action_out_proj")?,
             state_offset: if spec.config.history.state_history {
                 Some(w.get(STATE_OFFSET_EMBEDDING)?)
@@ -354,15 +372,19 @@ impl Pi0Model {
             }
         }
         let states = Tensor::from_vec(data, (rows.len(), ns, pad), &self.device)?;
-        let tokens = apply(&self.state_proj, &states)?;
+        let Some(state_proj) = &self.state_proj else {
+            candle_core::bail!("pi0.5 has no state token");
+        };
+        let tokens = apply(state_proj, &states)?;
         match &self.state_offset {
             Some(e) => tokens.broadcast_add(e),
             None => Ok(tokens),
         }
     }
 
-    /// Action tokens for noisy actions `x [B, H, 32]` at flow time `t`.
-    fn embed_actions(&self, x: &Tensor, times: &[f32]) -> Result<Tensor> {
+    /// Action tokens for noisy actions `x [B, H, 32]` at flow time `t`, and
+    /// (pi0.5) the expert's adaRMS conditioning `[B, expert_width]`.
+    fn embed_actions(&self, x: &Tensor, times: &[f32]) -> Result<(Tensor, Option<Tensor>)> {
         let (b, h, _) = x.dims3()?;
         let we = self.spec.config.dims.expert.width;
         let p = &self.spec.config.pi0;
@@ -370,13 +392,25 @@ impl Pi0Model {
         for &t in times {
             emb.extend(time_embedding(t, we, p.min_period, p.max_period));
         }
-        let time = Tensor::from_vec(emb, (b, 1, we), &self.device)?.broadcast_as((b, h, we))?;
+        let time = Tensor::from_vec(emb, (b, 1, we), &self.device)?;
         let a = apply(&self.action_in_proj, x)?;
-        let hid = apply(
-            &self.action_time_mlp_in,
-            &Tensor::cat(&[&a, &time], D::Minus1)?,
-        )?;
-        apply(&self.action_time_mlp_out, &silu(&hid)?)
+        if self.spec.policy == Policy::Pi05 {
+            let hid = silu(&apply(&self.time_mlp_in, &time.squeeze(1)?)?)?;
+            let cond = silu(&apply(&self.time_mlp_out, &hid)?)?;
+            return Ok((a, Some(cond)));
+        }
+        let time = time.broadcast_as((b, h, we))?;
+        let hid = apply(&self.time_mlp_in, &Tensor::cat(&[&a, &time], D::Minus1)?)?;
+        Ok((apply(&self.time_mlp_out, &silu(&hid)?)?, None))
+    }
+
+    /// State tokens per request in the suffix: none for pi0.5.
+    fn suffix_states(&self) -> usize {
+        if self.spec.policy.has_state_token() {
+            self.spec.state_tokens
+        } else {
+            0
+        }
     }
 
     /// Positions `start_b + 0..n` per row.
@@ -424,7 +458,7 @@ impl Pi0Model {
         let mask = self.prefix_mask(&lens, 0)?;
         let kv = self
             .vlm
-            .forward(&prefix, &cos, &sin, Past::None, mask.as_ref(), false)?
+            .forward(&prefix, &cos, &sin, Past::None, mask.as_ref(), false, None)?
             .kv;
         if let Some(tr) = trace {
             tr.prefix_embeddings = Some(prefix);
@@ -440,8 +474,11 @@ impl Pi0Model {
         rows: &[PreparedRow],
         slot_tokens: &[Vec<Option<Tensor>>],
         trace: Option<&mut Trace>,
-    ) -> Result<(Vec<LayerKv>, Vec<LayerKv>, Vec<usize>)> {
+    ) -> Result<(Vec<LayerKv>, Option<Vec<LayerKv>>, Vec<usize>)> {
         let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
+        if self.suffix_states() == 0 {
+            return Ok((prefix_kv, None, lens));
+        }
         let states = self.embed_states(rows)?;
         let ns = states.dim(1)?;
         let (cos, sin) = self
@@ -458,10 +495,11 @@ impl Pi0Model {
                 Past::Segments(&segs),
                 mask.as_ref(),
                 false,
+                None,
             )?
             .kv;
         let [prefix_kv] = segs;
-        Ok((prefix_kv, state_kv, lens))
+        Ok((prefix_kv, Some(state_kv), lens))
     }
 
     /// Denoised actions `[B, chunk, max_action_dim]` (normalised, padded).
@@ -506,12 +544,18 @@ impl Pi0Model {
         let (prefix_kv, state_kv, lens) =
             self.cache_context(rows, &slot_tokens, trace.as_deref_mut())?;
         timing.prefix_ms = prefix_start.elapsed().as_secs_f64() * 1e3;
-        let ns = self.spec.state_tokens;
-        let buffers: Vec<KvBuffer> = prefix_kv
-            .iter()
-            .zip(&state_kv)
-            .map(|(p, s)| KvBuffer::new(&[p, s], h))
-            .collect::<Result<_>>()?;
+        let ns = self.suffix_states();
+        let buffers: Vec<KvBuffer> = match &state_kv {
+            Some(state_kv) => prefix_kv
+                .iter()
+                .zip(state_kv)
+                .map(|(p, s)| KvBuffer::new(&[p, s], h))
+                .collect::<Result<_>>()?,
+            None => prefix_kv
+                .iter()
+                .map(|p| KvBuffer::new(&[p], h))
+                .collect::<Result<_>>()?,
+        };
         drop(prefix_kv);
         let starts: Vec<usize> = lens.iter().map(|l| l + ns).collect();
         let (cos, sin) = self
@@ -524,7 +568,7 @@ impl Pi0Model {
         for grid_t in euler_grid(self.spec.steps) {
             let t = grid_t as f32;
             let step = Instant::now();
-            let tokens = self.embed_actions(&x, &vec![t; b])?;
+            let (tokens, cond) = self.embed_actions(&x, &vec![t; b])?;
             let out = self.expert.forward(
                 &tokens,
                 &cos,
@@ -532,8 +576,11 @@ impl Pi0Model {
                 Past::Buffer(&buffers),
                 mask.as_ref(),
                 true,
+                cond.as_ref(),
             )?;
-            let hidden = out.hidden.expect("hidden requested");
+            let Some(hidden) = out.hidden else {
+                candle_core::bail!("the expert pass returned no hidden states");
+            };
             let mut v = apply(&self.action_out_proj, &hidden)?;
             if let Some(g) = &guidance {
                 v = g.steer(&x, &v, grid_t)?;
@@ -541,6 +588,7 @@ impl Pi0Model {
             x = (x + (&v * dt)?)?;
             if let Some(tr) = trace.as_deref_mut() {
                 tr.velocities.push(v);
+                tr.conditions.extend(cond);
             }
             timing.denoise_ms.push(step.elapsed().as_secs_f64() * 1e3);
         }
@@ -569,6 +617,9 @@ impl Pi0Model {
         actions: &Tensor,
         times: &[f32],
     ) -> Result<Tensor> {
+        if self.spec.policy != Policy::Pi0 {
+            candle_core::bail!("training is implemented for pi0 only, not pi0.5");
+        }
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
@@ -583,7 +634,7 @@ impl Pi0Model {
 
         let states = self.embed_states(rows)?;
         let ns = states.dim(1)?;
-        let suffix = Tensor::cat(&[&states, &self.embed_actions(&x_t, times)?], 1)?;
+        let suffix = Tensor::cat(&[&states, &self.embed_actions(&x_t, times)?.0], 1)?;
         let (cos, sin) = self
             .rope
             .tables(&Self::positions(&lens, ns + h), &self.device)?;
@@ -611,8 +662,12 @@ impl Pi0Model {
             Past::Segments(&segs),
             Some(&mask),
             true,
+            None,
         )?;
-        let hidden = out.hidden.expect("hidden requested").narrow(1, ns, h)?;
+        let Some(hidden) = out.hidden else {
+            candle_core::bail!("the expert pass returned no hidden states");
+        };
+        let hidden = hidden.narrow(1, ns, h)?;
         let v = apply(&self.action_out_proj, &hidden)?;
         let ad = self.spec.action_dim;
         let err = (v - u)?.narrow(D::Minus1, 0, ad)?;

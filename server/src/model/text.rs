@@ -56,6 +56,20 @@ impl PromptTokenizer {
         ids.truncate(self.max_len);
         Ok(ids)
     }
+
+    /// Token ids of pi0.5's prompt for a task and a normalised state
+    /// ([`super::pi05::prompt`]; no newline is appended, the prompt ends
+    /// with "Action: ").
+    pub fn encode_pi05(&self, task: &str, normalized_state: &[f32]) -> Result<Vec<u32>, TextError> {
+        let text = super::pi05::prompt(task, normalized_state);
+        let enc = self
+            .inner
+            .encode(text, true)
+            .map_err(|e| TextError::Encode(e.to_string()))?;
+        let mut ids = enc.get_ids().to_vec();
+        ids.truncate(self.max_len);
+        Ok(ids)
+    }
 }
 
 /// A small byte-level tokenizer for generated checkpoints: `<pad>` 0,

@@ -1,7 +1,7 @@
 //! Parameter names, the expected manifest for given dims, and loading a
 //! LeRobot `model.safetensors` by its own parameter names.
 
-use super::config::{Fusion, HistoryConfig, ModelDims};
+use super::config::{Fusion, HistoryConfig, ModelDims, Policy};
 use candle_core::{DType, Device, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -67,7 +67,7 @@ pub fn patch_channels(history: &HistoryConfig) -> usize {
     }
 }
 
-/// Every parameter the model reads, by its LeRobot name and with its shape,
+/// Every parameter pi0 reads, by its LeRobot name and with its shape,
 /// plus the FibVLA extensions the history config enables. `pad` is
 /// max_state_dim / max_action_dim (32).
 pub fn manifest(
@@ -76,7 +76,29 @@ pub fn manifest(
     state_tokens: usize,
     pad: (usize, usize),
 ) -> Vec<ParamSpec> {
+    policy_manifest(Policy::Pi0, dims, history, state_tokens, pad)
+}
+
+/// [`manifest`] for either policy. pi0.5 (LeRobot `policies/pi05`) has no
+/// `state_proj`, names its time MLP `time_mlp_{in,out}` (width → width),
+/// and each expert norm is an adaRMS `dense` layer (width → 3·width:
+/// scale, shift, gate) instead of a weight.
+pub fn policy_manifest(
+    policy: Policy,
+    dims: &ModelDims,
+    history: &HistoryConfig,
+    state_tokens: usize,
+    pad: (usize, usize),
+) -> Vec<ParamSpec> {
     let mut out = Vec::new();
+    let norm = |out: &mut Vec<ParamSpec>, stream: &str, name: String, w: usize| {
+        if policy == Policy::Pi05 && stream == EXPERT {
+            push(out, format!("{name}.dense.weight"), &[3 * w, w]);
+            push(out, format!("{name}.dense.bias"), &[3 * w]);
+        } else {
+            push(out, format!("{name}.weight"), &[w]);
+        }
+    };
     let vis = &dims.vision;
     let (h, f) = (vis.hidden_size, vis.intermediate_size);
     let p = vis.patch_size;
@@ -127,12 +149,8 @@ pub fn manifest(
         let w = g.width;
         for i in 0..g.depth {
             let l = format!("{prefix}.layers.{i}");
-            push(&mut out, format!("{l}.input_layernorm.weight"), &[w]);
-            push(
-                &mut out,
-                format!("{l}.post_attention_layernorm.weight"),
-                &[w],
-            );
+            norm(&mut out, prefix, format!("{l}.input_layernorm"), w);
+            norm(&mut out, prefix, format!("{l}.post_attention_layernorm"), w);
             push(
                 &mut out,
                 format!("{l}.self_attn.q_proj.weight"),
@@ -165,17 +183,26 @@ pub fn manifest(
                 &[w, g.mlp_dim],
             );
         }
-        push(&mut out, format!("{prefix}.norm.weight"), &[w]);
+        norm(&mut out, prefix, format!("{prefix}.norm"), w);
     }
     let we = dims.expert.width;
     let (state_pad, action_pad) = pad;
-    for (name, o, i) in [
-        ("state_proj", we, state_pad),
-        ("action_in_proj", we, action_pad),
-        ("action_time_mlp_in", we, 2 * we),
-        ("action_time_mlp_out", we, we),
-        ("action_out_proj", action_pad, we),
-    ] {
+    let heads: &[(&str, usize, usize)] = match policy {
+        Policy::Pi0 => &[
+            ("state_proj", we, state_pad),
+            ("action_in_proj", we, action_pad),
+            ("action_time_mlp_in", we, 2 * we),
+            ("action_time_mlp_out", we, we),
+            ("action_out_proj", action_pad, we),
+        ],
+        Policy::Pi05 => &[
+            ("action_in_proj", we, action_pad),
+            ("time_mlp_in", we, we),
+            ("time_mlp_out", we, we),
+            ("action_out_proj", action_pad, we),
+        ],
+    };
+    for &(name, o, i) in heads {
         push(&mut out, format!("{name}.weight"), &[o, i]);
         push(&mut out, format!("{name}.bias"), &[o]);
     }
@@ -194,12 +221,35 @@ pub fn is_unused(name: &str) -> bool {
     name == VLM_LM_HEAD || name == EXPERT_LM_HEAD
 }
 
+/// [`is_unused`] for either policy. pi0.5 also skips what LeRobot's
+/// `_fix_pytorch_state_dict_keys` skips in a pi0-shaped file: `state_proj`
+/// and the expert's plain norm weights (its norms are adaRMS).
+pub fn policy_unused(policy: Policy, name: &str) -> bool {
+    if is_unused(name) {
+        return true;
+    }
+    policy == Policy::Pi05
+        && (name.starts_with("state_proj.")
+            || (name.starts_with(EXPERT)
+                && (name.ends_with("layernorm.weight") || name == format!("{EXPERT}.norm.weight"))))
+}
+
 /// LeRobot's key rules: optional leading `model.`, legacy `time_mlp_*`
 /// names.
 pub fn canonical_name(raw: &str) -> String {
+    policy_name(Policy::Pi0, raw)
+}
+
+/// [`canonical_name`] for either policy: pi0 reads `time_mlp_*` as
+/// `action_time_mlp_*`, pi0.5 the other way round (as LeRobot's loaders do).
+pub fn policy_name(policy: Policy, raw: &str) -> String {
     let name = raw.strip_prefix("model.").unwrap_or(raw);
-    match name.strip_prefix("time_mlp_") {
-        Some(rest) => format!("action_time_mlp_{rest}"),
+    let (from, to) = match policy {
+        Policy::Pi0 => ("time_mlp_", "action_time_mlp_"),
+        Policy::Pi05 => ("action_time_mlp_", "time_mlp_"),
+    };
+    match name.strip_prefix(from) {
+        Some(rest) => format!("{to}{rest}"),
         None => name.to_string(),
     }
 }
@@ -251,14 +301,24 @@ impl Weights {
         expected: &[ParamSpec],
         device: &Device,
     ) -> Result<Self, WeightsError> {
+        Self::load_policy(Policy::Pi0, path, expected, device)
+    }
+
+    /// [`Self::load`] with `policy`'s key rules.
+    pub fn load_policy(
+        policy: Policy,
+        path: &Path,
+        expected: &[ParamSpec],
+        device: &Device,
+    ) -> Result<Self, WeightsError> {
         let raw = candle_core::safetensors::load(path, device).map_err(|e| WeightsError::Read {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
         let mut tensors: HashMap<String, Tensor> = HashMap::with_capacity(raw.len());
         for (name, t) in raw {
-            let name = canonical_name(&name);
-            if is_unused(&name) && name != VLM_LM_HEAD {
+            let name = policy_name(policy, &name);
+            if policy_unused(policy, &name) && name != VLM_LM_HEAD {
                 continue;
             }
             tensors.insert(name, t);
@@ -362,5 +422,27 @@ mod tests {
         let m = manifest(&ModelDims::pi0(), &HistoryConfig::default(), 1, (32, 32));
         // 778 in LeRobot's state dict, of which the two lm_heads are unused.
         assert_eq!(m.len(), 776);
+    }
+
+    #[test]
+    fn pi05_names() {
+        assert_eq!(
+            policy_name(Policy::Pi05, "model.action_time_mlp_in.bias"),
+            "time_mlp_in.bias"
+        );
+        assert!(policy_unused(Policy::Pi05, "state_proj.weight"));
+        assert!(policy_unused(
+            Policy::Pi05,
+            &format!("{EXPERT}.layers.3.input_layernorm.weight")
+        ));
+        assert!(!policy_unused(
+            Policy::Pi05,
+            &format!("{EXPERT}.layers.3.input_layernorm.dense.weight")
+        ));
+        assert!(!policy_unused(
+            Policy::Pi05,
+            &format!("{LANGUAGE}.layers.3.input_layernorm.weight")
+        ));
+        assert!(!policy_unused(Policy::Pi0, "state_proj.weight"));
     }
 }
