@@ -69,6 +69,7 @@ ACTION_DIM = 7
 BATCH = 2
 MAX_TOKENS = 200
 VALID_TOKENS = [11, 40]
+TRAIN_TIME = [0.3, 0.8]
 
 INIT = {
     "linear_weight": "N(0, 1/fan_in)",
@@ -177,7 +178,25 @@ def make_inputs():
     x["observation.language.attention_mask"] = mask
     x["noise"] = torch.randn((b, 50, 32), generator=_gen(5, SEED_INPUTS))
     x["raw_state"] = torch.randn((b, STATE_DIM), generator=_gen(6, SEED_INPUTS)) * 1.5
+    # training-loss inputs
+    x["train_action"] = torch.randn((b, 50, ACTION_DIM), generator=_gen(7, SEED_INPUTS))
+    x["train_noise"] = torch.randn((b, 50, 32), generator=_gen(8, SEED_INPUTS))
+    x["train_time"] = torch.tensor(TRAIN_TIME, dtype=torch.float32)
     return x
+
+
+def training_loss(policy, batch, inputs):
+    """PI05Policy.forward(batch + action) with sample_noise / sample_time replaced by the fixture's
+    (instance attributes, removed afterwards), as make_fixtures.py does for pi0."""
+    model = policy.model
+    model.sample_noise = lambda shape, device: inputs["train_noise"].clone().to(device)
+    model.sample_time = lambda bsize, device: inputs["train_time"].clone().to(device)
+    try:
+        with torch.no_grad():
+            loss, _ = policy.forward(dict(batch, action=inputs["train_action"].clone()))
+    finally:
+        del model.__dict__["sample_noise"], model.__dict__["sample_time"]
+    return loss.detach().clone().reshape(())
 
 
 class RecordingTokenizer:
@@ -421,6 +440,7 @@ def main():
     tr = norm({TransitionKey.OBSERVATION: {"observation.state": inputs["raw_state"].clone()}})
     exp["normalized_raw_state"] = tr[TransitionKey.OBSERVATION]["observation.state"].contiguous()
     exp["actions_unnormalized"] = post(actions.clone()).contiguous()
+    exp["train_loss"] = training_loss(policy, batch, inputs)
 
     x = inputs["noise"].clone()
     for s in range(10):
@@ -464,7 +484,10 @@ def main():
         "prompt_cases": prompts,
         "checks": checks,
         "stats": {"max_abs_actions": float(actions.abs().max()), "mean_abs_actions": float(actions.abs().mean()),
-                  "max_abs_adarms_cond": max(float(exp[f"adarms_cond_step_{s}"].abs().max()) for s in range(10))},
+                  "max_abs_adarms_cond": max(float(exp[f"adarms_cond_step_{s}"].abs().max()) for s in range(10)),
+                  "train_loss": float(exp["train_loss"])},
+        "train": "PI05Policy.forward(batch + {action: train_action}) with model.sample_noise / sample_time "
+                 "returning train_noise / train_time; losses[:, :, :7].mean()",
         "checkpoint_tensor_count": len(sd),
         "full_manifest_tensor_count": len(manifest),
         "full_manifest_param_count": sum(math.prod(m["shape"]) for m in manifest),

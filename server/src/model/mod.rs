@@ -76,7 +76,7 @@ impl LoadedCheckpoint {
         )?;
         let tok_path = dir.join(text::TOKENIZER_FILE);
         let tokenizer = if tok_path.exists() {
-            Some(text::PromptTokenizer::load(&tok_path, spec.max_tokens)?)
+            Some(text::PromptTokenizer::load(&tok_path, spec.max_tokens)?.for_policy(spec.policy))
         } else {
             None
         };

@@ -91,6 +91,36 @@ fn pi05_actions_match_lerobot() {
     }
 }
 
+/// pi0.5's flow-matching loss (`PI05Policy.forward` with the fixture's noise
+/// and times) with the training kernels.
+#[test]
+fn pi05_training_loss_matches_lerobot() {
+    let ckpt = LoadedCheckpoint::load(
+        &fixture_dir().join("checkpoint"),
+        &Device::Cpu,
+        Kernels::Autograd,
+    )
+    .unwrap();
+    let inputs = inputs();
+    let mut batch = inputs.clone();
+    batch.insert("noise".into(), inputs["train_noise"].clone());
+    let rows = rows_from_batch(ckpt.model.spec(), &batch, 0).unwrap();
+    let actions = inputs["train_action"].pad_with_zeros(2, 0, 32 - 7).unwrap();
+    let times = inputs["train_time"].to_vec1::<f32>().unwrap();
+    let got = ckpt
+        .model
+        .flow_loss(&rows, &actions, &times)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let want = expected()["train_loss"].to_scalar::<f32>().unwrap();
+    eprintln!("pi05 parity: train_loss {got} vs LeRobot {want}");
+    assert!(
+        (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+        "loss {got} vs LeRobot {want}"
+    );
+}
+
 /// Rows batched together give each row's single-request actions.
 #[test]
 fn pi05_batch_matches_single() {
@@ -203,12 +233,11 @@ fn made_pi05_checkpoint_loads_and_samples() {
         "observation.state".to_string(),
         Tensor::zeros((1, 8), candle_core::DType::F32, &Device::Cpu).unwrap(),
     );
-    let ids = ckpt
-        .tokenizer
-        .as_ref()
-        .unwrap()
-        .encode_pi05("pick", &[0.0; 8])
-        .unwrap();
+    let tok = ckpt.tokenizer.as_ref().unwrap();
+    // A bare prompt would lose the state: refused, naming why.
+    let err = tok.encode("pick").unwrap_err().to_string();
+    assert!(err.contains("state"), "{err}");
+    let ids = tok.encode_pi05("pick", &[0.0; 8]).unwrap();
     let n = ids.len();
     batch.insert(
         "observation.language.tokens".to_string(),

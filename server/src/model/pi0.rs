@@ -617,9 +617,6 @@ impl Pi0Model {
         actions: &Tensor,
         times: &[f32],
     ) -> Result<Tensor> {
-        if self.spec.policy != Policy::Pi0 {
-            candle_core::bail!("training is implemented for pi0 only, not pi0.5");
-        }
         let b = rows.len();
         let (h, ap) = (self.spec.chunk, self.spec.action_pad);
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
@@ -632,9 +629,14 @@ impl Pi0Model {
         let (prefix_kv, lens) = self.prefix_pass(rows, &slot_tokens, None)?;
         let max = lens.iter().copied().max().unwrap_or(0);
 
-        let states = self.embed_states(rows)?;
-        let ns = states.dim(1)?;
-        let suffix = Tensor::cat(&[&states, &self.embed_actions(&x_t, times)?.0], 1)?;
+        // pi0.5: no state tokens; each row's time conditions the expert.
+        let ns = self.suffix_states();
+        let (action_tokens, cond) = self.embed_actions(&x_t, times)?;
+        let suffix = if ns > 0 {
+            Tensor::cat(&[&self.embed_states(rows)?, &action_tokens], 1)?
+        } else {
+            action_tokens
+        };
         let (cos, sin) = self
             .rope
             .tables(&Self::positions(&lens, ns + h), &self.device)?;
@@ -662,7 +664,7 @@ impl Pi0Model {
             Past::Segments(&segs),
             Some(&mask),
             true,
-            None,
+            cond.as_ref(),
         )?;
         let Some(hidden) = out.hidden else {
             candle_core::bail!("the expert pass returned no hidden states");

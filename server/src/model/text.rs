@@ -4,6 +4,7 @@
 //! `tokenizer_max_length`. Padding is not materialised: padded tokens
 //! never influence the actions.
 
+use super::config::Policy;
 use std::path::Path;
 use thiserror::Error;
 use tokenizers::Tokenizer;
@@ -26,6 +27,7 @@ pub enum TextError {
 pub struct PromptTokenizer {
     inner: Tokenizer,
     max_len: usize,
+    policy: Policy,
 }
 
 impl PromptTokenizer {
@@ -34,15 +36,34 @@ impl PromptTokenizer {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-        Ok(Self { inner, max_len })
+        Ok(Self {
+            inner,
+            max_len,
+            policy: Policy::Pi0,
+        })
+    }
+
+    /// The tokenizer of a `policy` checkpoint: pi0.5's refuses a bare
+    /// prompt ([`Self::encode`]), since its prompt must hold the state.
+    pub fn for_policy(mut self, policy: Policy) -> Self {
+        self.policy = policy;
+        self
     }
 
     pub fn vocab_size(&self) -> usize {
         self.inner.get_vocab_size(true)
     }
 
-    /// Token ids of a prompt, LeRobot's way.
+    /// Token ids of a prompt, LeRobot's pi0 way. A pi0.5 tokenizer refuses:
+    /// tokens without the state would give silently wrong actions.
     pub fn encode(&self, prompt: &str) -> Result<Vec<u32>, TextError> {
+        if self.policy == Policy::Pi05 {
+            return Err(TextError::Encode(
+                "a pi0.5 prompt holds the discretised state (encode_pi05); \
+                 this path does not pass the state"
+                    .into(),
+            ));
+        }
         let text = if prompt.ends_with('\n') {
             prompt.to_string()
         } else {
