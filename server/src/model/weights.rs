@@ -32,7 +32,7 @@ pub enum WeightsError {
         expected: Vec<usize>,
         actual: Vec<usize>,
     },
-    #[error("unexpected tensor {name} {shape:?}: not a pi0/FibVLA parameter for these dims")]
+    #[error("unexpected tensor {name} {shape:?}: not a parameter of this policy (config.json type) and dims")]
     Unexpected { name: String, shape: Vec<usize> },
     #[error("{count} problems loading the checkpoint:\n  {}", .problems.join("\n  "))]
     Many { count: usize, problems: Vec<String> },
