@@ -22,6 +22,42 @@ pub enum LinkError {
     Decode(String),
     #[error("the server closed the stream")]
     Closed,
+    /// The server holding the session is gone or no longer knows it (a
+    /// replica that crashed or restarted, a session that expired): open a
+    /// new one.
+    #[error("session {session} is lost: {reason} (its server stopped, restarted or dropped it; open a new session)")]
+    SessionLost { session: String, reason: String },
+}
+
+impl LinkError {
+    /// Whether a new session (a new episode) is the way on.
+    pub fn is_session_lost(&self) -> bool {
+        matches!(self, Self::SessionLost { .. })
+    }
+}
+
+/// A gRPC failure of session `session`, as a lost session where that is
+/// what it means: NOT_FOUND (the server does not know it), UNAVAILABLE,
+/// or a stream cut without a status (the server died; a balancer in front
+/// reports it as UNKNOWN or CANCELLED).
+fn grpc_error(session: &str, e: ClientError) -> LinkError {
+    use tonic::Code;
+    let lost = match &e {
+        ClientError::Status { code, .. } => matches!(
+            code,
+            Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled | Code::Aborted
+        ),
+        ClientError::Closed => true,
+        ClientError::Connect { .. } | ClientError::Url(_) => false,
+    };
+    if lost {
+        LinkError::SessionLost {
+            session: session.to_string(),
+            reason: e.to_string(),
+        }
+    } else {
+        LinkError::Grpc(e)
+    }
 }
 
 // The gRPC variant is the larger; a link lives once per client, so the size
@@ -36,6 +72,10 @@ pub struct GrpcLink {
     client: PolicyClient,
     session: String,
     stream: Option<(ObservationSender, ChunkReceiver)>,
+    /// How the session was opened, to open a new one after a loss.
+    url: String,
+    api_key: Option<String>,
+    open: pb::OpenSessionRequest,
 }
 
 pub struct ZenohLink {
@@ -57,20 +97,36 @@ impl Link {
         let mut client = PolicyClient::connect(
             url,
             ConnectOptions {
-                api_key,
+                api_key: api_key.clone(),
                 ..ConnectOptions::default()
             },
         )
         .await?;
-        let s = client.open_session(open).await?;
+        let s = client.open_session(open.clone()).await?;
         Ok((
             Self::Grpc(GrpcLink {
                 client,
                 session: s.id,
                 stream: None,
+                url: url.to_string(),
+                api_key,
+                open,
             }),
             s.info,
         ))
+    }
+
+    /// After [`LinkError::SessionLost`]: connects again (through a balancer,
+    /// to whichever replica it picks) and opens a new session with the
+    /// same options: a new episode, no history. gRPC only; a Zenoh link
+    /// answers with the error it is given back.
+    pub async fn reopen(&mut self, lost: LinkError) -> Result<pb::PolicyInfo, LinkError> {
+        let Self::Grpc(g) = self else {
+            return Err(lost);
+        };
+        let (fresh, info) = Self::grpc(&g.url, g.api_key.clone(), g.open.clone()).await?;
+        *self = fresh;
+        Ok(info)
     }
 
     /// Joins a Zenoh network through `endpoint` (client mode, scouting off)
@@ -127,10 +183,11 @@ impl Link {
         match self {
             Self::Grpc(g) => {
                 if g.stream.is_none() {
-                    g.stream = Some(g.client.stream_session(&g.session).await?);
+                    let stream = g.client.stream_session(&g.session).await;
+                    g.stream = Some(stream.map_err(|e| grpc_error(&g.session, e))?);
                 }
                 let (tx, _) = g.stream.as_ref().ok_or(LinkError::Closed)?;
-                Ok(tx.send(obs).await?)
+                tx.send(obs).await.map_err(|e| grpc_error(&g.session, e))
             }
             Self::Zenoh(z) => {
                 let key = format!("{}/{}/obs", z.prefix, z.id);
@@ -154,7 +211,11 @@ impl Link {
             match self {
                 Self::Grpc(g) => {
                     let (_, rx) = g.stream.as_mut().ok_or(LinkError::Closed)?;
-                    rx.next().await?.ok_or(LinkError::Closed)
+                    match rx.next().await {
+                        Ok(Some(c)) => Ok(c),
+                        Ok(None) => Err(LinkError::Closed),
+                        Err(e) => Err(grpc_error(&g.session, e)),
+                    }
                 }
                 Self::Zenoh(z) => {
                     tokio::select! {
@@ -187,7 +248,7 @@ impl Link {
                     while let Ok(Some(_)) = rx.next().await {}
                 }
                 let id = g.session.clone();
-                Ok(g.client.reset(&id).await?)
+                g.client.reset(&id).await.map_err(|e| grpc_error(&id, e))
             }
             Self::Zenoh(z) => {
                 z.query("reset", Vec::new()).await?;

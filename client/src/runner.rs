@@ -104,6 +104,8 @@ pub struct RunReport {
     pub server_latency_ms: Percentiles,
     pub control_loop_hz: f64,
     pub wall_s: f64,
+    /// Sessions opened again after a loss (each restarts its episode).
+    pub reopens: usize,
     /// How the failed episodes missed (envs with a goal).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub misses: Option<MissSummary>,
@@ -195,93 +197,66 @@ pub fn frame_to_observation(frame: &Frame, step: u64, prompt: Option<String>) ->
     }
 }
 
+/// Times a new session may replace a lost one within one episode.
+const REOPENS_PER_EPISODE: usize = 2;
+
+/// What the episodes measured, summed over the run.
+#[derive(Default)]
+struct Tally {
+    latencies: Vec<f64>,
+    server_ms: Vec<f64>,
+    actions_received: usize,
+}
+
 /// Runs `opts.episodes` episodes; `on_episode` sees each result (progress).
+///
+/// An episode whose session is lost (its server, say one replica of a
+/// fleet, died or restarted) is run again from its start on a new
+/// session (`Link::reopen`), at most twice; `RunReport::reopens` counts
+/// them. What the lost attempt measured stays in the latency figures.
 pub async fn run_episodes(
     link: &mut Link,
     env: &mut dyn Environment,
     opts: &RunOptions,
     mut on_episode: impl FnMut(&EpisodeReport),
 ) -> Result<RunReport, RunError> {
-    // Static facts only: the instruction may change per seed (reach names a
-    // colour), so each episode reads it after its reset.
     let spec = env.spec();
     let started = Instant::now();
-    let (mut latencies, mut server_ms) = (Vec::new(), Vec::new());
-    let (mut steps_total, mut actions_received, mut chunks_total) = (0, 0, 0);
+    let mut tally = Tally::default();
+    let (mut steps_total, mut chunks_total, mut reopens) = (0, 0, 0);
     let mut per_episode = Vec::with_capacity(opts.episodes);
     let max_steps = opts.max_steps.unwrap_or(spec.max_steps).min(spec.max_steps);
     for i in 0..opts.episodes {
-        if i > 0 {
-            link.reset().await?;
-        }
         let seed = opts.seed + i as u64;
-        let mut frame = env.reset(seed);
-        let instruction = env.spec().instruction;
-        let mut queue = ActionQueue::new(spec.action_dim);
-        let mut due = 0u64;
-        let (mut success, mut chunks, mut steps) = (false, 0, 0);
-        let mut trace = opts.trace.then(Vec::new);
-        for t in 0..max_steps as u64 {
-            // The t = 0 prompt replaces the session's instruction for this episode.
-            let prompt = (t == 0).then(|| instruction.clone());
-            let sent = Instant::now();
-            link.send(frame_to_observation(&frame, t, prompt)).await?;
-            if t >= due {
-                // Chunks arrive in step order; the one for step t is due now.
-                loop {
-                    let c = link.next_chunk(opts.chunk_timeout).await?;
-                    if c.start_step > t {
-                        return Err(RunError::Protocol {
-                            step: t,
-                            message: format!("received a chunk for future step {}", c.start_step),
-                        });
-                    }
-                    queue.push(&c)?;
-                    actions_received += c.horizon as usize;
-                    chunks += 1;
-                    if let Some(tm) = &c.timing {
-                        server_ms.push(tm.total_ms);
-                    }
-                    if c.start_step == t {
-                        latencies.push(sent.elapsed().as_secs_f64() * 1e3);
-                        due = c.next_step.max(t + 1);
-                        break;
-                    }
+        // A new session needs no reset.
+        let mut fresh = i == 0;
+        let mut reopened = 0;
+        let report = loop {
+            let attempt = async {
+                if !fresh {
+                    link.reset().await?;
                 }
-                queue.prune(t);
+                run_episode(link, env, opts, seed, max_steps, &mut tally).await
+            };
+            match attempt.await {
+                Err(RunError::Link(e)) if e.is_session_lost() && reopened < REOPENS_PER_EPISODE => {
+                    link.reopen(e).await?;
+                    (reopened, fresh) = (reopened + 1, true);
+                }
+                r => break r?,
             }
-            let action = queue.action_at(t).ok_or_else(|| RunError::Protocol {
-                step: t,
-                message: "no chunk covers this step".into(),
-            })?;
-            if let Some(trace) = &mut trace {
-                trace.push(TraceStep {
-                    state: frame.state.clone(),
-                    action: action.to_vec(),
-                });
-            }
-            let out = env.step(action)?;
-            steps += 1;
-            frame = out.frame;
-            if out.done {
-                success = out.success;
-                break;
-            }
-            success = out.success;
-        }
-        steps_total += steps;
-        chunks_total += chunks;
-        let report = EpisodeReport {
-            seed,
-            steps,
-            success,
-            chunks,
-            final_gap: env.goal_gap(),
-            trace,
         };
+        reopens += reopened;
+        steps_total += report.steps;
+        chunks_total += report.chunks;
         on_episode(&report);
         per_episode.push(report);
     }
+    let Tally {
+        latencies,
+        server_ms,
+        actions_received,
+    } = tally;
     let successes = per_episode.iter().filter(|e| e.success).count();
     let wall = started.elapsed().as_secs_f64();
     Ok(RunReport {
@@ -297,8 +272,85 @@ pub async fn run_episodes(
         server_latency_ms: Percentiles::of(&server_ms),
         control_loop_hz: steps_total as f64 / wall.max(1e-9),
         wall_s: wall,
+        reopens,
         misses: MissSummary::of(&per_episode),
         per_episode,
+    })
+}
+
+/// One episode from `env.reset(seed)`, on the link's current session.
+async fn run_episode(
+    link: &mut Link,
+    env: &mut dyn Environment,
+    opts: &RunOptions,
+    seed: u64,
+    max_steps: usize,
+    tally: &mut Tally,
+) -> Result<EpisodeReport, RunError> {
+    // Static facts only: the instruction may change per seed (reach names a
+    // colour), so it is read after the reset.
+    let spec = env.spec();
+    let mut frame = env.reset(seed);
+    let instruction = env.spec().instruction;
+    let mut queue = ActionQueue::new(spec.action_dim);
+    let mut due = 0u64;
+    let (mut success, mut chunks, mut steps) = (false, 0, 0);
+    let mut trace = opts.trace.then(Vec::new);
+    for t in 0..max_steps as u64 {
+        // The t = 0 prompt replaces the session's instruction for this episode.
+        let prompt = (t == 0).then(|| instruction.clone());
+        let sent = Instant::now();
+        link.send(frame_to_observation(&frame, t, prompt)).await?;
+        if t >= due {
+            // Chunks arrive in step order; the one for step t is due now.
+            loop {
+                let c = link.next_chunk(opts.chunk_timeout).await?;
+                if c.start_step > t {
+                    return Err(RunError::Protocol {
+                        step: t,
+                        message: format!("received a chunk for future step {}", c.start_step),
+                    });
+                }
+                queue.push(&c)?;
+                tally.actions_received += c.horizon as usize;
+                chunks += 1;
+                if let Some(tm) = &c.timing {
+                    tally.server_ms.push(tm.total_ms);
+                }
+                if c.start_step == t {
+                    tally.latencies.push(sent.elapsed().as_secs_f64() * 1e3);
+                    due = c.next_step.max(t + 1);
+                    break;
+                }
+            }
+            queue.prune(t);
+        }
+        let action = queue.action_at(t).ok_or_else(|| RunError::Protocol {
+            step: t,
+            message: "no chunk covers this step".into(),
+        })?;
+        if let Some(trace) = &mut trace {
+            trace.push(TraceStep {
+                state: frame.state.clone(),
+                action: action.to_vec(),
+            });
+        }
+        let out = env.step(action)?;
+        steps += 1;
+        frame = out.frame;
+        if out.done {
+            success = out.success;
+            break;
+        }
+        success = out.success;
+    }
+    Ok(EpisodeReport {
+        seed,
+        steps,
+        success,
+        chunks,
+        final_gap: env.goal_gap(),
+        trace,
     })
 }
 
@@ -330,6 +382,9 @@ pub(crate) mod fake {
         delay: std::time::Duration,
         streams: Streams,
         sessions: Arc<AtomicUsize>,
+        /// Stream `.0` ends with NOT_FOUND at step `.1`, as a restarted
+        /// server would answer.
+        lose_at: Option<(usize, u64)>,
     }
 
     pub struct FakeServer {
@@ -348,6 +403,32 @@ pub(crate) mod fake {
             script: Script,
             delay: std::time::Duration,
         ) -> Self {
+            Self::start_with(info, script, delay, None).await
+        }
+
+        /// A server that loses the session of stream `stream` (counted
+        /// from 0, one per episode) at step `step`.
+        pub async fn start_losing(
+            info: pb::PolicyInfo,
+            script: Script,
+            stream: usize,
+            step: u64,
+        ) -> Self {
+            Self::start_with(
+                info,
+                script,
+                std::time::Duration::ZERO,
+                Some((stream, step)),
+            )
+            .await
+        }
+
+        async fn start_with(
+            info: pb::PolicyInfo,
+            script: Script,
+            delay: std::time::Duration,
+            lose_at: Option<(usize, u64)>,
+        ) -> Self {
             let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
             let url = format!("http://{}", listener.local_addr().unwrap());
             let streams = Streams::default();
@@ -357,6 +438,7 @@ pub(crate) mod fake {
                 delay,
                 streams: streams.clone(),
                 sessions: Arc::default(),
+                lose_at,
             };
             let task = tokio::spawn(async move {
                 let _ = tonic::transport::Server::builder()
@@ -436,7 +518,12 @@ pub(crate) mod fake {
                         let mut s = me.streams.lock().unwrap();
                         let seen = &mut s[index];
                         // A real server rejects gaps too; a client bug shows here.
-                        if obs.step != seen.len() as u64 {
+                        if me.lose_at == Some((index, obs.step)) {
+                            Some(Err(Status::not_found(format!(
+                                "session_id: no open session {:?}",
+                                obs.session_id
+                            ))))
+                        } else if obs.step != seen.len() as u64 {
                             Some(Err(Status::invalid_argument(format!(
                                 "step {} after {} observations",
                                 obs.step,
@@ -551,6 +638,45 @@ mod tests {
             assert_eq!(seen[0].prompt.as_ref(), Some(want), "episode {i}");
             assert!(seen[1..].iter().all(|o| o.prompt.is_none()), "episode {i}");
         }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_episode_whose_session_is_lost_runs_again_on_a_new_session() {
+        // Episode 2's stream (the third) is told NOT_FOUND at step 5.
+        let server = fake::FakeServer::start_losing(
+            fake::info(4, 4),
+            Arc::new(|_: &[pb::Observation]| vec![0.0; 8]),
+            2,
+            5,
+        )
+        .await;
+        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
+        let mut link = server.link(&env.spec().instruction).await;
+        let first = link.session_id().to_string();
+        let opts = RunOptions {
+            episodes: 3,
+            seed: 0,
+            max_steps: Some(9),
+            chunk_timeout: Duration::from_secs(10),
+            trace: false,
+        };
+        let report = run_episodes(&mut link, env.as_mut(), &opts, |_| {})
+            .await
+            .unwrap();
+        assert_eq!(report.reopens, 1);
+        assert_ne!(link.session_id(), first, "a new session after the loss");
+        assert_eq!(report.episodes, 3);
+        // Episode 2 ran again from step 0 on the new session's stream.
+        let streams = server.streams();
+        let lengths: Vec<usize> = streams.iter().map(Vec::len).collect();
+        assert_eq!(lengths.len(), 4, "{lengths:?}");
+        assert_eq!(lengths[2], 5, "the lost attempt: {lengths:?}");
+        // (Observations after the last due step may still be in flight.)
+        assert!(lengths[3] >= 7, "the episode again: {lengths:?}");
+        assert_eq!(report.per_episode[2].steps, 9);
+        assert_eq!(streams[3][0].step, 0);
+        assert_ne!(streams[3][0].session_id, streams[2][0].session_id);
+        link.close().await;
     }
 
     #[test]

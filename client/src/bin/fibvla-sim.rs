@@ -406,6 +406,12 @@ fn print_lockstep(report: &RunReport, json: bool) -> Result<()> {
             report.latency_ms.p99,
             report.control_loop_hz
         );
+        if report.reopens > 0 {
+            println!(
+                "  {} session(s) lost and opened again (each restarted its episode)",
+                report.reopens
+            );
+        }
         if let Some(m) = &report.misses {
             let median = m
                 .right_target_median_distance
