@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from make_fixtures import (  # noqa: E402
     CAMERAS,
     _gen,
+    make_rtc_cases,
     offline_tokenizer_stub,
     sha256_file,
     shrink_pi0,
@@ -496,6 +497,18 @@ def main():
                    for p in [tiny / "inputs.safetensors", tiny / "expected.safetensors", ckpt / "model.safetensors"]},
     }
     (tiny / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+    # Real-time chunking, after everything above (no effect on it): make_fixtures.py's six cases
+    # with PI05Policy (LeRobot's guided sampling shares euler_integrate with pi0).
+    rtc_tensors, rtc_cases = make_rtc_cases(policy, inputs, actions)
+    save_file(rtc_tensors, str(tiny / "rtc.safetensors"))
+    (tiny / "rtc.json").write_text(json.dumps({
+        "generator": "tests/reference/make_fixtures_pi05.py (make_fixtures.make_rtc_cases)",
+        "function": "PI05Policy.predict_action_chunk(batch, noise=inputs.noise, inference_delay=d, "
+                    "prev_chunk_left_over=caseN.prev_chunk_left_over, execution_horizon=E) with "
+                    "config.rtc_config = RTCConfig(schedule, max_guidance_weight, execution_horizon=E)",
+        "cases": rtc_cases,
+    }, indent=2) + "\n")
     print(json.dumps({"stats": meta["stats"], "checks": checks, "Np": meta["Np"],
                       "manifest_count": len(manifest), "seconds": round(time.time() - t0, 1)}, indent=2))
 

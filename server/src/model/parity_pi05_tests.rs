@@ -121,6 +121,18 @@ fn pi05_training_loss_matches_lerobot() {
     );
 }
 
+/// Real-time chunking on pi0.5: LeRobot's six guided cases
+/// (`tests/fixtures/pi05_tiny/rtc.json`), through the shared Euler loop.
+#[test]
+fn pi05_rtc_actions_match_lerobot() {
+    super::parity_tests::check_rtc(
+        &checkpoint(),
+        &inputs(),
+        &expected()["actions"],
+        &fixture_dir(),
+    );
+}
+
 /// Rows batched together give each row's single-request actions.
 #[test]
 fn pi05_batch_matches_single() {

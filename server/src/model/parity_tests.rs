@@ -269,16 +269,27 @@ fn full_size_manifest_matches_lerobot() {
 /// delay past the horizon (`tests/fixtures/pi0_tiny/rtc.json`).
 #[test]
 fn rtc_actions_match_lerobot() {
-    use super::rtc::{Leftover, PrefixSchedule, RtcParams};
     let r = run();
-    let rows = rows_from_batch(r.ckpt.model.spec(), &r.inputs, 0).unwrap();
-    let rtc = load("rtc.safetensors");
+    check_rtc(&r.ckpt, &r.inputs, &r.expected["actions"], &fixture_dir());
+}
+
+/// Checks every case of `dir/rtc.json` + `rtc.safetensors` (made by
+/// LeRobot's `predict_action_chunk` with an `RTCConfig`) against our guided
+/// sampling, and that each case differs from the plain `actions`.
+pub(super) fn check_rtc(
+    ckpt: &LoadedCheckpoint,
+    inputs: &HashMap<String, Tensor>,
+    plain: &Tensor,
+    dir: &std::path::Path,
+) {
+    use super::rtc::{Leftover, PrefixSchedule, RtcParams};
+    let rows = rows_from_batch(ckpt.model.spec(), inputs, 0).unwrap();
+    let rtc = candle_core::safetensors::load(dir.join("rtc.safetensors"), &Device::Cpu).unwrap();
     let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("rtc.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("rtc.json")).unwrap()).unwrap();
     let cases = meta["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 6);
-    let plain = &r.expected["actions"];
+    let action_dim = ckpt.model.spec().action_dim;
     for (i, case) in cases.iter().enumerate() {
         let schedule: PrefixSchedule = serde_json::from_value(case["schedule"].clone()).unwrap();
         let params = RtcParams {
@@ -304,12 +315,8 @@ fn rtc_actions_match_lerobot() {
             })
             .collect();
         let guides: Vec<Option<&Leftover>> = leftovers.iter().map(Some).collect();
-        let (actions, _) = r
-            .ckpt
-            .model
-            .sample_actions_rtc(&rows, &guides, None)
-            .unwrap();
-        let actions = actions.narrow(2, 0, 7).unwrap();
+        let (actions, _) = ckpt.model.sample_actions_rtc(&rows, &guides, None).unwrap();
+        let actions = actions.narrow(2, 0, action_dim).unwrap();
         let want = &rtc[&format!("case{i}.actions")];
         let d = max_abs_diff(&actions, want);
         assert!(d <= TOL, "rtc case {i} {case}: max |Δ actions| {d}");
