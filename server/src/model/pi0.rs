@@ -143,6 +143,10 @@ impl ModelSpec {
     }
 }
 
+/// Per-layer K/V of the prefix, of the state tokens (pi0; none for pi0.5),
+/// and the per-row valid prefix lengths.
+type CachedContext = (Vec<LayerKv>, Option<Vec<LayerKv>>, Vec<usize>);
+
 pub struct Pi0Model {
     spec: ModelSpec,
     vision: VisionTower,
@@ -474,7 +478,7 @@ impl Pi0Model {
         rows: &[PreparedRow],
         slot_tokens: &[Vec<Option<Tensor>>],
         trace: Option<&mut Trace>,
-    ) -> Result<(Vec<LayerKv>, Option<Vec<LayerKv>>, Vec<usize>)> {
+    ) -> Result<CachedContext> {
         let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
         if self.suffix_states() == 0 {
             return Ok((prefix_kv, None, lens));

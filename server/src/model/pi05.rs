@@ -25,7 +25,7 @@ pub fn state_bin(x: f32) -> i32 {
 
 /// LeRobot's task cleaning: trimmed, `_` and newlines as spaces.
 pub fn clean_task(task: &str) -> String {
-    task.trim().replace('_', " ").replace('\n', " ")
+    task.trim().replace(['_', '\n'], " ")
 }
 
 /// The full pi0.5 prompt for a task and a normalised state.
