@@ -629,7 +629,17 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError
 impl CheckpointConfig {
     /// Reads `config.json`, `dims.json` (if present) and `fibvla.json` (if present).
     pub fn load(dir: &Path) -> Result<Self, ConfigError> {
-        let pi0: Pi0Config = read_json(&dir.join(CONFIG_FILE))?;
+        let path = dir.join(CONFIG_FILE);
+        let raw: serde_json::Value = read_json(&path)?;
+        let mut pi0: Pi0Config =
+            serde_json::from_value(raw.clone()).map_err(|source| ConfigError::Parse {
+                path: path.display().to_string(),
+                source,
+            })?;
+        // The serde default is pi0's; an absent field takes the policy's own.
+        if raw.get("tokenizer_max_length").is_none() {
+            pi0.tokenizer_max_length = pi0.policy()?.default_max_tokens();
+        }
         pi0.validate()?;
         let dims_path = dir.join(DIMS_FILE);
         let (dims, custom_dims) = if dims_path.exists() {
@@ -729,6 +739,26 @@ mod tests {
         parse("pi05").validate().unwrap();
         let err = parse("smolvla").validate().unwrap_err().to_string();
         assert!(err.contains("\"smolvla\"") && err.contains("pi05"), "{err}");
+    }
+
+    #[test]
+    fn an_absent_tokenizer_length_is_the_policys_default() {
+        for (kind, want) in [("pi0", 48), ("pi05", 200)] {
+            let dir = tempfile::tempdir().unwrap();
+            std::fs::write(
+                dir.path().join(CONFIG_FILE),
+                format!(
+                    r#"{{"type":"{kind}","input_features":{{"observation.images.a":{{"type":"VISUAL","shape":[3,224,224]}}}}}}"#
+                ),
+            )
+            .unwrap();
+            let c = CheckpointConfig::load(dir.path()).unwrap();
+            assert_eq!(c.pi0.tokenizer_max_length, want, "{kind}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(CONFIG_FILE), r#"{"type":"act"}"#).unwrap();
+        let err = CheckpointConfig::load(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("\"act\""), "{err}");
     }
 
     #[test]
