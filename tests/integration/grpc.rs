@@ -672,3 +672,37 @@ async fn health_reflection_and_python_grpcio_peer() {
     assert!(!v["replica_header"].as_str().unwrap().is_empty(), "{v}");
     server.stop().await;
 }
+
+/// A LeRobot pi0.5 checkpoint served as a pi0 one is: `fibvla serve`
+/// reads `config.json`'s type; the state reaches the model in the prompt.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pi05_checkpoint_is_served_over_grpc() {
+    use fibvla::model::config::{HistoryConfig, Policy};
+    use fibvla::model::make::{make_checkpoint, MakeOptions, Preset};
+    let dir = fibvla_tests::scratch().join("pi05");
+    let mut opts = MakeOptions::new(Preset::Tiny, 5);
+    opts.policy = Policy::Pi05;
+    opts.history = HistoryConfig::preset("none").expect("preset");
+    opts.cameras = vec!["image".into(), "wrist_image".into()];
+    make_checkpoint(&opts, &dir).expect("a pi0.5 checkpoint");
+    let config = fibvla_tests::test_config(&dir);
+    let server = TestServer::start(config).await;
+    let mut c = client(&server.grpc_url).await;
+    let s = open(&mut c, "pick up the cup").await;
+    let mut a = obs_for(&s, 0);
+    let first = c.infer(a.clone()).await.expect("a pi0.5 chunk");
+    assert_eq!(
+        first.actions.len(),
+        (first.horizon * first.action_dim) as usize
+    );
+    assert!(first.actions.iter().all(|v| v.is_finite()));
+    // The same step again with another state: only the prompt carries it.
+    let s2 = open(&mut c, "pick up the cup").await;
+    a.session_id = s2.id.clone();
+    for v in &mut a.state {
+        *v += 0.5;
+    }
+    let other = c.infer(a).await.expect("a pi0.5 chunk");
+    assert_ne!(first.actions, other.actions);
+    server.stop().await;
+}

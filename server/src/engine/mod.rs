@@ -15,6 +15,8 @@ pub(crate) mod cache_tests;
 #[cfg(test)]
 mod listing_tests;
 #[cfg(test)]
+mod pi05_tests;
+#[cfg(test)]
 mod rtc_tests;
 
 pub use error::{EngineError, ErrorCode};

@@ -54,6 +54,12 @@ impl PromptTokenizer {
         self.inner.get_vocab_size(true)
     }
 
+    /// Whether the prompt carries the state (pi0.5): its tokens are then
+    /// made per request ([`Self::encode_pi05`]), not once per prompt.
+    pub fn holds_state(&self) -> bool {
+        self.policy == Policy::Pi05
+    }
+
     /// Token ids of a prompt, LeRobot's pi0 way. A pi0.5 tokenizer refuses:
     /// tokens without the state would give silently wrong actions.
     pub fn encode(&self, prompt: &str) -> Result<Vec<u32>, TextError> {

@@ -72,9 +72,35 @@ pub(super) fn tokenize(
         // No tokenizer shipped: the prompt cannot reach the model.
         return Ok(Vec::new());
     };
+    if tok.holds_state() {
+        // pi0.5: the tokens hold the state, so each request makes its own
+        // (`state_prompt_tokens`); the prompt is only checked here.
+        return Ok(Vec::new());
+    }
     let ids = tok
         .encode(prompt)
         .map_err(|e| EngineError::invalid(field, e.to_string()))?;
+    in_vocabulary(ctx, ids)
+}
+
+/// pi0.5's tokens for one request: the prompt with the request's
+/// normalised state discretised into it, as LeRobot's pi0.5 processor
+/// writes them. None for a checkpoint whose prompt does not hold the state.
+pub(super) fn state_prompt_tokens(
+    ctx: &SessionContext,
+    prompt: &str,
+    normalized_state: &[f32],
+) -> Result<Option<Vec<u32>>, EngineError> {
+    let Some(tok) = ctx.tokenizer.as_ref().filter(|t| t.holds_state()) else {
+        return Ok(None);
+    };
+    let ids = tok
+        .encode_pi05(prompt, normalized_state)
+        .map_err(|e| EngineError::invalid("prompt", e.to_string()))?;
+    in_vocabulary(ctx, ids).map(Some)
+}
+
+fn in_vocabulary(ctx: &SessionContext, ids: Vec<u32>) -> Result<Vec<u32>, EngineError> {
     if let Some(bad) = ids.iter().find(|&&i| i as usize >= ctx.vocab_size) {
         return Err(EngineError::Internal(format!(
             "the tokenizer produced id {bad}, outside the model's vocabulary of {}",
