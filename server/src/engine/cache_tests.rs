@@ -94,9 +94,15 @@ pub(crate) async fn open(e: &Engine) -> String {
 
 /// Runs the same episode on a cached and an uncached engine and compares.
 async fn check_invariant(history: &str) {
+    let dir = tiny_checkpoint(history, &["image", "wrist"]);
+    check_invariant_in(dir.path(), history, history != "none").await;
+}
+
+/// [`check_invariant`] on any checkpoint with cameras `image` and `wrist`
+/// and 8 state values; `history` labels the failures.
+pub(crate) async fn check_invariant_in(dir: &std::path::Path, history: &str, expect_reuse: bool) {
     let cams = ["image", "wrist"];
-    let dir = tiny_checkpoint(history, &cams);
-    let (cached, fresh) = (engine(dir.path(), true), engine(dir.path(), false));
+    let (cached, fresh) = (engine(dir, true), engine(dir, false));
     let (a, b) = (open(&cached).await, open(&fresh).await);
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let (mut chunks, mut reused) = (0, 0);
@@ -141,7 +147,7 @@ async fn check_invariant(history: &str) {
         }
     }
     assert!(chunks > 60, "{history}: only {chunks} chunks");
-    if history != "none" {
+    if expect_reuse {
         assert!(reused > 0, "{history}: the cached engine reused nothing");
     }
 }

@@ -13,10 +13,14 @@ use std::sync::Arc;
 const CAMERAS: [&str; 2] = ["image", "wrist"];
 
 fn pi05_checkpoint() -> tempfile::TempDir {
+    pi05_with_history(HistoryConfig::preset("none").unwrap())
+}
+
+fn pi05_with_history(history: HistoryConfig) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = MakeOptions::new(Preset::Tiny, 5);
     opts.policy = Policy::Pi05;
-    opts.history = HistoryConfig::preset("none").unwrap();
+    opts.history = history;
     opts.cameras = CAMERAS.iter().map(|c| c.to_string()).collect();
     opts.chunk = 10;
     make_checkpoint(&opts, dir.path()).unwrap();
@@ -106,4 +110,26 @@ async fn the_served_chunk_follows_the_state_through_the_prompt() {
     // pi0.5 has no state token: only the prompt carries the state.
     assert_ne!(a, chunk(0.5).await, "the state must reach the model");
     engine.shutdown();
+}
+
+/// FibVLA's hindsight image on pi0.5 (channel and slot fusion, Fibonacci
+/// offsets): the caches give the chunks recomputation gives, bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hindsight_image_on_pi05_is_cached_exactly() {
+    for preset in ["fibvla", "fibvla-slot"] {
+        let mut history = HistoryConfig::preset(preset).unwrap();
+        history.state_history = false;
+        let dir = pi05_with_history(history);
+        super::cache_tests::check_invariant_in(dir.path(), &format!("pi05 {preset}"), true).await;
+    }
+}
+
+#[test]
+fn state_history_on_pi05_is_refused_by_name() {
+    let mut opts = MakeOptions::new(Preset::Tiny, 5);
+    opts.policy = Policy::Pi05;
+    opts.history = HistoryConfig::preset("fibvla").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let e = make_checkpoint(&opts, dir.path()).unwrap_err().to_string();
+    assert!(e.contains("state history"), "{e}");
 }

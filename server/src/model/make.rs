@@ -261,9 +261,9 @@ pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError
 pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
     opts.dims.validate()?;
     opts.history.validate()?;
-    if opts.policy == Policy::Pi05 && !opts.history.is_plain_pi0() {
+    if opts.policy == Policy::Pi05 && opts.history.state_history {
         return Err(ModelError::Input(
-            "a pi05 checkpoint takes no FibVLA history (use --history none)".into(),
+            "a pi05 checkpoint takes the hindsight image but no state history yet (pi0.5 has no state token; use a history without state_history)".into(),
         ));
     }
     std::fs::create_dir_all(dir)
