@@ -3,7 +3,7 @@
 # thread count, interleaved round by round so machine drift hits both.
 # Prints one JSON object: per-round medians of both and their ratio.
 #
-#   scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
+#   [POLICY=pi0|pi05] scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
 #
 # Needs the reference virtualenv (tests/reference/setup.sh) and a built
 # `fibvla` (FIBVLA_BIN, default target/release/fibvla if present, else
@@ -19,9 +19,11 @@ if [ -z "$bin" ]; then
 fi
 py=.venv-ref/bin/python
 [ -x "$py" ] || { echo "bench-vs-lerobot: run tests/reference/setup.sh first" >&2; exit 1; }
-# Plain pi0 (LeRobot has no FibVLA history), LeRobot layout + dims.json.
-ckpt=target/bench-checkpoints/vs-lerobot-small-pi0
-[ -f "$ckpt/model.safetensors" ] || "$bin" make-checkpoint --preset small \
+# Plain pi0 or pi0.5 (POLICY=pi05; LeRobot has no FibVLA history), LeRobot
+# layout + dims.json.
+policy="${POLICY:-pi0}"
+ckpt=target/bench-checkpoints/vs-lerobot-small-$policy
+[ -f "$ckpt/model.safetensors" ] || "$bin" make-checkpoint --preset small --policy "$policy" \
   --cameras image,wrist_image --out "$ckpt" >/dev/null
 out="$(mktemp)"
 for r in $(seq "$rounds"); do
@@ -45,9 +47,12 @@ print(json.dumps({
     "fibvla_build": candle[1]["environment"]["build"],
     "torch": torch[1]["torch"], "lerobot": torch[1]["lerobot"],
     "checkpoint": candle[1]["checkpoint"],
+    "policy": torch[1].get("policy", "pi0"),
+    "lerobot_tokens": torch[1].get("tokens"),
     "candle_median_ms": statistics.median(p["candle_ms"] for p in per_round),
     "lerobot_median_ms": statistics.median(p["lerobot_ms"] for p in per_round),
     "ratio_candle_over_lerobot": statistics.median(p["ratio"] for p in per_round),
+    "ratio_range": [min(p["ratio"] for p in per_round), max(p["ratio"] for p in per_round)],
     "rounds": per_round,
 }, indent=1))
 PY

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Times LeRobot's own PI0Policy.predict_action_chunk on a LeRobot-layout checkpoint directory.
+"""Times LeRobot's own PI0Policy / PI05Policy.predict_action_chunk (config.json's type picks it)
+on a LeRobot-layout checkpoint directory.
 
     .venv-ref/bin/python tests/reference/bench_lerobot.py CKPT_DIR [--threads 2] [--iters 10] [--warmup 2]
 
@@ -78,7 +79,6 @@ def main():
     torch.set_num_threads(args.threads)
 
     from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
     ckpt = args.checkpoint
     dims_path = ckpt / "dims.json"
@@ -90,8 +90,16 @@ def main():
         config.device = "cpu"
         if args.dtype is not None:
             config.dtype = args.dtype
-        with shrink_pi0(dims):
-            policy = PI0Policy.from_pretrained(str(ckpt), config=config)
+        if config.type == "pi05":
+            from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy
+
+            module = "lerobot.policies.pi05.modeling_pi05"
+        else:
+            from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy
+
+            module = "lerobot.policies.pi0.modeling_pi0"
+        with shrink_pi0(dims, module):
+            policy = Policy.from_pretrained(str(ckpt), config=config)
     policy.eval()
     load_s = time.perf_counter() - t0
     vocab = int(dims["vocab_size"]) if dims is not None else 257152
@@ -126,6 +134,8 @@ def main():
         "load_s": round(load_s, 3),
         "actions_shape": list(out.shape),
         "checkpoint": str(ckpt),
+        "policy": config.type,
+        "tokens": int(policy.config.tokenizer_max_length),
     }
     print(json.dumps(result))
 

@@ -106,9 +106,15 @@ fn synthetic_row(ckpt: &LoadedCheckpoint, seed: u64) -> PreparedRow {
             .map(|v| if *v > 1.0 { 1.0 } else { 0.0 })
             .collect(),
     });
+    let task = "pick up the red block and put it in the bowl";
+    let state = vec![0.1; spec.state_dim];
+    // pi0.5's prompt holds the (normalised) state, as a served request's does.
     let tokens = ckpt.tokenizer.as_ref().and_then(|t| {
-        t.encode("pick up the red block and put it in the bowl")
-            .ok()
+        if t.holds_state() {
+            t.encode_pi05(task, &state).ok()
+        } else {
+            t.encode(task).ok()
+        }
     });
     PreparedRow {
         slots: (0..spec.slot_count())
@@ -118,7 +124,7 @@ fn synthetic_row(ckpt: &LoadedCheckpoint, seed: u64) -> PreparedRow {
             })
             .collect(),
         tokens: tokens.unwrap_or_else(|| vec![2, 5, 6, 7]),
-        states: vec![vec![0.1; spec.state_dim]; spec.state_tokens],
+        states: vec![state; spec.state_tokens],
         noise: fibvla::model::flow::gaussian(seed + 1, spec.chunk * spec.action_pad),
     }
 }
