@@ -79,6 +79,9 @@ def main():
     torch.set_num_threads(args.threads)
 
     from lerobot.configs import PreTrainedConfig
+    # Importing the policies registers their config types.
+    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     ckpt = args.checkpoint
     dims_path = ckpt / "dims.json"
@@ -91,15 +94,11 @@ def main():
         if args.dtype is not None:
             config.dtype = args.dtype
         if config.type == "pi05":
-            from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy
-
-            module = "lerobot.policies.pi05.modeling_pi05"
+            policy_class, module = PI05Policy, "lerobot.policies.pi05.modeling_pi05"
         else:
-            from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy
-
-            module = "lerobot.policies.pi0.modeling_pi0"
+            policy_class, module = PI0Policy, "lerobot.policies.pi0.modeling_pi0"
         with shrink_pi0(dims, module):
-            policy = Policy.from_pretrained(str(ckpt), config=config)
+            policy = policy_class.from_pretrained(str(ckpt), config=config)
     policy.eval()
     load_s = time.perf_counter() - t0
     vocab = int(dims["vocab_size"]) if dims is not None else 257152
