@@ -58,7 +58,7 @@ pub enum ConfigError {
         value: String,
         allowed: &'static str,
     },
-    #[error("model.device = {device:?}: {reason} (build with `--features cuda`)")]
+    #[error("model.device = {device:?}: {reason}")]
     Device { device: String, reason: String },
     #[error("{key} must not be empty")]
     Empty { key: &'static str },
@@ -137,7 +137,12 @@ impl ModelConfig {
         };
         candle_core::Device::new_cuda(ordinal).map_err(|e| ConfigError::Device {
             device: d.to_string(),
-            reason: e.to_string(),
+            // Only a CPU build needs telling how to get CUDA.
+            reason: if cfg!(feature = "cuda") {
+                e.to_string()
+            } else {
+                format!("{e} (build with `--features cuda`)")
+            },
         })
     }
 }
