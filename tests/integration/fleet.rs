@@ -32,9 +32,10 @@ const PACE: Duration = Duration::from_millis(15);
 const REPLICA_CONFIG: &str = "FIBVLA_FLEET_REPLICA_CONFIG";
 
 /// The child side: a replica serving until SIGTERM (then draining, as
-/// `fibvla serve` does) or SIGKILL. Does nothing when run by hand.
+/// `fibvla serve` does) or SIGKILL, when the fleet test starts this binary
+/// with `REPLICA_CONFIG` set. Without it (a plain test run) it returns at
+/// once, which is why it is a plain test and not an ignored one.
 #[test]
-#[ignore = "started as a child process by the fleet test"]
 fn replica_process() {
     let Some(path) = std::env::var_os(REPLICA_CONFIG) else {
         return;
@@ -105,12 +106,7 @@ impl Replica {
         std::fs::write(&path, toml).expect("write config");
         let log = std::fs::File::create(dir.join(format!("{name}.log"))).expect("log file");
         let child = Command::new(std::env::current_exe().expect("the test binary"))
-            .args([
-                "--exact",
-                "fleet::replica_process",
-                "--ignored",
-                "--nocapture",
-            ])
+            .args(["--exact", "fleet::replica_process", "--nocapture"])
             .env(REPLICA_CONFIG, &path)
             .stdout(log.try_clone().expect("log handle"))
             .stderr(log)
@@ -387,6 +383,16 @@ fn replica_of(o: &Opened) -> String {
         .expect("the reply names its replica")
 }
 
+fn assert_no_error(o: &Opened, ep: &Episode) {
+    assert!(
+        ep.error.is_none(),
+        "session {} on {}: {:?}",
+        o.k,
+        replica_of(o),
+        ep.error
+    );
+}
+
 fn per_replica(sessions: &[Opened]) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for o in sessions {
@@ -517,13 +523,7 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
     for (o, ep, again) in run.await.expect("the episodes") {
         if replica_of(&o) != victim {
             others_errors += usize::from(ep.error.is_some());
-            assert!(
-                ep.error.is_none(),
-                "session {} on {}: {:?}",
-                o.k,
-                replica_of(&o),
-                ep.error
-            );
+            assert_no_error(&o, &ep);
             assert_eq!(ep.chunks, expected[o.k]);
             continue;
         }
@@ -569,13 +569,7 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
     }
     let mut drain_lost_chunks = 0;
     for (o, ep, _) in run.await.expect("the episodes") {
-        assert!(
-            ep.error.is_none(),
-            "session {} on {}: {:?}",
-            o.k,
-            replica_of(&o),
-            ep.error
-        );
+        assert_no_error(&o, &ep);
         drain_lost_chunks += expected[o.k].len().saturating_sub(ep.chunks.len());
         assert_eq!(
             ep.chunks,

@@ -75,13 +75,7 @@ impl PromptTokenizer {
         } else {
             format!("{prompt}\n")
         };
-        let enc = self
-            .inner
-            .encode(text, true)
-            .map_err(|e| TextError::Encode(e.to_string()))?;
-        let mut ids = enc.get_ids().to_vec();
-        ids.truncate(self.max_len);
-        Ok(ids)
+        self.ids(text)
     }
 
     /// Token ids of pi0.5's prompt for a task and a normalised state
@@ -89,6 +83,11 @@ impl PromptTokenizer {
     /// with "Action: ").
     pub fn encode_pi05(&self, task: &str, normalized_state: &[f32]) -> Result<Vec<u32>, TextError> {
         let text = super::pi05::prompt(task, normalized_state);
+        self.ids(text)
+    }
+
+    /// BOS, the text's ids, truncated to `tokenizer_max_length`.
+    fn ids(&self, text: String) -> Result<Vec<u32>, TextError> {
         let enc = self
             .inner
             .encode(text, true)

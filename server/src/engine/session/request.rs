@@ -95,8 +95,10 @@ impl Session {
             states,
             action_origin,
         } = self.request_states(t, &offsets, ctx)?;
-        let tokens = match self.current_state_normalized(t, ctx) {
-            Some(state) => super::validate::state_prompt_tokens(ctx, &self.prompt, &state)?,
+        // The first state is the current one, normalised (pi0.5 takes no
+        // state history).
+        let tokens = match states.first() {
+            Some(state) => super::validate::state_prompt_tokens(ctx, &self.prompt, state)?,
             None => None,
         };
         self.stats.requests += 1;
@@ -313,18 +315,6 @@ impl Session {
         );
         self.last_hindsight[slot] = Some(h.clone());
         Ok(h)
-    }
-
-    /// The normalised state at step `t`, for a prompt that holds it
-    /// (pi0.5); None otherwise, without work.
-    fn current_state_normalized(&self, t: u64, ctx: &SessionContext) -> Option<Vec<f32>> {
-        if !ctx.tokenizer.as_ref().is_some_and(|tok| tok.holds_state()) {
-            return None;
-        }
-        let (_, s) = self.states.resolve_offset(t, 0)?;
-        let mut s = s.clone();
-        ctx.normalizer.state.normalize(&mut s);
-        Some(s)
     }
 
     /// The normalised states at the offsets (or the current one only), and
