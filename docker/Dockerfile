@@ -19,10 +19,10 @@ FROM chef AS build
 # time), reused until the recipe changes; a source edit rebuilds from the
 # COPY below.
 COPY --from=plan /src/recipe.json recipe.json
-RUN cargo chef cook --release --locked --recipe-path recipe.json -p fibvla -p fibvla-client
+RUN cargo chef cook --release --locked --recipe-path recipe.json -p fibvla -p fibvla-sim -p fibvla-client --features fibvla-client/synthetic
 COPY . .
 RUN cargo build --release --locked -p fibvla --bin fibvla \
- && cargo build --release --locked -p fibvla-client --bin fibvla-sim --bin fibvla-client \
+ && cargo build --release --locked -p fibvla-sim --bin fibvla-sim -p fibvla-client --bin fibvla-client --features fibvla-client/synthetic \
  && mkdir -p /out \
  && cp target/release/fibvla target/release/fibvla-sim target/release/fibvla-client /out/
 

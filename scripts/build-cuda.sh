@@ -142,7 +142,7 @@ say "CUDA_ROOT=$CUDA_ROOT CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP CARGO_TARGET_DIR=$C
 # the two share are built once (`-p fibvla-client` alone would resolve
 # them without candle's CUDA features and build them all a second time).
 PKGS=(-p fibvla --bin fibvla)
-if [[ "${FIBVLA_CUDA_CLIENT:-1}" == 1 ]]; then PKGS+=(-p fibvla-client --bin fibvla-client); fi
+if [[ "${FIBVLA_CUDA_CLIENT:-1}" == 1 ]]; then PKGS+=(-p fibvla-client --bin fibvla-client --features fibvla-client/synthetic); fi
 say "cargo build --release --locked ${PKGS[*]} --features fibvla/cuda"
 start=$(date +%s)
 cargo build --release --locked "${PKGS[@]}" --features fibvla/cuda

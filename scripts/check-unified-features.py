@@ -1,15 +1,27 @@
 #!/usr/bin/env python3
-"""Names every crate that `cargo build -p fibvla` and `cargo build -p
-fibvla-client` would build with different features (each such crate, and
-everything above it, is compiled twice). Exit 1 if there is one: add its
-features to unify/Cargo.toml."""
+"""Names every crate that two of the products' builds (`cargo build -p
+fibvla`, `-p fibvla-client`, the same with its `synthetic` feature as for
+its CLI, `-p fibvla-sim`, `-p fibvla-piper`) would build with different
+features (each such crate, and everything above it, is compiled twice).
+Exit 1 if there is one: add its features to unify/Cargo.toml. Only
+registry crates count: the workspace's own (fibvla-client with or without
+`synthetic`) are small and quick to build again."""
+import itertools
 import subprocess
 import sys
 
+BUILDS = {
+    "fibvla": ["-p", "fibvla"],
+    "fibvla-client": ["-p", "fibvla-client"],
+    "fibvla-client/synthetic": ["-p", "fibvla-client", "--features", "synthetic"],
+    "fibvla-sim": ["-p", "fibvla-sim"],
+    "fibvla-piper": ["-p", "fibvla-piper"],
+}
 
-def features(package):
+
+def features(args):
     out = subprocess.run(
-        ["cargo", "tree", "--locked", "-p", package, "-e", "normal,build",
+        ["cargo", "tree", "--locked", *args, "-e", "normal,build",
          "--prefix", "none", "-f", "{p}|{f}"],
         check=True, capture_output=True, text=True).stdout
     found = {}
@@ -18,15 +30,21 @@ def features(package):
             continue
         name, feats = line.split("|", 1)
         name = name.replace(" (proc-macro)", "")
+        if " (/" in name:
+            continue
         feats = feats.replace(" (*)", "")
         found.setdefault(name, set()).update(f for f in feats.split(",") if f)
     return found
 
 
-server, client = features("fibvla"), features("fibvla-client")
-differ = [(name, sorted(server[name] - client[name]), sorted(client[name] - server[name]))
-          for name in sorted(server.keys() & client.keys()) if server[name] != client[name]]
-for name, only_server, only_client in differ:
-    print(f"{name}: server only {only_server}, client only {only_client}")
-print(f"{len(server.keys() & client.keys())} shared crates, {len(differ)} with different features")
-sys.exit(1 if differ else 0)
+trees = {build: features(args) for build, args in BUILDS.items()}
+failed = False
+for a, b in itertools.combinations(BUILDS, 2):
+    shared = sorted(trees[a].keys() & trees[b].keys())
+    differ = [name for name in shared if trees[a][name] != trees[b][name]]
+    for name in differ:
+        print(f"{name}: {a} only {sorted(trees[a][name] - trees[b][name])}, "
+              f"{b} only {sorted(trees[b][name] - trees[a][name])}")
+    print(f"{a} and {b}: {len(shared)} shared crates, {len(differ)} with different features")
+    failed |= bool(differ)
+sys.exit(1 if failed else 0)

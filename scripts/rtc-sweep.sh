@@ -22,7 +22,7 @@ MODES="${MODES:-sync index weighted_average rtc}"
 JOBS="${JOBS:-3}"
 OUT="${OUT:-docs/rtc-sweep}"
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
+cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/release"
 mkdir -p "$OUT"
 

@@ -39,7 +39,7 @@ OUT="${OUT:-$root/target/shell-game-64}"
 DATA_ROOT="${DATA_ROOT:-$root/target}"
 FROM="${FROM:-}"
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
+cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/release"
 
 # record NAME NOISE PUSH HOLD: one stage's demonstrations (the same seeds

@@ -28,7 +28,7 @@ VARIANTS="${VARIANTS:-fibvla pi0 wo-cte wo-sampling}"
 OUT="${OUT:-$root/models/shell-game}"
 DATA_ROOT="${DATA_ROOT:-$root/target}"
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
+cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/release"
 
 # record NAME NOISE PUSH HOLD: one stage's demonstrations (same seeds as

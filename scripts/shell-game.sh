@@ -67,7 +67,7 @@ else
   OUT="${OUT:-$root/target/shell-game-$RUNG}"
 fi
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
+cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/release"
 
 if [ ! -f "$DATA/meta.json" ]; then

@@ -78,8 +78,8 @@ PY="$root/.venv-sims/bin/python"
 
 # The same package set as scripts/smoke-train.sh: another set unifies other
 # dependency features and rebuilds candle & co. (12 min on 2 cores).
-say "build: cargo build --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim"
-run cargo build --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim \
+say "build: cargo build --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim"
+run cargo build --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim \
   || fail "cargo build -p fibvla --bin fibvla"
 bin="$root/target/debug/fibvla"
 

@@ -7,7 +7,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-cargo build --locked -p fibvla --bin fibvla -p fibvla-client --bin fibvla-sim
+cargo build --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/debug"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT

@@ -6,14 +6,14 @@
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 
-use fibvla_client::piper::audit::AuditBus;
-use fibvla_client::piper::bridge::{check_policy, open_request};
-use fibvla_client::piper::bus::MemoryHub;
-use fibvla_client::piper::camera::{open_cameras, test_patterns, ImageEncoding};
-use fibvla_client::piper::command::Command;
-use fibvla_client::piper::sim::{SimClock, SimPiper};
-use fibvla_client::piper::{Arm, ArmGroup, Bridge, EndReason, GrpcLink, Pacing, PiperConfig};
 use fibvla_client::ConnectOptions;
+use fibvla_piper::audit::AuditBus;
+use fibvla_piper::bridge::{check_policy, open_request};
+use fibvla_piper::bus::MemoryHub;
+use fibvla_piper::camera::{open_cameras, test_patterns, ImageEncoding};
+use fibvla_piper::command::Command;
+use fibvla_piper::twin::{PiperTwin, TwinClock};
+use fibvla_piper::{Arm, ArmGroup, Bridge, EndReason, GrpcPolicyLink, Pacing, PiperConfig};
 use fibvla_tests::{checkpoint, repo_root, test_config, CkptSpec, TestServer};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -35,7 +35,7 @@ async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
         chunk: 50,
     };
     let server = TestServer::start(test_config(&checkpoint(&spec))).await;
-    let link = GrpcLink::open(
+    let link = GrpcPolicyLink::open(
         &server.grpc_url,
         ConnectOptions::default(),
         open_request(&cfg),
@@ -48,8 +48,8 @@ async fn bridge_drives_the_simulated_arm_through_a_served_episode() {
     // One simulated arm, its bus audited; simulated time only moves when the
     // loop sleeps, so waiting for the server never looks like silence.
     let hub = MemoryHub::new();
-    let sim = Arc::new(Mutex::new(SimPiper::new(hub.endpoint(), cfg.sim.clone())));
-    let clock = SimClock::new(vec![sim]);
+    let sim = Arc::new(Mutex::new(PiperTwin::new(hub.endpoint(), cfg.sim.clone())));
+    let clock = TwinClock::new(vec![sim]);
     let (bus, audit) = AuditBus::new(hub.endpoint(), &cfg.safety);
     let arm = Arm::new(bus, clock.clone(), &cfg.arms[0], &cfg.safety, &cfg.watchdog);
     let cameras = open_cameras(&cfg.cameras).expect("cameras");

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate client/src/piper/testdata/sdk_vectors.json from piper_sdk itself.
+"""Regenerate client/piper/src/testdata/sdk_vectors.json from piper_sdk itself.
 
 The Rust codec tests load that JSON, so every expectation in them comes from the
 vendor SDK, not from our own encoder. This script installs nothing; run it with a
@@ -217,7 +217,7 @@ def rx_getter(piper, can_id):
 
 
 # (id, data hex). The first ten are the hand-transcribed RX vectors of
-# client/src/piper/vectors.rs (`research_file_rx_vectors`).
+# client/piper/src/vectors.rs (`research_file_rx_vectors`).
 RX_CASES = [
     (0x2A1, "0100010000000201"),
     (0x2A2, "0000DEA8FFFFFB2E"),

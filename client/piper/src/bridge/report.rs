@@ -1,0 +1,113 @@
+//! What a run did: the loop's counters and the report made of them.
+
+use serde::Serialize;
+
+use crate::arm::ArmStats;
+use crate::safety::SafetyStats;
+use fibvla_client::stats::Percentiles;
+
+/// Why a run ended without an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndReason {
+    /// `max_steps` observation steps were executed.
+    Finished,
+    /// The stop flag was raised (Ctrl-C / SIGTERM).
+    Stopped,
+    /// No fresh action for `disable_after_ms`: the watchdog disabled the arms.
+    WatchdogDisabled,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ArmReport {
+    pub name: String,
+    pub commands_sent: u64,
+    pub holds_sent: u64,
+    pub frames_in: u64,
+    pub safety: SafetyReport,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SafetyReport {
+    pub accepted: u64,
+    pub nonfinite_held: u64,
+    pub clamped: u64,
+    pub rate_limited: u64,
+}
+
+impl ArmReport {
+    pub(super) fn new(name: &str, stats: ArmStats, safety: SafetyStats) -> Self {
+        Self {
+            name: name.to_string(),
+            commands_sent: stats.commands_sent,
+            holds_sent: stats.holds_sent,
+            frames_in: stats.frames_in,
+            safety: SafetyReport {
+                accepted: safety.accepted,
+                nonfinite_held: safety.nonfinite_held,
+                clamped: safety.clamped,
+                rate_limited: safety.rate_limited,
+            },
+        }
+    }
+}
+
+/// What a run did; also available after an error.
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeReport {
+    pub end: Option<EndReason>,
+    /// Observation steps reached (the last executed step + 1), summed over episodes.
+    pub steps: u64,
+    /// Sessions run: 1 + successful reconnections.
+    pub episodes: u64,
+    pub reconnects: u64,
+    /// Control cycles spent holding while reconnecting.
+    pub reconnect_ticks: u64,
+    /// Control cycles whose action was older than `max_chunk_age_ms`: held instead.
+    pub stale_ticks: u64,
+    pub observations_sent: u64,
+    /// Observations the transport had no room for.
+    pub observations_dropped: u64,
+    /// Steps the loop fell behind and skipped.
+    pub steps_skipped: u64,
+    pub chunks_received: u64,
+    /// Chunks the action queue refused (non-finite, wrong shape): never executed.
+    pub chunks_rejected: u64,
+    /// Chunks that arrived after their start step (joined mid-chunk).
+    pub chunks_late: u64,
+    /// Control cycles; with a chunk action; in watchdog hold.
+    pub ticks: u64,
+    pub action_ticks: u64,
+    pub hold_ticks: u64,
+    /// Cycles that started more than one period late.
+    pub overruns: u64,
+    /// Wall time from the first observation to the first chunk.
+    pub first_chunk_ms: Option<f64>,
+    /// Wall time from an observation to its chunk.
+    pub latency_ms: Percentiles,
+    /// Clock time from enabling to the end of the shutdown.
+    pub duration_s: f64,
+    pub arms: Vec<ArmReport>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+/// The loop's tallies, from which [`BridgeReport`] is made.
+pub(super) struct Counters {
+    /// Steps of the episodes before the current one.
+    pub(super) prior_steps: u64,
+    pub(super) steps: u64,
+    pub(super) episodes: u64,
+    pub(super) reconnects: u64,
+    pub(super) reconnect_ticks: u64,
+    pub(super) stale_ticks: u64,
+    pub(super) observations_sent: u64,
+    pub(super) observations_dropped: u64,
+    pub(super) steps_skipped: u64,
+    pub(super) chunks_received: u64,
+    pub(super) chunks_rejected: u64,
+    pub(super) chunks_late: u64,
+    pub(super) ticks: u64,
+    pub(super) action_ticks: u64,
+    pub(super) hold_ticks: u64,
+    pub(super) overruns: u64,
+}
