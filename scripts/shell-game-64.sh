@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The 64 px line of models/shell-game/README.md, for any variant: the
 # default model's recipe (`fibvla-64` → `fibvla-64-curriculum` →
-# `fibvla-64-finetune`), the same for every variant so the controls can run
-# it at equal budget.
+# `fibvla-64-finetune` → `fibvla-64-refine`), the same for every variant so
+# the controls can run it at equal budget.
 #
 #   1. from scratch at 64 px on DART 0.03 + pushes: 13 000 steps, the last
 #      2 000 decaying                                     → <v>-64
@@ -13,17 +13,21 @@
 #      without DART at 2e-4: 4 000 steps, warm-up 200, the last 2 500
 #      decaying, episode steps 4–26 (decision and approach) drawn 3×
 #                                                         → <v>-64-finetune
+#   4. the same fine-tune again, from step 3's result, on 4 000 new
+#      episodes of pushes without DART (seeds 100 000 on: new layouts)
+#                                                         → <v>-64-refine
 #
 # then gates each result with the probe and evaluates it closed loop on
 # unseen seeds. Steps 1–2 save their state every 500 steps and running the
-# script again continues them; step 3 restarts unless its output exists.
+# script again continues them; steps 3–4 restart unless their output exists
+# (step 4's replay of 4 000 episodes holds ~16 GB).
 # Each result is served deterministically (SERVE_NOISE=0, the starting-noise
-# scale). About 2.5 h of quiet 2-core CPU per variant.
+# scale). About 3 h of quiet 2-core CPU per variant.
 #
 #   scripts/shell-game-64.sh                      # fibvla
 #   VARIANTS="pi0 wo-cte wo-sampling" OUT=target/sg64 scripts/shell-game-64.sh
 #   FROM=models/shell-game/fibvla-64-curriculum scripts/shell-game-64.sh
-#                                                 # only step 3, from a committed checkpoint
+#                                                 # only steps 3–4, from a committed checkpoint
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -55,6 +59,13 @@ record() {
 }
 push=$(record push 0.03 0.05 0)
 pushclean=$(record pushclean 0 0.05 0)
+# Step 4's episodes: 4× as many, from seeds no other stage, the validation
+# (2 000 000 on) nor the evaluation (EVAL_SEED) uses.
+wide="$DATA_ROOT/shell-game-curriculum-pushclean-s100000-e4000"
+if [ ! -f "$wide/meta.json" ]; then
+  "$bin/fibvla-sim" record --env shell-game --episodes 4000 --seed 100000 --noise-std 0 \
+    --push-prob 0.05 --push-std 0.25 --push-steps 2 --out "$wide" --overwrite >&2
+fi
 
 preset() {
   case "$1" in
@@ -107,5 +118,13 @@ for v in $VARIANTS; do
       --decay-steps 2500 --warmup 200 --batch 32 --lr 2e-4 --ema 0.999 --seed $((SEED + 1)) \
       --checkpoint-every 500 --oversample 4:26:3
     judge "$tuned"
+  fi
+  refined="$OUT/$v-64-refine"
+  if [ ! -f "$refined/eval.json" ]; then
+    rm -rf "$refined"
+    "$bin/fibvla" train --init "$tuned" --data "$wide" --out "$refined" --steps 4000 \
+      --decay-steps 2500 --warmup 200 --batch 32 --lr 2e-4 --ema 0.999 --seed $((SEED + 2)) \
+      --checkpoint-every 500 --oversample 4:26:3
+    judge "$refined"
   fi
 done

@@ -1,5 +1,5 @@
 //! The model shipped inside the binary: FibVLA trained on the shell-game
-//! memory task (`models/shell-game/fibvla-64-finetune`, see its README), so that
+//! memory task (`models/shell-game/fibvla-64-refine`, see its README), so that
 //! `fibvla serve` with no flags serves a policy that does something visible
 //! and `fibvla-sim run` plays against it. Written once to the cache
 //! directory (the loader reads a directory, as for any checkpoint).
@@ -20,7 +20,7 @@ pub const NAME: &str = "shell-game-fibvla";
 
 macro_rules! shipped {
     ($($file:literal),* $(,)?) => {
-        &[$(($file, include_bytes!(concat!("../../models/shell-game/fibvla-64-finetune/", $file)) as &[u8])),*]
+        &[$(($file, include_bytes!(concat!("../../models/shell-game/fibvla-64-refine/", $file)) as &[u8])),*]
     };
 }
 
