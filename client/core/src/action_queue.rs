@@ -12,19 +12,36 @@ use fibvla_proto::v1::ActionChunk;
 use std::collections::VecDeque;
 use thiserror::Error;
 
+/// Why [`ActionQueue::push`] refused a chunk; a refused chunk leaves the
+/// queue as it was.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum QueueError {
+    /// The chunk's `actions` do not hold `horizon × action_dim` values.
     #[error("chunk at step {step} has {got} values, expected horizon {horizon} x action_dim {action_dim}")]
     BadLength {
+        /// The chunk's start step.
         step: u64,
+        /// How many values its `actions` hold.
         got: usize,
+        /// Its horizon (actions, one per control step).
         horizon: u32,
+        /// Its action dimension (values per action).
         action_dim: u32,
     },
+    /// The chunk's action dimension is not the one the queue was made for.
     #[error("chunk action_dim {got} differs from the queue's {expected}")]
-    ActionDim { got: u32, expected: usize },
+    ActionDim {
+        /// The chunk's `action_dim`.
+        got: u32,
+        /// The queue's, as given to [`ActionQueue::new`].
+        expected: usize,
+    },
+    /// The chunk holds a NaN or an infinite value.
     #[error("chunk at step {step} contains a non-finite action value")]
-    NonFinite { step: u64 },
+    NonFinite {
+        /// The chunk's start step.
+        step: u64,
+    },
 }
 
 /// How a new chunk's actions join those already queued for the same steps.
@@ -60,6 +77,7 @@ impl Merge {
 }
 
 impl Merge {
+    /// Every merge, in the order `from_str`'s error lists their names.
     pub const ALL: [Merge; 6] = [
         Merge::Index,
         Merge::Rtc,
@@ -99,6 +117,9 @@ struct Held {
     actions: Vec<f32>,
 }
 
+/// The chunks received in an episode, ordered by start step and held until
+/// [`ActionQueue::prune`] drops them; gives the action for each control
+/// step ([`ActionQueue::action_at`]).
 #[derive(Debug, Clone)]
 pub struct ActionQueue {
     action_dim: usize,
@@ -107,10 +128,14 @@ pub struct ActionQueue {
 }
 
 impl ActionQueue {
+    /// An empty queue for actions of `action_dim` values, merging by
+    /// [`Merge::Index`].
     pub fn new(action_dim: usize) -> Self {
         Self::with_merge(action_dim, Merge::Index)
     }
 
+    /// An empty queue for actions of `action_dim` values, merging new
+    /// chunks by `merge`.
     pub fn with_merge(action_dim: usize, merge: Merge) -> Self {
         Self {
             action_dim,
@@ -119,6 +144,7 @@ impl ActionQueue {
         }
     }
 
+    /// How this queue merges a new chunk with the actions queued.
     pub fn merge(&self) -> Merge {
         self.merge
     }
@@ -237,14 +263,18 @@ impl ActionQueue {
         s - step
     }
 
+    /// How many chunks are held (not actions or steps).
     pub fn len(&self) -> usize {
         self.chunks.len()
     }
 
+    /// Whether no chunk is held: [`ActionQueue::action_at`] is `None` for
+    /// every step.
     pub fn is_empty(&self) -> bool {
         self.chunks.is_empty()
     }
 
+    /// Drops every chunk, e.g. for a new episode.
     pub fn clear(&mut self) {
         self.chunks.clear();
     }

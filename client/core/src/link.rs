@@ -8,18 +8,38 @@ use prost::Message;
 use std::time::Duration;
 use thiserror::Error;
 
+/// Why a [`Link`] call failed. [`LinkError::SessionLost`] asks for a new
+/// session ([`Link::reopen`]); the others are reported as they are.
 #[derive(Debug, Error)]
 pub enum LinkError {
+    /// A gRPC failure not taken for a lost session: connecting, a bad URL
+    /// or API key, a refused open, or a status such as INVALID_ARGUMENT.
     #[error(transparent)]
     Grpc(#[from] ClientError),
+    /// A Zenoh failure (configuring, opening, declaring, publishing,
+    /// querying or receiving), with Zenoh's message.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The server answered with an error (over Zenoh), or every replica of
+    /// a fleet is full (`resource_exhausted`).
     #[error("server error {code}: {message}")]
-    Server { code: String, message: String },
+    Server {
+        /// The error's code: `invalid_argument`, `not_found`,
+        /// `resource_exhausted`, `failed_precondition`, `unavailable`,
+        /// `internal`, or `unknown` for a reply that did not decode.
+        code: String,
+        /// What went wrong, in words.
+        message: String,
+    },
+    /// No chunk came within [`Link::next_chunk`]'s timeout (held here).
     #[error("no chunk within {0:?}")]
     Timeout(Duration),
+    /// A message from the server that is not valid protobuf, with the
+    /// decoder's error.
     #[error("malformed message from the server: {0}")]
     Decode(String),
+    /// The gRPC chunk stream ended, or [`Link::next_chunk`] was called
+    /// before any [`Link::send`] opened it.
     #[error("the server closed the stream")]
     Closed,
     /// A Zenoh query that no server answered.
@@ -29,7 +49,12 @@ pub enum LinkError {
     /// replica that crashed or restarted, a session that expired): open a
     /// new one.
     #[error("session {session} is lost: {reason} (its server stopped, restarted or dropped it; open a new session)")]
-    SessionLost { session: String, reason: String },
+    SessionLost {
+        /// The lost session's id.
+        session: String,
+        /// What showed it lost (the gRPC error, the withdrawn token, …).
+        reason: String,
+    },
 }
 
 impl LinkError {
@@ -63,14 +88,20 @@ fn grpc_error(session: &str, e: ClientError) -> LinkError {
     }
 }
 
+/// One open session with a server, over either transport; opened by
+/// [`Link::grpc`] or [`Link::zenoh`].
 // The gRPC variant is the larger; a link lives once per client, so the size
 // difference costs nothing worth a box.
 #[allow(clippy::large_enum_variant)]
 pub enum Link {
+    /// Over gRPC.
     Grpc(GrpcLink),
+    /// Over Zenoh.
     Zenoh(ZenohLink),
 }
 
+/// A session over gRPC: the client, the session's id and, once the first
+/// observation is sent, its stream.
 pub struct GrpcLink {
     client: PolicyClient,
     session: String,
@@ -84,6 +115,8 @@ pub struct GrpcLink {
 
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
+/// A session over Zenoh: the Zenoh session, the key prefix, the session's
+/// id and subscribers to its chunks and errors.
 pub struct ZenohLink {
     session: zenoh::Session,
     prefix: String,
@@ -201,6 +234,8 @@ impl Link {
         Ok((Self::Zenoh(link), info))
     }
 
+    /// The session's id: the server's over gRPC, the client's own
+    /// (`sim-` and 16 hex digits) over Zenoh.
     pub fn session_id(&self) -> &str {
         match self {
             Self::Grpc(g) => &g.session,
@@ -278,6 +313,8 @@ impl Link {
         }
     }
 
+    /// Closes the session on the server, best effort: a failure (the
+    /// server gone already) is ignored.
     pub async fn close(mut self) {
         match &mut self {
             Self::Grpc(g) => {

@@ -11,18 +11,33 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Request, Status};
 
+/// Why a [`PolicyClient`] call failed.
 #[derive(Debug, Error)]
 pub enum ClientError {
+    /// Every connection attempt of [`PolicyClient::connect`] failed.
     #[error("cannot connect to {url} after {attempts} attempts: {reason}")]
     Connect {
+        /// The server URL.
         url: String,
+        /// How many attempts were made.
         attempts: u32,
+        /// The last attempt's error.
         reason: String,
     },
+    /// A server URL that does not parse (held here), or an API key that
+    /// is not valid ASCII (then a message saying so).
     #[error("invalid server URL {0:?}")]
     Url(String),
+    /// The server answered with a gRPC error status.
     #[error("server answered {code:?}: {message}")]
-    Status { code: tonic::Code, message: String },
+    Status {
+        /// The status code.
+        code: tonic::Code,
+        /// The server's message.
+        message: String,
+    },
+    /// The observation stream has ended: [`ObservationSender::send`] has
+    /// no stream left to send on.
     #[error("the stream to the server closed")]
     Closed,
 }
@@ -46,13 +61,19 @@ impl ClientError {
     }
 }
 
+/// How [`PolicyClient::connect`] connects. The default: no API key, 20
+/// attempts from a 100 ms delay, messages up to 64 MiB.
 #[derive(Debug, Clone)]
 pub struct ConnectOptions {
+    /// The server's API key, sent with every request as `authorization:
+    /// Bearer <key>`; `None` (the default) sends none.
     pub api_key: Option<String>,
     /// Connection attempts before giving up (at least 1).
     pub attempts: u32,
     /// Delay before the first retry; doubles up to 2 s.
     pub retry_delay: Duration,
+    /// The largest gRPC message sent or received, in bytes; 64 MiB by
+    /// default (tonic's own limit on a received message is 4 MiB).
     pub max_message_bytes: usize,
 }
 
@@ -67,6 +88,8 @@ impl Default for ConnectOptions {
     }
 }
 
+/// The interceptor that adds the API key (`authorization: Bearer <key>`)
+/// to every request; `None` adds nothing.
 #[derive(Clone)]
 pub struct ApiKey(Option<MetadataValue<tonic::metadata::Ascii>>);
 
@@ -92,7 +115,10 @@ const OPEN_RETRY_DELAY: Duration = Duration::from_millis(100);
 /// An open session.
 #[derive(Debug, Clone)]
 pub struct Session {
+    /// The session's id, as the server assigned it.
     pub id: String,
+    /// The policy serving it, as the server describes it (the default
+    /// when the reply carries none).
     pub info: pb::PolicyInfo,
     /// The replica that opened it (`x-fibvla-replica`), when the server
     /// names itself.
@@ -105,6 +131,9 @@ pub struct ObservationSender {
 }
 
 impl ObservationSender {
+    /// Sends one observation, waiting while the stream's buffer (64
+    /// observations) is full; [`ClientError::Closed`] once the stream has
+    /// ended.
     pub async fn send(&self, obs: pb::Observation) -> Result<(), ClientError> {
         self.tx.send(obs).await.map_err(|_| ClientError::Closed)
     }
@@ -165,6 +194,7 @@ impl PolicyClient {
         })
     }
 
+    /// The policy the server serves (`GetInfo`), without opening a session.
     pub async fn info(&mut self) -> Result<pb::PolicyInfo, ClientError> {
         Ok(self.raw.get_info(pb::GetInfoRequest {}).await?.into_inner())
     }
@@ -201,6 +231,8 @@ impl PolicyClient {
         })
     }
 
+    /// One chunk for one observation (unary `Infer`), for the session its
+    /// `session_id` names.
     pub async fn infer(&mut self, obs: pb::Observation) -> Result<pb::ActionChunk, ClientError> {
         let session = obs.session_id.clone();
         Ok(self
@@ -210,6 +242,7 @@ impl PolicyClient {
             .into_inner())
     }
 
+    /// Clears session `session_id`'s history on the server: a new episode.
     pub async fn reset(&mut self, session_id: &str) -> Result<(), ClientError> {
         let req = pb::ResetSessionRequest {
             session_id: session_id.to_string(),
@@ -218,6 +251,7 @@ impl PolicyClient {
         Ok(())
     }
 
+    /// Closes session `session_id` on the server.
     pub async fn close(&mut self, session_id: &str) -> Result<(), ClientError> {
         let req = pb::CloseSessionRequest {
             session_id: session_id.to_string(),

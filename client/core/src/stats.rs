@@ -3,16 +3,22 @@
 
 use serde::Serialize;
 
-/// Nearest-rank percentiles of a sample; all zero when it is empty.
+/// Nearest-rank percentiles of a sample; all zero when it is empty. Each
+/// value is one of the samples, in their unit (ms, s, steps, …).
 #[derive(Debug, Clone, Serialize)]
 pub struct Percentiles {
+    /// The 50th percentile (the median).
     pub p50: f64,
+    /// The 90th percentile.
     pub p90: f64,
+    /// The 99th percentile.
     pub p99: f64,
+    /// The largest sample.
     pub max: f64,
 }
 
 impl Percentiles {
+    /// The percentiles of `samples`, taken in any order.
     pub fn of(samples: &[f64]) -> Self {
         let mut s = samples.to_vec();
         s.sort_by(|a, b| a.total_cmp(b));

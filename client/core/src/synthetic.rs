@@ -4,10 +4,14 @@
 use fibvla_proto::v1 as pb;
 use std::io::Cursor;
 
+/// How [`image()`] puts a frame into a protobuf image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Encoding {
+    /// JPEG (lossy).
     Jpeg,
+    /// PNG (lossless).
     Png,
+    /// Uncompressed RGB, 8 bits per channel, row-major (`raw_rgb`).
     Raw,
 }
 
