@@ -11,13 +11,16 @@ use serde::{Deserialize, Serialize};
 
 use super::geom::{Rect, Vec2};
 
+/// Geometry and speed limit of the 2-link planar arm (workspace units).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanarArmConfig {
     /// Shoulder position, below the workspace so a folded arm stays clear
     /// of the objects the camera must see.
     pub base: Vec2,
+    /// Length of the upper link (shoulder to elbow), in workspace units.
     pub link1: f32,
+    /// Length of the forearm (elbow to end-effector), in workspace units.
     pub link2: f32,
     /// Most end-effector travel per control step (workspace units).
     pub max_speed: f32,
@@ -44,6 +47,8 @@ impl Default for PlanarArmConfig {
 const REACH_MARGIN: f32 = 0.999;
 
 impl PlanarArmConfig {
+    /// Checks that the links and `max_speed` are finite and positive, the base
+    /// finite and the workspace a valid rectangle.
     pub fn validate(&self) -> Result<(), String> {
         let finite = [self.link1, self.link2, self.max_speed]
             .iter()
@@ -140,11 +145,14 @@ impl PlanarArmConfig {
 /// The arm's state: end-effector position (authoritative) and joints.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlanarArm {
+    /// End-effector position, in workspace units; always reachable.
     pub ee: Vec2,
+    /// Joint angles `[shoulder, elbow]` in radians, the IK of `ee`.
     pub joints: [f32; 2],
 }
 
 impl PlanarArm {
+    /// The arm with its end-effector at `p`, clipped into reach and workspace.
     pub fn at(cfg: &PlanarArmConfig, p: Vec2) -> Self {
         let ee = cfg.clip(p);
         Self {
@@ -153,10 +161,13 @@ impl PlanarArm {
         }
     }
 
+    /// Moves one control step toward `target`: at most `max_speed` along a
+    /// straight line (see [`PlanarArmConfig::step_point`]).
     pub fn step_toward(&mut self, cfg: &PlanarArmConfig, target: Vec2) {
         *self = Self::at(cfg, cfg.step_point(self.ee, target));
     }
 
+    /// The elbow's position, by forward kinematics of the joints.
     pub fn elbow(&self, cfg: &PlanarArmConfig) -> Vec2 {
         cfg.fk(self.joints).0
     }

@@ -36,6 +36,7 @@ pub enum Execution {
 }
 
 impl Execution {
+    /// The mode as reports name it: `sync`, or `async+` and the merge's name.
     pub fn name(self) -> String {
         match self {
             Self::Sync => "sync".into(),
@@ -44,10 +45,12 @@ impl Execution {
     }
 }
 
+/// The virtual clock of [`run_clocked`].
 #[derive(Debug, Clone, Copy)]
 pub struct ClockOptions {
     /// The control rate of the virtual clock.
     pub hz: f64,
+    /// Synchronous or asynchronous execution.
     pub execution: Execution,
 }
 
@@ -55,12 +58,16 @@ pub struct ClockOptions {
 /// the next, a chunk to a hold or back).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct BoundaryStats {
+    /// Number of source changes measured.
     pub boundaries: usize,
-    /// ‖a_t − a_{t−1}‖.
+    /// Mean of ‖a_t − a_{t−1}‖ over the boundaries.
     pub delta_mean: f64,
+    /// 99th percentile of `‖a_t − a_{t−1}‖`.
     pub delta_p99: f64,
-    /// ‖a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}‖, per step³.
+    /// Mean jerk ‖a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}‖ (per step³) over the
+    /// boundaries with three earlier actions.
     pub jerk_mean: f64,
+    /// 99th percentile of the jerk.
     pub jerk_p99: f64,
 }
 
@@ -80,22 +87,28 @@ impl BoundaryStats {
 /// One world step of a traced episode.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ClockedStep {
+    /// The executed action.
     pub action: Vec<f32>,
     /// The start step of the chunk the action came from; `None`: a hold.
     pub source: Option<u64>,
 }
 
+/// The outcome of one episode on the virtual clock.
 #[derive(Debug, Clone, Serialize)]
 pub struct ClockedEpisode {
+    /// The seed the environment was reset with.
     pub seed: u64,
     /// World steps.
     pub steps: usize,
+    /// The environment's verdict at the last world step.
     pub success: bool,
+    /// Chunks received during the episode.
     pub chunks: usize,
     /// World steps the arm held for want of an action.
     pub paused_steps: usize,
     /// Due requests the server replaced by newer ones (asynchronous).
     pub superseded: usize,
+    /// Where the episode ended against its goal (envs that have one).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub final_gap: Option<GoalGap>,
     /// With `RunOptions::trace`: what ran at every world step.
@@ -103,30 +116,46 @@ pub struct ClockedEpisode {
     pub trace: Option<Vec<ClockedStep>>,
 }
 
+/// The outcome of a run on the virtual clock (`fibvla-sim run` with a sync or
+/// async execution mode).
 #[derive(Debug, Clone, Serialize)]
 pub struct ClockedReport {
+    /// The environment's name.
     pub env: String,
+    /// [`Execution::name`] of the mode run.
     pub execution: String,
+    /// The virtual clock's control rate, in Hz.
     pub hz: f64,
+    /// Episodes run.
     pub episodes: usize,
+    /// Episodes that ended in success.
     pub successes: usize,
+    /// `successes / episodes` (0 for no episodes).
     pub success_rate: f64,
+    /// Wilson score 95 % interval of the success rate.
     pub success_ci95: [f64; 2],
     /// Seconds of world time to the end of each successful episode.
     pub time_to_success_s: Option<Percentiles>,
+    /// Mean paused (holding) world steps per episode.
     pub paused_steps_per_episode: f64,
     /// Paused steps over all world steps.
     pub paused_fraction: f64,
+    /// Smoothness where the executed action changes source.
     pub boundary: BoundaryStats,
     /// Observation sent → chunk received, ms.
     pub latency_ms: Percentiles,
     /// The same in control steps, rounded up: the delay d.
     pub delay_steps: Percentiles,
+    /// Chunks received over all episodes.
     pub chunks: usize,
+    /// Requests the server replaced by newer ones, over all episodes.
     pub superseded: usize,
+    /// Real (wall-clock) duration of the run, in seconds.
     pub wall_s: f64,
+    /// How the failed episodes missed (envs with a goal).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub misses: Option<MissSummary>,
+    /// Each episode's report, in seed order.
     pub per_episode: Vec<ClockedEpisode>,
 }
 
@@ -212,6 +241,11 @@ impl Tally {
 }
 
 /// Runs `opts.episodes` episodes on the virtual clock.
+/// Runs `opts.episodes` episodes on the virtual clock `clock`;
+/// `on_episode` sees each result (progress). In asynchronous execution a
+/// request is due every `execute_steps` world steps (at least 1); in
+/// synchronous execution the chunk's `next_step` says when the next is due.
+/// Unlike [`crate::runner::run_episodes`], a lost session is not reopened.
 pub async fn run_clocked(
     link: &mut Link,
     env: &mut dyn Environment,

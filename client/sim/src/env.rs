@@ -8,8 +8,12 @@ use thiserror::Error;
 /// One camera of an environment.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CameraSpec {
+    /// Camera name, e.g. `top` or `wrist`; also names its image tensor in
+    /// recorded episodes.
     pub name: String,
+    /// Image width in pixels.
     pub width: u32,
+    /// Image height in pixels.
     pub height: u32,
 }
 
@@ -23,7 +27,9 @@ pub struct EnvSpec {
     pub instruction: String,
     /// Cameras in the order `Frame::images` lists them.
     pub cameras: Vec<CameraSpec>,
+    /// Length of [`Frame::state`].
     pub state_dim: usize,
+    /// Number of values `step` expects in an action.
     pub action_dim: usize,
     /// Steps after which an episode is `done` at the latest.
     pub max_steps: usize,
@@ -35,11 +41,15 @@ pub struct EnvSpec {
 /// the proprioceptive state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
+    /// `(camera name, image)` pairs, one per camera.
     pub images: Vec<(String, RgbImage)>,
+    /// Proprioceptive state, `EnvSpec::state_dim` values (layout per
+    /// environment; see its docs).
     pub state: Vec<f32>,
 }
 
 impl Frame {
+    /// The image of the camera named `camera`, if the frame has one.
     pub fn image(&self, camera: &str) -> Option<&RgbImage> {
         self.images
             .iter()
@@ -52,6 +62,8 @@ impl Frame {
 pub struct StepOutcome {
     /// The observation after the action.
     pub frame: Frame,
+    /// The step's reward (the built-in environments: 1 when `success`,
+    /// else 0).
     pub reward: f32,
     /// The episode is over; further `step`s fail until `reset`.
     pub done: bool,
@@ -60,18 +72,47 @@ pub struct StepOutcome {
     pub success: bool,
 }
 
+/// Why an environment could not be built or could not take a step.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum EnvError {
+    /// The action has the wrong number of values.
     #[error("action has {got} values, the environment expects {expected}")]
-    ActionLength { expected: usize, got: usize },
+    ActionLength {
+        /// `EnvSpec::action_dim`.
+        expected: usize,
+        /// The action's length.
+        got: usize,
+    },
+    /// An action value is NaN or infinite.
     #[error("action value {index} is not finite ({value})")]
-    NonFiniteAction { index: usize, value: f32 },
+    NonFiniteAction {
+        /// Position of the first non-finite value.
+        index: usize,
+        /// That value.
+        value: f32,
+    },
+    /// `step` was called after the episode ended; `reset` first.
     #[error("the episode is over (after {steps} steps); call reset")]
-    EpisodeOver { steps: usize },
+    EpisodeOver {
+        /// Steps the episode ran.
+        steps: usize,
+    },
+    /// No environment is registered under this name.
     #[error("unknown environment {name:?}; known: {known}")]
-    UnknownEnv { name: String, known: String },
+    UnknownEnv {
+        /// The name asked for.
+        name: String,
+        /// The registered names, comma-separated.
+        known: String,
+    },
+    /// The options or configuration for an environment are invalid.
     #[error("invalid {env} configuration: {reason}")]
-    InvalidConfig { env: String, reason: String },
+    InvalidConfig {
+        /// The environment's name.
+        env: String,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
 /// A simulator the policy server can be tested and trained on.
@@ -82,6 +123,7 @@ pub enum EnvError {
 /// state (it may know what the observation hides) and does not advance the
 /// episode.
 pub trait Environment: Send {
+    /// The environment's static facts and the current instruction.
     fn spec(&self) -> EnvSpec;
     /// Starts a new episode; returns its first observation (step 0).
     fn reset(&mut self, seed: u64) -> Frame;

@@ -6,25 +6,32 @@ use std::ops::{Add, Mul, Sub};
 
 use super::rng::SimRng;
 
+/// A point or displacement in workspace coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Vec2 {
+    /// Horizontal coordinate, positive to the right.
     pub x: f32,
+    /// Vertical coordinate, positive upward.
     pub y: f32,
 }
 
 impl Vec2 {
+    /// The vector `(x, y)`.
     pub const fn new(x: f32, y: f32) -> Self {
         Self { x, y }
     }
 
+    /// Euclidean length.
     pub fn length(self) -> f32 {
         self.x.hypot(self.y)
     }
 
+    /// Euclidean distance to `other`.
     pub fn dist(self, other: Vec2) -> f32 {
         (self - other).length()
     }
 
+    /// Whether both coordinates are finite.
     pub fn is_finite(self) -> bool {
         self.x.is_finite() && self.y.is_finite()
     }
@@ -54,11 +61,14 @@ impl Mul<f32> for Vec2 {
 /// An axis-aligned rectangle `[min.x, max.x] × [min.y, max.y]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Rect {
+    /// Lower-left corner (smallest x and y).
     pub min: Vec2,
+    /// Upper-right corner (largest x and y).
     pub max: Vec2,
 }
 
 impl Rect {
+    /// The rectangle from `(x0, y0)` (lower left) to `(x1, y1)` (upper right).
     pub const fn new(x0: f32, y0: f32, x1: f32, y1: f32) -> Self {
         Self {
             min: Vec2::new(x0, y0),
@@ -66,6 +76,7 @@ impl Rect {
         }
     }
 
+    /// Whether the corners are finite and `min <= max` on both axes.
     pub fn is_valid(&self) -> bool {
         self.min.is_finite()
             && self.max.is_finite()
@@ -73,14 +84,17 @@ impl Rect {
             && self.min.y <= self.max.y
     }
 
+    /// Whether `p` lies inside or on the border.
     pub fn contains(&self, p: Vec2) -> bool {
         (self.min.x..=self.max.x).contains(&p.x) && (self.min.y..=self.max.y).contains(&p.y)
     }
 
+    /// Whether `other` lies entirely inside `self` (borders included).
     pub fn contains_rect(&self, other: &Rect) -> bool {
         self.contains(other.min) && self.contains(other.max)
     }
 
+    /// The point of the rectangle nearest to `p` (per-axis clamp).
     pub fn clamp(&self, p: Vec2) -> Vec2 {
         Vec2::new(
             p.x.clamp(self.min.x, self.max.x),
@@ -88,6 +102,7 @@ impl Rect {
         )
     }
 
+    /// The four corners: lower left, lower right, upper left, upper right.
     pub fn corners(&self) -> [Vec2; 4] {
         [
             self.min,
@@ -113,6 +128,7 @@ impl Rect {
         dx.hypot(dy)
     }
 
+    /// A point drawn uniformly from the rectangle.
     pub fn sample(&self, rng: &mut SimRng) -> Vec2 {
         Vec2::new(
             rng.range(self.min.x, self.max.x),

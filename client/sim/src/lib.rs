@@ -3,7 +3,7 @@
 //! `docs/environments.md`, `docs/episodes.md`), and the closed-loop runs
 //! through a server over `fibvla_client::link::Link`.
 //!
-//! - [`env`]: the [`Environment`] trait every simulator implements.
+//! - [`env`](mod@env): the [`Environment`] trait every simulator implements.
 //! - [`reach`], [`shell_game`]: the built-in tasks; [`registry`] names them.
 //! - [`episodes`]: recording expert demonstrations to a dataset and reading
 //!   them back.

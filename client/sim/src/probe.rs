@@ -17,26 +17,41 @@ use serde::Serialize;
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
+/// Why the probe stopped.
 #[derive(Debug, Error)]
 pub enum ProbeError {
+    /// The connection or session to the server failed.
     #[error(transparent)]
     Link(#[from] LinkError),
+    /// The environment rejected a layout or an action.
     #[error("environment: {0}")]
     Env(#[from] EnvError),
+    /// The probe options do not fit the environment (no episodes, or not
+    /// `decide_step < hold_step <= max_steps`).
     #[error("invalid probe options: {0}")]
     Options(String),
+    /// The server's answers cannot be scored: a chunk for a future step,
+    /// no chunk at a probed step, or actions that are not finite 2-D points.
     #[error("at step {step}: {message}")]
-    Protocol { step: u64, message: String },
+    Protocol {
+        /// The control step concerned.
+        step: u64,
+        /// What went wrong.
+        message: String,
+    },
 }
 
+/// What [`probe`] runs.
 #[derive(Debug, Clone)]
 pub struct ProbeOptions {
+    /// Number of seeds (each streamed three times: once, plus two cue swaps).
     pub episodes: usize,
     /// Episode i uses seed `seed + i` (use seeds unseen in training).
     pub seed: u64,
     /// The step whose chunk must stay at the cued place: the expert has
     /// arrived (by ~22 with the default config) and holds there.
     pub hold_step: u64,
+    /// Longest wait for a due chunk before the probe fails.
     pub chunk_timeout: Duration,
 }
 
@@ -55,7 +70,9 @@ impl Default for ProbeOptions {
 /// another cue.
 #[derive(Debug, Clone, Serialize)]
 pub struct Swap {
+    /// The replay's cue (index into the layout's places).
     pub cue: usize,
+    /// The replay's decision-chunk end point, in workspace units.
     pub end: Vec2,
     /// The place nearest to `end`.
     pub nearest: usize,
@@ -64,45 +81,81 @@ pub struct Swap {
 /// One seed's end points (the last action of each chunk, in workspace units).
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeEpisode {
+    /// The seed whose layout was streamed.
     pub seed: u64,
+    /// The seed's own cue (index into the places).
     pub cue: usize,
+    /// End point of the chunk at `decide_step`.
     pub decision: Vec2,
+    /// The place nearest to `decision`.
     pub decision_nearest: usize,
+    /// The same layout replayed with each other cue (two).
     pub swaps: Vec<Swap>,
+    /// End point of the chunk at `hold_step`.
     pub hold: Vec2,
 }
 
+/// The probe's scores over all seeds (`docs/probe.md` gives the gates).
+/// Rates are fractions in `[0, 1]` with their Wilson 95 % intervals;
+/// distances are in workspace units.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeReport {
+    /// The environment's name.
     pub env: String,
     /// Filled in by the caller that served it.
     pub checkpoint: Option<String>,
     /// The full environment config (defaults plus any `--env-config`).
     pub env_config: ShellGameConfig,
+    /// Seeds probed.
     pub n: usize,
     /// Episodes used seeds `seed .. seed + n`.
     pub seed: u64,
+    /// The environment's first cue-dependent step, whose chunk is scored.
     pub decide_step: u64,
+    /// [`ProbeOptions::hold_step`].
     pub hold_step: u64,
+    /// The environment's success radius, the "within" threshold.
     pub success_radius: f32,
+    /// Fraction of decision end points nearest to the cued place.
     pub decision_nearest_cued: f64,
+    /// Wilson 95 % interval of `decision_nearest_cued`.
     pub decision_nearest_cued_ci95: [f64; 2],
+    /// Fraction of decision end points within `success_radius` of any
+    /// place: the policy commits to one.
     pub decision_within: f64,
+    /// Wilson 95 % interval of `decision_within`.
     pub decision_within_ci95: [f64; 2],
+    /// Fraction of decision end points within `success_radius` of the cued
+    /// place.
     pub decision_within_cued: f64,
+    /// Wilson 95 % interval of `decision_within_cued`.
     pub decision_within_cued_ci95: [f64; 2],
+    /// Median distance from a decision end point to its nearest place.
     pub decision_dist_nearest_median: f64,
+    /// Median distance from a decision end point to the places' centroid
+    /// (small for a policy that averages over the places).
     pub decision_dist_centroid_median: f64,
     /// Replays with another cue: two per episode.
     pub swaps: usize,
+    /// Fraction of replays whose end point is nearest to the replay's cue.
     pub swap_follow_rate: f64,
+    /// Wilson 95 % interval of `swap_follow_rate`.
     pub swap_follow_rate_ci95: [f64; 2],
+    /// Median distance between a replay's end point and the original
+    /// decision end point (0 for a policy that ignores the cue).
     pub swap_shift_median: f64,
+    /// Mean of the same distances.
     pub swap_shift_mean: f64,
+    /// Fraction of hold-step end points within `success_radius` of the cued
+    /// place.
     pub hold_within_cued: f64,
+    /// Wilson 95 % interval of `hold_within_cued`.
     pub hold_within_cued_ci95: [f64; 2],
+    /// Chunks received over all streams.
     pub chunks: usize,
+    /// Wall-clock duration of the probe, in seconds.
     pub wall_s: f64,
+    /// Each seed's end points, in seed order.
     pub per_episode: Vec<ProbeEpisode>,
 }
 
@@ -115,6 +168,7 @@ pub fn nearest(places: &[Vec2], p: Vec2) -> Option<(usize, f32)> {
         .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
+/// The mean of the places' positions (the origin for none).
 pub fn centroid(places: &[Vec2]) -> Vec2 {
     let n = places.len().max(1) as f32;
     let sum = places.iter().fold(Vec2::default(), |s, p| s + *p);

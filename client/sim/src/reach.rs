@@ -12,6 +12,7 @@ use super::layout::{sample_separated, spread_is_feasible};
 use super::rng::SimRng;
 use super::scene::{draw_arm, SceneCameraConfig, BACKGROUND};
 
+/// Registry name of this environment.
 pub const NAME: &str = "reach";
 
 /// The three targets, in a fixed order; positions are shuffled per episode.
@@ -28,12 +29,17 @@ const EE_COLOUR: [u8; 3] = [250, 250, 250];
 const LAYOUT_STREAM: u64 = 1;
 const GOAL_STREAM: u64 = 2;
 
+/// Configuration of [`ReachEnv`]; distances in workspace units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReachConfig {
+    /// Image size and cameras.
     pub camera: SceneCameraConfig,
+    /// The arm's geometry and speed limit.
     pub arm: PlanarArmConfig,
+    /// Episode limit, in control steps.
     pub max_steps: usize,
+    /// Control rate in Hz (the fps of recorded episodes).
     pub control_hz: f32,
     /// Drawn radius of a target.
     pub target_radius: f32,
@@ -41,9 +47,11 @@ pub struct ReachConfig {
     pub success_radius: f32,
     /// Targets are at least this far apart, so exactly one can be "reached".
     pub min_separation: f32,
+    /// Target positions are drawn from this box (must be reachable).
     pub target_region: Rect,
     /// The end-effector starts here, clear of every target.
     pub home_region: Rect,
+    /// Draw the arm's links as well as the end-effector dot.
     pub draw_links: bool,
 }
 
@@ -67,6 +75,9 @@ impl Default for ReachConfig {
 }
 
 impl ReachConfig {
+    /// Checks that the config makes a solvable task: valid cameras and arm,
+    /// positive rates and radii, reachable regions, three targets that fit apart,
+    /// a home clear of every target, and enough steps for the expert.
     pub fn validate(&self) -> Result<(), String> {
         self.camera.validate()?;
         self.arm.validate()?;
@@ -101,6 +112,11 @@ impl ReachConfig {
     }
 }
 
+/// The `reach` environment: three coloured targets, the instruction names
+/// one; the episode succeeds (and ends) as soon as the end-effector is
+/// within `success_radius` of it.
+/// State: `[joint1, joint2, ee_x, ee_y]` (radians, then workspace units);
+/// action: an absolute end-effector target `[x, y]`.
 pub struct ReachEnv {
     cfg: ReachConfig,
     targets: [Vec2; 3],
@@ -111,6 +127,8 @@ pub struct ReachEnv {
 }
 
 impl ReachEnv {
+    /// Builds the environment, reset with seed 0 ([`EnvError::InvalidConfig`] if
+    /// `cfg` fails validation).
     pub fn new(cfg: ReachConfig) -> Result<Self, EnvError> {
         cfg.validate().map_err(|reason| EnvError::InvalidConfig {
             env: NAME.into(),

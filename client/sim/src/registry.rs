@@ -17,8 +17,11 @@ pub fn env_names() -> &'static [&'static str] {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnvOptions {
+    /// Image width in pixels for every camera (default: the env's).
     pub width: Option<u32>,
+    /// Image height in pixels for every camera (default: the env's).
     pub height: Option<u32>,
+    /// Add (true) or drop (false) the wrist camera (default: the env's).
     pub wrist_camera: Option<bool>,
     /// A (partial) env-specific config object, e.g. `{"draw_links": false}`
     /// for `ShellGameConfig`; unknown fields are an error. Applied first, so
@@ -50,6 +53,8 @@ impl EnvOptions {
     }
 }
 
+/// Builds the environment registered as `name` with `options` applied
+/// ([`EnvError::UnknownEnv`] for a name not in [`env_names`]).
 pub fn make_env(name: &str, options: &EnvOptions) -> Result<Box<dyn Environment>, EnvError> {
     match name {
         reach::NAME => {

@@ -12,7 +12,10 @@ use super::geom::Vec2;
 /// image side (pixels are square).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {
+    /// World point at the image centre, in workspace units.
     pub centre: Vec2,
+    /// Half the world width seen across the shorter image side, in workspace
+    /// units.
     pub half_extent: f32,
 }
 
@@ -27,6 +30,7 @@ pub struct Canvas<'a> {
 }
 
 impl<'a> Canvas<'a> {
+    /// A canvas drawing into `img` as seen through `view`.
     pub fn new(img: &'a mut RgbImage, view: View) -> Self {
         let (w, h) = (img.width() as f32, img.height() as f32);
         Self {
@@ -45,6 +49,7 @@ impl<'a> Canvas<'a> {
         )
     }
 
+    /// Fills the whole image with `colour`.
     pub fn clear(&mut self, colour: [u8; 3]) {
         for px in self.img.pixels_mut() {
             *px = Rgb(colour);

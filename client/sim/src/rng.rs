@@ -18,6 +18,7 @@ fn mix(mut z: u64) -> u64 {
 }
 
 impl SimRng {
+    /// A generator whose stream is fixed by `seed`.
     pub fn new(seed: u64) -> Self {
         Self { state: seed }
     }
@@ -28,6 +29,7 @@ impl SimRng {
         Self::new(mix(seed ^ mix(stream.wrapping_add(0x9E37_79B9_7F4A_7C15))))
     }
 
+    /// The next 64 uniformly distributed bits.
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         mix(self.state)

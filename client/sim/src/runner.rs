@@ -15,25 +15,41 @@ use serde::Serialize;
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
+/// Why a run stopped.
 #[derive(Debug, Error)]
 pub enum RunError {
+    /// The connection or session to the server failed (beyond the reopens
+    /// a lost session is allowed).
     #[error(transparent)]
     Link(#[from] LinkError),
+    /// The environment rejected an action.
     #[error("environment: {0}")]
     Env(#[from] crate::EnvError),
+    /// A chunk could not be queued (e.g. its shape does not fit the action
+    /// dimension).
     #[error("the server's chunk is unusable: {0}")]
     Queue(#[from] fibvla_client::action_queue::QueueError),
+    /// The server broke the stream's protocol: a chunk for a future step,
+    /// or no chunk covering a step that needs an action.
     #[error("at step {step}: {message}")]
-    Protocol { step: u64, message: String },
+    Protocol {
+        /// The control step at which it happened.
+        step: u64,
+        /// What went wrong.
+        message: String,
+    },
 }
 
+/// What [`run_episodes`] runs.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
+    /// Number of episodes.
     pub episodes: usize,
     /// Episode i uses seed `seed + i`.
     pub seed: u64,
     /// Cap on steps per episode (default: the environment's).
     pub max_steps: Option<usize>,
+    /// Longest wait for a due chunk before the run fails.
     pub chunk_timeout: Duration,
     /// Keep each episode's states and executed actions in its report.
     pub trace: bool,
@@ -42,15 +58,22 @@ pub struct RunOptions {
 /// One step of a traced episode: the state the policy saw, the action taken.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct TraceStep {
+    /// The observation's proprioceptive state.
     pub state: Vec<f32>,
+    /// The action executed at that step.
     pub action: Vec<f32>,
 }
 
+/// The outcome of one closed-loop episode.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeReport {
+    /// The seed the environment was reset with.
     pub seed: u64,
+    /// Control steps executed.
     pub steps: usize,
+    /// The environment's verdict at the last step.
     pub success: bool,
+    /// Chunks received during the episode.
     pub chunks: usize,
     /// Where the episode ended against its goal (envs that have one).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -60,28 +83,40 @@ pub struct EpisodeReport {
     pub trace: Option<Vec<TraceStep>>,
 }
 
+/// The outcome of a lockstep run of episodes.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
+    /// The environment's name.
     pub env: String,
+    /// Episodes run.
     pub episodes: usize,
+    /// Episodes that ended in success.
     pub successes: usize,
+    /// `successes / episodes` (0 for no episodes).
     pub success_rate: f64,
     /// Wilson score 95 % interval of the success rate.
     pub success_ci95: [f64; 2],
+    /// Control steps executed over all episodes.
     pub steps: usize,
+    /// Actions received in chunks (sum of their horizons), lost attempts
+    /// included.
     pub actions_received: usize,
+    /// Chunks received over all episodes.
     pub chunks: usize,
     /// Observation sent → chunk received, ms.
     pub latency_ms: Percentiles,
     /// Server-side total per chunk, ms.
     pub server_latency_ms: Percentiles,
+    /// Control steps per wall-clock second over the whole run.
     pub control_loop_hz: f64,
+    /// Wall-clock duration of the run, in seconds.
     pub wall_s: f64,
     /// Sessions opened again after a loss (each restarts its episode).
     pub reopens: usize,
     /// How the failed episodes missed (envs with a goal).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub misses: Option<MissSummary>,
+    /// Each episode's report, in seed order.
     pub per_episode: Vec<EpisodeReport>,
 }
 
@@ -89,7 +124,10 @@ pub struct RunReport {
 /// one and ended outside it.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct MissSummary {
+    /// Failed episodes that ended nearest to a target other than the goal.
     pub wrong_target: usize,
+    /// Failed episodes that ended nearest to the goal, but outside its
+    /// success radius.
     pub right_target_outside: usize,
     /// Median final distance to the goal of the right-target misses.
     pub right_target_median_distance: Option<f32>,

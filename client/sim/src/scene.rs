@@ -8,7 +8,9 @@ use super::env::CameraSpec;
 use super::geom::Vec2;
 use super::render::{Canvas, View};
 
+/// Name of the overhead camera that sees the whole workspace.
 pub const TOP_CAMERA: &str = "top";
+/// Name of the optional camera centred on the end-effector.
 pub const WRIST_CAMERA: &str = "wrist";
 
 /// The top camera sees the workspace [-1, 1]² plus a margin so objects at
@@ -21,10 +23,13 @@ const WRIST_HALF_EXTENT: f32 = 0.4;
 const MIN_SIDE: u32 = 16;
 const MAX_SIDE: u32 = 1024;
 
+/// Image size and camera set of an environment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SceneCameraConfig {
+    /// Width of every camera's image, in pixels (16..=1024).
     pub width: u32,
+    /// Height of every camera's image, in pixels (16..=1024).
     pub height: u32,
     /// Adds the `wrist` camera after `top`.
     pub wrist: bool,
@@ -41,6 +46,7 @@ impl Default for SceneCameraConfig {
 }
 
 impl SceneCameraConfig {
+    /// Checks both image sides are within 16..=1024 pixels.
     pub fn validate(&self) -> Result<(), String> {
         let ok = |s: u32| (MIN_SIDE..=MAX_SIDE).contains(&s);
         if ok(self.width) && ok(self.height) {
@@ -53,6 +59,7 @@ impl SceneCameraConfig {
         }
     }
 
+    /// The cameras this config gives: `top`, then `wrist` if enabled.
     pub fn specs(&self) -> Vec<CameraSpec> {
         self.views(Vec2::default())
             .into_iter()
@@ -102,9 +109,11 @@ impl SceneCameraConfig {
 /// weights) so that each object stays distinct in the grey image the
 /// server's motion encoding works on; the palette tests enforce the gaps.
 pub const BACKGROUND: [u8; 3] = [28, 28, 34]; // luma ≈ 28
+/// Colour of the arm's links.
 pub const LINK: [u8; 3] = [50, 55, 65]; // luma ≈ 55
 
 const LINK_WIDTH: f32 = 0.07;
+/// Radius of the end-effector dot, in workspace units.
 pub const EE_RADIUS: f32 = 0.07;
 
 /// Draws the arm: links (optional) then the end-effector dot on top.

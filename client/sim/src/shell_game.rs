@@ -16,8 +16,11 @@ use super::layout::{sample_separated, spread_is_feasible};
 use super::rng::SimRng;
 use super::scene::{draw_arm, SceneCameraConfig, BACKGROUND};
 
+/// Registry name of this environment.
 pub const NAME: &str = "shell-game";
+/// The instruction of every episode (the cue, not the text, names the goal).
 pub const INSTRUCTION: &str = "touch the place that was marked";
+/// Number of places per episode.
 pub const PLACES: usize = 3;
 
 /// Luma ≈ 130 / 164 / 249 (links 55, background 28): the cue is the
@@ -25,6 +28,7 @@ pub const PLACES: usize = 3;
 /// place.
 const PLACE_COLOUR: [u8; 3] = [130, 130, 130];
 const EE_COLOUR: [u8; 3] = [255, 150, 40];
+/// Colour of the cue marker drawn on the cued place.
 pub const CUE_COLOUR: [u8; 3] = [255, 255, 170];
 
 /// Random streams of one seed: the cue has its own, so the same seed with
@@ -37,7 +41,9 @@ const CUE_STREAM: u64 = 2;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ShellGameConfig {
+    /// Image size and cameras.
     pub camera: SceneCameraConfig,
+    /// The arm's geometry and speed limit.
     pub arm: PlanarArmConfig,
     /// The cue is drawn in frames `[0, cue_steps)`. 4 (default): a short
     /// cue, so frame 4 is the first frame without it. Past `decide_step`
@@ -52,6 +58,7 @@ pub struct ShellGameConfig {
     /// Episode length. 36 (default): the expert arrives by ~step 22 and holds
     /// still, so a late but correct policy still succeeds.
     pub max_steps: usize,
+    /// Control rate in Hz (the fps of recorded episodes).
     pub control_hz: f32,
     /// Drawn radius of a place.
     pub place_radius: f32,
@@ -62,12 +69,14 @@ pub struct ShellGameConfig {
     /// Places are at least this far apart (> 2 · success_radius, so at most
     /// one place can be touched).
     pub min_separation: f32,
+    /// Place positions are drawn from this box (must be reachable).
     pub place_region: Rect,
     /// The end-effector starts here (random per episode, cue-independent).
     pub home_region: Rect,
     /// Where the expert waits before `decide_step`: the top of the
     /// workspace, above every place, the same in every episode.
     pub ready_point: Vec2,
+    /// Draw the arm's links as well as the end-effector dot.
     pub draw_links: bool,
 }
 
@@ -93,6 +102,11 @@ impl Default for ShellGameConfig {
 }
 
 impl ShellGameConfig {
+    /// Checks that the config makes a solvable task: valid cameras and arm,
+    /// `1 <= cue_steps <= max_steps`, `decide_step < max_steps`, positive rate
+    /// and radii, reachable regions, three places that fit apart, a start and
+    /// wait clear of every place, and enough steps after `decide_step` for the
+    /// expert to reach any place.
     pub fn validate(&self) -> Result<(), String> {
         self.camera.validate()?;
         self.arm.validate()?;
@@ -159,12 +173,17 @@ impl ShellGameConfig {
 /// One episode's hidden and visible set-up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShellLayout {
+    /// Centres of the three places, in workspace units.
     pub places: [Vec2; PLACES],
+    /// The end-effector's start position, in workspace units.
     pub home: Vec2,
     /// Index into `places` of the cued one.
     pub cue: usize,
 }
 
+/// The `shell-game` environment (see the module docs). State: `[ee_x, ee_y]`
+/// (workspace units); action: an absolute end-effector target `[x, y]`;
+/// success is judged at `max_steps` only.
 pub struct ShellGameEnv {
     cfg: ShellGameConfig,
     layout: ShellLayout,
@@ -174,6 +193,8 @@ pub struct ShellGameEnv {
 }
 
 impl ShellGameEnv {
+    /// Builds the environment with seed 0's layout ([`EnvError::InvalidConfig`]
+    /// if `cfg` fails validation).
     pub fn new(cfg: ShellGameConfig) -> Result<Self, EnvError> {
         cfg.validate().map_err(|reason| EnvError::InvalidConfig {
             env: NAME.into(),
@@ -190,10 +211,12 @@ impl ShellGameEnv {
         })
     }
 
+    /// The configuration it was built with.
     pub fn config(&self) -> &ShellGameConfig {
         &self.cfg
     }
 
+    /// The current episode's layout, cue included (privileged).
     pub fn layout(&self) -> &ShellLayout {
         &self.layout
     }

@@ -20,6 +20,9 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
+/// Writes `ep` to `path` as one safetensors episode file (tensors and
+/// `__metadata__` as in `docs/episodes.md`), through `<path>.tmp` and a
+/// rename so a crash never leaves a partial file under the real name.
 pub fn write_episode(path: &Path, ep: &Episode) -> Result<(), EpisodeError> {
     let st_err = |source| EpisodeError::SafeTensors {
         path: path.to_path_buf(),
@@ -154,6 +157,8 @@ impl Reader<'_> {
     }
 }
 
+/// Reads and checks one episode file; cameras come back sorted by name.
+/// Each defect is its own [`EpisodeError`] variant.
 pub fn read_episode(path: &Path) -> Result<Episode, EpisodeError> {
     let bytes = std::fs::read(path).map_err(|source| EpisodeError::Io {
         path: path.to_path_buf(),
@@ -239,6 +244,8 @@ pub fn read_episode(path: &Path) -> Result<Episode, EpisodeError> {
     })
 }
 
+/// Reads and checks a dataset directory's `meta.json` (missing or invalid:
+/// `Io` / `Meta`; another format version: `Version`).
 pub fn read_meta(dir: &Path) -> Result<DatasetMeta, EpisodeError> {
     let path = dir.join(META_FILE);
     let text = std::fs::read_to_string(&path).map_err(|source| EpisodeError::Io {
