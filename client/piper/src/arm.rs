@@ -36,7 +36,9 @@ use super::units::{
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArmConfig {
+    /// Unique name; it labels logs, errors and reports.
     pub name: String,
+    /// The CAN bus the arm is on.
     pub bus: BusConfig,
     /// 0x151 byte 2, percent of the arm's maximum joint speed.
     #[serde(default = "default_speed")]
@@ -66,6 +68,7 @@ fn default_enable_retry_ms() -> u64 {
 }
 
 impl ArmConfig {
+    /// An arm on `bus` with every optional field at its default.
     pub fn new(name: &str, bus: BusConfig) -> Self {
         Self {
             name: name.to_string(),
@@ -101,52 +104,86 @@ impl ArmConfig {
     }
 }
 
+/// Why an [`Arm`] operation failed; every variant names the arm.
 #[derive(Debug, Error)]
 pub enum ArmError {
+    /// The bus failed to send or receive.
     #[error("arm {arm}")]
     Bus {
+        /// The arm's name.
         arm: String,
+        /// The bus error.
         #[source]
         source: BusError,
     },
+    /// The safety filter refused the action.
     #[error("arm {arm}")]
     Safety {
+        /// The arm's name.
         arm: String,
+        /// The filter's refusal.
         #[source]
         source: SafetyError,
     },
     #[error("arm {arm}: drivers not all enabled after {after:?} (enabled: {enabled:?})")]
+    /// `EnableArm` retried for `enable_timeout_ms` without all six drivers enabled
+    /// (or without a known state).
     EnableTimeout {
+        /// The arm's name.
         arm: String,
+        /// Time spent retrying.
         after: Duration,
+        /// Which drivers (joint 1..=6) reported enabled at the end.
         enabled: [bool; 6],
     },
     #[error(
         "arm {arm}: drivers still enabled after {after:?} of DisableArm (enabled: {enabled:?})"
     )]
+    /// `DisableArm` retried for `enable_timeout_ms` with some driver still enabled.
     DisableTimeout {
+        /// The arm's name.
         arm: String,
+        /// Time spent retrying.
         after: Duration,
+        /// Which drivers (joint 1..=6) still reported enabled.
         enabled: [bool; 6],
     },
     #[error("arm {arm}: no {missing} feedback received yet")]
-    NoFeedback { arm: String, missing: &'static str },
+    /// The state needs feedback that has not arrived yet.
+    NoFeedback {
+        /// The arm's name.
+        arm: String,
+        /// Which feedback frames are missing.
+        missing: &'static str,
+    },
     #[error("arm {arm}: not enabled")]
-    NotEnabled { arm: String },
+    /// A command was given before [`Arm::enable`] succeeded (or after a disable).
+    NotEnabled {
+        /// The arm's name.
+        arm: String,
+    },
     #[error("arm {arm}: the arm reports an emergency stop; commands are not sent")]
-    EmergencyStop { arm: String },
+    /// The arm's status reports an emergency stop.
+    EmergencyStop {
+        /// The arm's name.
+        arm: String,
+    },
 }
 
 /// The latest value of every feedback frame.
 #[derive(Debug, Clone, Default)]
 pub struct FeedbackState {
-    /// 0.001 °.
+    /// Joint angles 1..=6 (0x2A5..=0x2A7), 0.001 °.
     pub joints: [Option<i32>; 6],
-    /// 0.001 mm / 0.001 °: X, Y, Z, RX, RY, RZ.
+    /// End pose (0x2A2..=0x2A4), 0.001 mm / 0.001 °: X, Y, Z, RX, RY, RZ.
     pub end_pose: [Option<i32>; 6],
+    /// Latest 0x2A8.
     pub gripper: Option<GripperFeedback>,
+    /// Latest 0x2A1.
     pub status: Option<ArmStatus>,
+    /// Latest 0x251..=0x256, by motor.
     pub high_speed: [Option<HighSpeed>; 6],
+    /// Latest 0x261..=0x266, by motor.
     pub low_speed: [Option<LowSpeed>; 6],
     /// Clock time of the last decoded frame.
     pub last_frame_at: Option<Duration>,
@@ -197,11 +234,14 @@ impl FeedbackState {
     }
 }
 
+/// Counters of one [`Arm`] since it was made.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ArmStats {
+    /// Frames received.
     pub frames_in: u64,
     /// Frames of other ids/devices on the bus, or malformed ones.
     pub undecodable: u64,
+    /// Targets sent (MotionCtrl_2 + JointCtrl + GripperCtrl), holds included.
     pub commands_sent: u64,
     /// Cycles in which the watchdog held the position.
     pub holds_sent: u64,
@@ -210,6 +250,8 @@ pub struct ArmStats {
 /// Upper bound on frames drained per `poll`, so a flooded bus cannot stall the loop.
 const MAX_FRAMES_PER_POLL: usize = 10_000;
 
+/// One Piper arm on a bus: its feedback state, safety filter and watchdog.
+/// See the module docs for the control cycle.
 pub struct Arm<B: CanBus, C: Clock> {
     name: String,
     bus: B,
@@ -230,6 +272,7 @@ pub struct Arm<B: CanBus, C: Clock> {
 }
 
 impl<B: CanBus, C: Clock> Arm<B, C> {
+    /// A disabled arm on `bus`; nothing is sent until [`enable`](Self::enable).
     pub fn new(
         bus: B,
         clock: C,
@@ -255,22 +298,27 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
         }
     }
 
+    /// The configured name.
     pub fn name(&self) -> &str {
         &self.name
     }
 
+    /// The clock the arm times itself by.
     pub fn clock(&self) -> &C {
         &self.clock
     }
 
+    /// The clock, mutably (tests advance a simulated one).
     pub fn clock_mut(&mut self) -> &mut C {
         &mut self.clock
     }
 
+    /// The latest feedback, as of the last poll.
     pub fn feedback(&self) -> &FeedbackState {
         &self.fb
     }
 
+    /// Whether `enable` succeeded and no disable has happened since.
     pub fn is_enabled(&self) -> bool {
         self.enabled
     }
@@ -281,10 +329,12 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
         self.enabled || self.enable_sent
     }
 
+    /// The arm's counters.
     pub fn stats(&self) -> ArmStats {
         self.stats
     }
 
+    /// The safety filter's counters.
     pub fn safety_stats(&self) -> SafetyStats {
         self.filter.stats()
     }
@@ -306,7 +356,8 @@ impl<B: CanBus, C: Clock> Arm<B, C> {
         self.bus.send(&f).map_err(|e| self.bus_err(e))
     }
 
-    /// Reads everything that has arrived into the feedback state.
+    /// Reads everything that has arrived into the feedback state (at most
+    /// 10 000 frames); returns the number of frames read.
     pub fn poll(&mut self) -> Result<usize, ArmError> {
         let mut n = 0;
         while n < MAX_FRAMES_PER_POLL {

@@ -29,10 +29,14 @@ pub struct AuditReport {
     pub commands: u64,
     /// Every target in send order: J1..J6 in 0.001°, gripper in 0.001 mm.
     pub targets: Vec<[i32; ARM_DOF]>,
+    /// Violations found: an axis missing from a target, a value outside the
+    /// limits, or a step too far from both the previous target and the measured pose.
     pub violation_count: u64,
     /// The first violations, described.
     pub violations: Vec<String>,
+    /// `EnableArm` frames sent (0x471, flag 0x02).
     pub enables_sent: u64,
+    /// `DisableArm` frames sent (0x471, other flags).
     pub disables_sent: u64,
     /// The last command frame sent, whatever it was.
     pub last_sent: Option<Command>,
@@ -50,6 +54,7 @@ pub struct CommandAudit {
 }
 
 impl CommandAudit {
+    /// A checker for `cfg`'s limits and steps, converted to wire units.
     pub fn new(cfg: &SafetyConfig) -> Self {
         let joint = |deg: f64| i64::from(rad_to_joint_units(deg.to_radians()));
         let grip = |m: f64| i64::from(m_to_gripper_units(m));
@@ -75,6 +80,7 @@ impl CommandAudit {
         }
     }
 
+    /// What it has seen so far.
     pub fn report(&self) -> &AuditReport {
         &self.report
     }
@@ -191,6 +197,7 @@ impl AuditHandle {
         self.0.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// A copy of the findings so far.
     pub fn report(&self) -> AuditReport {
         self.lock().report().clone()
     }
@@ -203,6 +210,7 @@ pub struct AuditBus<B: CanBus> {
 }
 
 impl<B: CanBus> AuditBus<B> {
+    /// Wraps `inner`, auditing against `cfg`; the handle reads the findings.
     pub fn new(inner: B, cfg: &SafetyConfig) -> (Self, AuditHandle) {
         let audit = AuditHandle(Arc::new(Mutex::new(CommandAudit::new(cfg))));
         (

@@ -10,14 +10,28 @@ use fibvla_proto::v1 as pb;
 
 use fibvla_client::synthetic;
 
+/// Why a camera could not be opened or read.
 #[derive(Debug, Error)]
 pub enum CameraError {
+    /// Opening or capturing failed.
     #[error("camera {camera}: {reason}")]
-    Grab { camera: String, reason: String },
+    Grab {
+        /// The camera's name.
+        camera: String,
+        /// What failed.
+        reason: String,
+    },
+    /// A `[[camera]]` entry fails its checks.
     #[error("invalid camera config: {0}")]
     Invalid(String),
     #[error("camera {camera}: {device} is a V4L2 camera, and this build has no V4L2 support (build fibvla-piper with `--features v4l2`, on Linux)")]
-    NoV4l2 { camera: String, device: String },
+    /// A V4L2 source was configured, but this build cannot capture from it.
+    NoV4l2 {
+        /// The camera's name.
+        camera: String,
+        /// The configured device.
+        device: String,
+    },
 }
 
 /// One `[[camera]]` entry of the Piper config.
@@ -26,10 +40,14 @@ pub enum CameraError {
 pub struct CameraConfig {
     /// The model's camera name (one of the served policy's `cameras`).
     pub name: String,
+    /// Where its frames come from (default: the test pattern).
     #[serde(default)]
     pub source: SourceConfig,
+    /// Width of the frames sent, pixels (default 224); captures of another
+    /// size are resized to it.
     #[serde(default = "default_width")]
     pub width: u32,
+    /// Height of the frames sent, pixels (default 224).
     #[serde(default = "default_height")]
     pub height: u32,
     /// Frame rate asked of a live camera (the newest frame is sent each step).
@@ -40,12 +58,16 @@ pub struct CameraConfig {
     pub pixel_format: PixelFormat,
 }
 
+/// The pixel format asked of a V4L2 camera (`pixel_format` in `[[camera]]`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PixelFormat {
+    /// MJPEG if the camera offers it, else YUYV.
     #[default]
     Auto,
+    /// Motion JPEG: each buffer is a JPEG.
     Mjpeg,
+    /// YUYV 4:2:2 (needs an even width).
     Yuyv,
 }
 
@@ -59,7 +81,10 @@ pub enum SourceConfig {
     #[default]
     TestPattern,
     /// A V4L2 capture device (needs the `v4l2` feature).
-    V4l2 { device: String },
+    V4l2 {
+        /// Device path, e.g. `/dev/video0`.
+        device: String,
+    },
 }
 
 #[derive(Deserialize)]
@@ -126,6 +151,7 @@ pub enum ImageEncoding {
     /// Smallest on the wire; lossy.
     #[default]
     Jpeg,
+    /// Lossless, larger.
     Png,
     /// Exact pixels, `width × height × 3` bytes per frame.
     Raw,
@@ -155,6 +181,7 @@ fn default_fps() -> u32 {
 const MAX_SIDE: u32 = 4096;
 
 impl CameraConfig {
+    /// A `width` × `height` test-pattern camera named `name`, at the default fps.
     pub fn test_pattern(name: &str, width: u32, height: u32) -> Self {
         Self {
             name: name.to_string(),
@@ -166,6 +193,7 @@ impl CameraConfig {
         }
     }
 
+    /// Checks a non-empty name, 1..=4096 pixels per side, 1..=240 fps, and an even width for YUYV.
     pub fn validate(&self) -> Result<(), String> {
         if self.name.is_empty() {
             return Err("camera: name must not be empty".into());
@@ -207,6 +235,7 @@ pub struct TestPattern {
 }
 
 impl TestPattern {
+    /// `width` × `height` frames named `name`; `seed` makes cameras differ.
     pub fn new(name: &str, width: u32, height: u32, seed: u32) -> Self {
         Self {
             name: name.to_string(),

@@ -4,6 +4,7 @@
 
 use std::time::{Duration, Instant};
 
+/// A source of time that can also wait.
 pub trait Clock: Send {
     /// Monotonic time since an arbitrary, fixed origin.
     fn now(&self) -> Duration;
@@ -18,6 +19,7 @@ pub struct SystemClock {
 }
 
 impl SystemClock {
+    /// A clock whose origin is now.
     pub fn new() -> Self {
         Self {
             origin: Instant::now(),

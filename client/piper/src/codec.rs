@@ -11,11 +11,14 @@ use super::ids;
 /// A decoded Piper frame of either direction.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Message {
+    /// A host → arm frame.
     Command(Command),
+    /// An arm → host frame.
     Feedback(Feedback),
 }
 
 impl Message {
+    /// The JSON of the command or feedback inside.
     pub fn to_json(&self) -> Value {
         match self {
             Message::Command(c) => c.to_json(),

@@ -14,7 +14,13 @@ use super::wire::{be_i32, be_u16, hex_id, payload, put_i32};
 pub struct MotionCtrl1 {
     /// 0 none, 1 emergency stop, 2 resume (the arm loses power: it falls).
     pub emergency_stop: u8,
+    /// Trajectory control, 0..=8: 0 none, 1 pause, 2 continue, 3 clear the
+    /// current trajectory, 4 clear all, 5 get the current planned trajectory,
+    /// 6 terminate, 7 trajectory transfer, 8 transfer end.
     pub track_ctrl: u8,
+    /// Drag-teach control (the SDK's spelling), 0..=7: 0 none, 1 start
+    /// recording, 2 stop recording, 3 replay, 4 pause, 5 continue, 6 stop
+    /// replay, 7 move to the recording's start.
     pub grag_teach_ctrl: u8,
 }
 
@@ -29,6 +35,7 @@ pub struct MotionCtrl2 {
     pub move_spd_rate_ctrl: u8,
     /// 0x00 position-velocity, 0xAD MIT, 0xFF invalid.
     pub mit_mode: u8,
+    /// Dwell time at each offline-trajectory point, s (0..=254; 255 ends the trajectory).
     pub residence_time: u8,
     /// 0 invalid, 1 upright, 2 side left, 3 side right.
     pub installation_pos: u8,
@@ -65,8 +72,11 @@ pub struct GripperCtrl {
 /// One MIT range: `int((x - min) * (2^bits - 1) / (max - min))` as in the SDK.
 #[derive(Clone, Copy, Debug)]
 pub struct MitRange {
+    /// Lowest accepted value (SI unit of the field).
     pub min: f64,
+    /// Highest accepted value.
     pub max: f64,
+    /// Width of the packed integer.
     pub bits: u32,
 }
 
@@ -85,6 +95,7 @@ impl MitRange {
         Ok(((x - self.min) * self.top() / (self.max - self.min)) as u16)
     }
 
+    /// piper_sdk `UintToFloat`: the packed integer back to its SI value.
     pub fn to_float(&self, u: u16) -> f64 {
         f64::from(u) * (self.max - self.min) / self.top() + self.min
     }
@@ -102,26 +113,32 @@ fn mit_allowed(field: &str) -> &'static str {
 
 /// The SDK's fixed MIT ranges (`__JointMitCtrl` defaults; t_ref is ±8, not the
 /// docstring's ±18).
+///
+/// Position reference: ±12.5 rad in 16 bits.
 pub const MIT_POS: MitRange = MitRange {
     min: -12.5,
     max: 12.5,
     bits: 16,
 };
+/// Velocity reference: ±45 rad/s in 12 bits.
 pub const MIT_VEL: MitRange = MitRange {
     min: -45.0,
     max: 45.0,
     bits: 12,
 };
+/// Position gain: 0..=500 in 12 bits.
 pub const MIT_KP: MitRange = MitRange {
     min: 0.0,
     max: 500.0,
     bits: 12,
 };
+/// Velocity gain: ±5 in 12 bits.
 pub const MIT_KD: MitRange = MitRange {
     min: -5.0,
     max: 5.0,
     bits: 12,
 };
+/// Torque reference: ±8 N·m in 8 bits.
 pub const MIT_T: MitRange = MitRange {
     min: -8.0,
     max: 8.0,
@@ -133,13 +150,15 @@ pub const MIT_T: MitRange = MitRange {
 pub struct JointMitCtrl {
     /// 1..=6 (frame id 0x159 + motor_num).
     pub motor_num: u8,
+    /// 16 bits, [`MIT_POS`].
     pub pos_ref: u16,
-    /// 12 bits.
+    /// 12 bits, [`MIT_VEL`].
     pub vel_ref: u16,
-    /// 12 bits.
+    /// 12 bits, [`MIT_KP`].
     pub kp: u16,
-    /// 12 bits.
+    /// 12 bits, [`MIT_KD`].
     pub kd: u16,
+    /// 8 bits, [`MIT_T`].
     pub t_ref: u8,
 }
 
@@ -226,10 +245,13 @@ pub struct MasterSlaveConfig {
     pub feedback_offset: u8,
     /// 0x00, 0x10 (control → 0x16x), 0x20 (→ 0x17x).
     pub ctrl_offset: u8,
+    /// 0x00, 0x10 or 0x20: offset of the linkage control target ids.
     pub linkage_offset: u8,
 }
 
+/// `enable_flag` of [`Command::MotorEnable`] that enables the motors.
 pub const ENABLE_FLAG: u8 = 0x02;
+/// `enable_flag` of [`Command::MotorEnable`] that disables (releases) them.
 pub const DISABLE_FLAG: u8 = 0x01;
 /// `motor_num` that addresses all six joint motors.
 pub const ALL_MOTORS: u8 = 7;
@@ -238,53 +260,75 @@ pub const ALL_MOTORS: u8 = 7;
 /// CAN id.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Command {
+    /// 0x150, see [`MotionCtrl1`].
     MotionCtrl1(MotionCtrl1),
+    /// 0x151, see [`MotionCtrl2`].
     MotionCtrl2(MotionCtrl2),
     /// 0x152, 0.001 mm.
     EndPoseXY {
+        /// End-effector X, 0.001 mm.
         x_axis: i32,
+        /// End-effector Y, 0.001 mm.
         y_axis: i32,
     },
     /// 0x153, 0.001 mm / 0.001 °.
     EndPoseZRX {
+        /// End-effector Z, 0.001 mm.
         z_axis: i32,
+        /// Rotation about X, 0.001°.
         rx_axis: i32,
     },
     /// 0x154, 0.001 °.
     EndPoseRYRZ {
+        /// Rotation about Y, 0.001°.
         ry_axis: i32,
+        /// Rotation about Z, 0.001°.
         rz_axis: i32,
     },
     /// 0x155, 0.001 °.
     JointCtrl12 {
+        /// Joint 1 target, 0.001°.
         joint_1: i32,
+        /// Joint 2 target, 0.001°.
         joint_2: i32,
     },
-    /// 0x156.
+    /// 0x156, 0.001 °.
     JointCtrl34 {
+        /// Joint 3 target, 0.001°.
         joint_3: i32,
+        /// Joint 4 target, 0.001°.
         joint_4: i32,
     },
-    /// 0x157.
+    /// 0x157, 0.001 °.
     JointCtrl56 {
+        /// Joint 5 target, 0.001°.
         joint_5: i32,
+        /// Joint 6 target, 0.001°.
         joint_6: i32,
     },
     /// 0x158 MOVE C point index: 0 invalid, 1 start, 2 middle, 3 end.
     MoveCPoint {
+        /// 0..=3, as above.
         instruction_num: u8,
     },
+    /// 0x159, see [`GripperCtrl`].
     GripperCtrl(GripperCtrl),
+    /// 0x15A..=0x15F, see [`JointMitCtrl`].
     JointMit(JointMitCtrl),
+    /// 0x470, see [`MasterSlaveConfig`].
     MasterSlaveConfig(MasterSlaveConfig),
     /// 0x471 `EnableArm`/`DisableArm`: flag 0x02 enable, 0x01 disable.
     MotorEnable {
+        /// 1..=6 one joint motor, 7 ([`ALL_MOTORS`]) all six; the SDK also accepts 0xFF.
         motor_num: u8,
+        /// [`ENABLE_FLAG`] or [`DISABLE_FLAG`].
         enable_flag: u8,
     },
     /// 0x472: content 1 = angle limits/max speed (answer 0x473), 2 = max acc (0x47C).
     SearchMotorLimits {
+        /// The joint motor to query, 1..=6 (the SDK's check also lets 7 through).
         motor_num: u8,
+        /// 1 or 2, as above.
         search_content: u8,
     },
     /// 0x4AF `01 00 …`.
@@ -328,6 +372,7 @@ impl Command {
         ]
     }
 
+    /// `EnableArm(motor_num)`: 0x471 with [`ENABLE_FLAG`].
     pub fn enable(motor_num: u8) -> Command {
         Command::MotorEnable {
             motor_num,
@@ -335,6 +380,7 @@ impl Command {
         }
     }
 
+    /// `DisableArm(motor_num)`: 0x471 with [`DISABLE_FLAG`].
     pub fn disable(motor_num: u8) -> Command {
         Command::MotorEnable {
             motor_num,
@@ -342,6 +388,7 @@ impl Command {
         }
     }
 
+    /// The CAN id this command is sent on.
     pub fn id(&self) -> u16 {
         match self {
             Command::MotionCtrl1(_) => ids::MOTION_CTRL_1,

@@ -18,24 +18,33 @@ use super::limits::ARM_DOF;
 use super::safety::{SafetyConfig, WatchdogConfig};
 use super::twin::TwinConfig;
 
+/// Why a Piper config could not be loaded.
 #[derive(Debug, Error)]
 pub enum ConfigError {
+    /// The file could not be read.
     #[error("reading {path}")]
     Read {
+        /// The file.
         path: String,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// The text is not TOML of this schema (unknown keys are refused).
     #[error("parsing {path}")]
     Parse {
+        /// The file, or where the text came from.
         path: String,
+        /// The parser's error.
         #[source]
         source: toml::de::Error,
     },
+    /// It parses but fails a check (limits, rates, duplicate names, …).
     #[error("invalid Piper config: {0}")]
     Invalid(String),
 }
 
+/// The whole Piper config file: the arms and every section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PiperConfig {
@@ -45,10 +54,13 @@ pub struct PiperConfig {
     /// One entry per arm; the state vector is 7 values per arm, in this order.
     #[serde(rename = "arm")]
     pub arms: Vec<ArmConfig>,
+    /// `[safety]`: limits and per-command steps, shared by all arms.
     #[serde(default)]
     pub safety: SafetyConfig,
+    /// `[watchdog]`: what silence from the policy leads to.
     #[serde(default)]
     pub watchdog: WatchdogConfig,
+    /// `[sim]`: the simulated arm used for `sim` buses.
     #[serde(default)]
     pub sim: TwinConfig,
     /// The policy bridge: observation rate, session, timeouts.
@@ -77,6 +89,7 @@ impl PiperConfig {
         }
     }
 
+    /// Reads, parses and validates the TOML file at `path`.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.display().to_string(),
@@ -85,6 +98,7 @@ impl PiperConfig {
         Self::from_toml(&text, &path.display().to_string())
     }
 
+    /// Parses and validates TOML `text`; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let cfg: Self = toml::from_str(text).map_err(|source| ConfigError::Parse {
             path: origin.to_string(),
@@ -99,6 +113,8 @@ impl PiperConfig {
         ARM_DOF * self.arms.len()
     }
 
+    /// Every section's own checks, plus: at least one arm, 0 < `control_hz` ≤ 1000,
+    /// unique arm and camera names.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
         if self.arms.is_empty() {

@@ -45,11 +45,14 @@ pub fn open_bus(
 /// The arms of a config on the wall clock. With `force_sim`, every arm gets a
 /// simulated twin instead of its configured bus (`fibvla-piper … --sim`).
 pub struct Connected {
+    /// The arms, in config order.
     pub arms: ArmGroup<Box<dyn CanBus>, SystemClock>,
     /// Keep alive while the arms are used (dropping stops the simulators).
     pub sims: Vec<TwinThread>,
 }
 
+/// Opens every `[[arm]]`'s bus (or a simulated twin) and makes its [`Arm`],
+/// disabled. Fails on the first bus that cannot be opened.
 pub fn connect(cfg: &PiperConfig, force_sim: bool) -> Result<Connected, BusError> {
     let clock = SystemClock::new();
     let mut arms = Vec::new();

@@ -10,35 +10,50 @@ use super::ids;
 use super::wire::{be_i16, be_i32, be_u16, hex_id, payload, put_i32, put_u16};
 
 /// SDK effort coefficients: effort (0.001 N·m) = current (0.001 A) × k.
+///
+/// Joints 1..=3.
 pub const EFFORT_COEFF_J1_3: f64 = 1.18125;
+/// Joints 4..=6.
 pub const EFFORT_COEFF_J4_6: f64 = 0.95844;
 
 /// 0x2A1 arm status.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ArmStatus {
+    /// Control mode, indexes [`CTRL_MODE_NAMES`] (0 standby, 1 CAN command, …).
     pub ctrl_mode: u8,
+    /// Arm state, indexes [`ARM_STATUS_NAMES`] (0 normal, 1 emergency stop, …).
     pub arm_status: u8,
+    /// Move mode in effect, indexes [`MODE_FEED_NAMES`] (0 MOVE P, 1 MOVE J, …).
     pub mode_feed: u8,
+    /// Drag-teach state, indexes [`TEACH_STATUS_NAMES`].
     pub teach_status: u8,
+    /// 0 target reached, 1 not reached ([`MOTION_STATUS_NAMES`]).
     pub motion_status: u8,
+    /// Current point of an offline trajectory.
     pub trajectory_num: u8,
     /// Big-endian B6..B7: bits 8..=13 joint 1..6 angle limit, bits 0..=5 joint 1..6 communication error.
     pub err_code: u16,
 }
 
+/// [`ArmStatus::arm_status`]: no fault.
 pub const ARM_STATUS_NORMAL: u8 = 0x00;
+/// [`ArmStatus::arm_status`]: emergency stop engaged.
 pub const ARM_STATUS_EMERGENCY_STOP: u8 = 0x01;
 
 impl ArmStatus {
-    /// `joint` is 1..=6.
+    /// Whether `joint` (1..=6) is at its angle limit (`err_code` bit 7 + joint);
+    /// false for other `joint`s.
     pub fn joint_angle_limit(&self, joint: u8) -> bool {
         (1..=6).contains(&joint) && self.err_code & (1 << (7 + joint)) != 0
     }
 
+    /// Whether `joint` (1..=6) has a communication error (`err_code` bit
+    /// joint − 1); false for other `joint`s.
     pub fn joint_comm_error(&self, joint: u8) -> bool {
         (1..=6).contains(&joint) && self.err_code & (1 << (joint - 1)) != 0
     }
 
+    /// Whether the arm reports [`ARM_STATUS_EMERGENCY_STOP`].
     pub fn is_emergency_stop(&self) -> bool {
         self.arm_status == ARM_STATUS_EMERGENCY_STOP
     }
@@ -57,6 +72,7 @@ pub struct GripperFeedback {
 }
 
 impl GripperFeedback {
+    /// Status bit 6: the gripper driver is enabled.
     pub fn enabled(&self) -> bool {
         self.status_code & 0x40 != 0
     }
@@ -71,6 +87,7 @@ pub struct HighSpeed {
     pub motor_speed: i16,
     /// 0.001 A. Documented uint16, decoded signed by the SDK — so do we.
     pub current: i16,
+    /// Motor position, 0.001 rad.
     pub pos: i32,
 }
 
@@ -104,6 +121,7 @@ pub struct LowSpeed {
     pub bus_current: u16,
 }
 
+/// [`LowSpeed::foc_status_code`] bit 6: the driver is enabled.
 pub const DRIVER_ENABLED_BIT: u8 = 0x40;
 
 impl LowSpeed {
@@ -116,6 +134,7 @@ impl LowSpeed {
 /// 0x473: answer to 0x472 content 1.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct MotorAngleLimitMaxSpd {
+    /// The joint motor answered for, 1..=6.
     pub motor_num: u8,
     /// 0.1 °.
     pub max_angle_limit: i16,
@@ -129,52 +148,78 @@ pub struct MotorAngleLimitMaxSpd {
 /// CAN id.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Feedback {
+    /// 0x2A1, see [`ArmStatus`].
     Status(ArmStatus),
     /// 0x2A2, 0.001 mm.
     EndPoseXY {
+        /// End-effector X, 0.001 mm.
         x_axis: i32,
+        /// End-effector Y, 0.001 mm.
         y_axis: i32,
     },
     /// 0x2A3, 0.001 mm / 0.001 °.
     EndPoseZRX {
+        /// End-effector Z, 0.001 mm.
         z_axis: i32,
+        /// Rotation about X, 0.001°.
         rx_axis: i32,
     },
     /// 0x2A4, 0.001 °.
     EndPoseRYRZ {
+        /// Rotation about Y, 0.001°.
         ry_axis: i32,
+        /// Rotation about Z, 0.001°.
         rz_axis: i32,
     },
     /// 0x2A5, 0.001 °.
     Joint12 {
+        /// Joint 1 angle, 0.001°.
         joint_1: i32,
+        /// Joint 2 angle, 0.001°.
         joint_2: i32,
     },
+    /// 0x2A6, 0.001 °.
     Joint34 {
+        /// Joint 3 angle, 0.001°.
         joint_3: i32,
+        /// Joint 4 angle, 0.001°.
         joint_4: i32,
     },
+    /// 0x2A7, 0.001 °.
     Joint56 {
+        /// Joint 5 angle, 0.001°.
         joint_5: i32,
+        /// Joint 6 angle, 0.001°.
         joint_6: i32,
     },
+    /// 0x2A8, see [`GripperFeedback`].
     Gripper(GripperFeedback),
+    /// 0x251..=0x256, see [`HighSpeed`].
     HighSpeed(HighSpeed),
+    /// 0x261..=0x266, see [`LowSpeed`].
     LowSpeed(LowSpeed),
+    /// 0x473, see [`MotorAngleLimitMaxSpd`].
     MotorAngleLimitMaxSpd(MotorAngleLimitMaxSpd),
     /// 0x47C: answer to 0x472 content 2, 0.001 rad/s².
     MotorMaxAccLimit {
+        /// The joint motor answered for, 1..=6.
         joint_motor_num: u8,
+        /// Max joint acceleration, 0.001 rad/s².
         max_joint_acc: u16,
     },
     /// 0x476: index = low byte of the answered instruction id (0x71 for 0x471).
     InstructionResponse {
+        /// Low byte of the answered instruction's id.
         instruction_index: u8,
+        /// 1 when the answered instruction set a motor's current position as
+        /// its zero; 0 otherwise (failed or not a zero setting).
         is_set_zero_successfully: u8,
     },
     /// 0x4AF answer: one chunk of the firmware version string.
     Firmware {
+        /// The frame's bytes; only the first `len` are meaningful.
         data: [u8; 8],
+        /// Data length of the frame, 0..=8.
         len: u8,
     },
     /// 0x151 / 0x155..=0x157 / 0x159 sent by a leader (teaching) arm in linkage mode.
@@ -297,6 +342,7 @@ impl Feedback {
         Ok(fb)
     }
 
+    /// The CAN id this feedback arrives on.
     pub fn id(&self) -> u16 {
         match self {
             Feedback::Status(_) => ids::STATUS,
@@ -404,6 +450,7 @@ impl Feedback {
         CanFrame::full(self.id(), d)
     }
 
+    /// snake_case name used as `kind` in JSON.
     pub fn kind(&self) -> &'static str {
         match self {
             Feedback::Status(_) => "arm_status",
@@ -539,6 +586,7 @@ fn enum_name(table: &[&'static str], v: u8) -> &'static str {
     table.get(usize::from(v)).copied().unwrap_or("UNKNOWN")
 }
 
+/// SDK names of [`ArmStatus::ctrl_mode`] values, by value.
 pub const CTRL_MODE_NAMES: [&str; 8] = [
     "STANDBY",
     "CAN_CTRL",
@@ -549,6 +597,7 @@ pub const CTRL_MODE_NAMES: [&str; 8] = [
     "LINKAGE_TEACHING_INPUT_MODE",
     "OFFLINE_TRAJECTORY_MODE",
 ];
+/// SDK names of [`ArmStatus::arm_status`] values, by value.
 pub const ARM_STATUS_NAMES: [&str; 16] = [
     "NORMAL",
     "EMERGENCY_STOP",
@@ -567,8 +616,10 @@ pub const ARM_STATUS_NAMES: [&str; 16] = [
     "MAIN_CONTROLLER_NTC_OVER_TEMPERATURE",
     "RELEASE_RESISTOR_NTC_OVER_TEMPERATURE",
 ];
+/// SDK names of [`ArmStatus::mode_feed`] values, by value.
 pub const MODE_FEED_NAMES: [&str; 6] =
     ["MOVE_P", "MOVE_J", "MOVE_L", "MOVE_C", "MOVE_M", "MOVE_CPV"];
+/// SDK names of [`ArmStatus::teach_status`] values, by value.
 pub const TEACH_STATUS_NAMES: [&str; 8] = [
     "DISABLED",
     "START_RECORDING",
@@ -579,6 +630,7 @@ pub const TEACH_STATUS_NAMES: [&str; 8] = [
     "TERMINATE_EXECUTION",
     "MOVE_TO_START",
 ];
+/// SDK names of [`ArmStatus::motion_status`] values, by value.
 pub const MOTION_STATUS_NAMES: [&str; 2] =
     ["REACH_TARGET_POS_SUCCESSFULLY", "REACH_TARGET_POS_FAILED"];
 

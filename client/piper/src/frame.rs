@@ -11,12 +11,20 @@ pub const MAX_STD_ID: u16 = 0x7FF;
 /// Why a frame could not be built or parsed.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum FrameError {
+    /// The id is above [`MAX_STD_ID`].
     #[error("CAN id 0x{0:X} does not fit in 11 bits (standard frames only)")]
     IdOutOfRange(u32),
+    /// More than 8 data bytes.
     #[error("{0} data bytes: a classic CAN frame carries at most 8")]
     TooLong(usize),
     #[error("cannot parse {input:?} as a candump frame ID#DATA: {reason}")]
-    Parse { input: String, reason: &'static str },
+    /// Text that is not candump `ID#DATA`.
+    Parse {
+        /// The text given.
+        input: String,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
 }
 
 /// A standard-id data frame. The Piper only uses these, always with 8 bytes,
@@ -65,6 +73,7 @@ impl CanFrame {
         }
     }
 
+    /// The 11-bit identifier.
     pub fn id(&self) -> u16 {
         self.id
     }
@@ -74,10 +83,12 @@ impl CanFrame {
         &self.data[..usize::from(self.len)]
     }
 
+    /// Number of data bytes, 0..=8.
     pub fn len(&self) -> usize {
         usize::from(self.len)
     }
 
+    /// Whether the frame carries no data.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -10,23 +10,28 @@ use super::clock::Clock;
 use super::limits::ARM_DOF;
 use super::safety::{Filtered, SafetyError, WatchdogState};
 
+/// Arms driven together: states concatenated, one action split across them.
 pub struct ArmGroup<B: CanBus, C: Clock> {
     arms: Vec<Arm<B, C>>,
 }
 
 impl<B: CanBus, C: Clock> ArmGroup<B, C> {
+    /// The arms in state/action order.
     pub fn new(arms: Vec<Arm<B, C>>) -> Self {
         Self { arms }
     }
 
+    /// The arms, in order.
     pub fn arms(&self) -> &[Arm<B, C>] {
         &self.arms
     }
 
+    /// The arms, mutably.
     pub fn arms_mut(&mut self) -> &mut [Arm<B, C>] {
         &mut self.arms
     }
 
+    /// Length of the state and the action: [`ARM_DOF`] per arm.
     pub fn state_dim(&self) -> usize {
         ARM_DOF * self.arms.len()
     }
@@ -96,6 +101,7 @@ impl<B: CanBus, C: Clock> ArmGroup<B, C> {
             .collect()
     }
 
+    /// [`Arm::tick`] on every arm, in order; stops at the first error.
     pub fn tick(&mut self) -> Result<Vec<WatchdogState>, ArmError> {
         self.arms.iter_mut().map(Arm::tick).collect()
     }

@@ -11,6 +11,8 @@ use super::bus::CanBus;
 use super::clock::Clock;
 use super::group::ArmGroup;
 
+/// Owns an [`ArmGroup`] (reachable through `Deref`) and shuts down, on drop,
+/// every arm that still [`needs_disable`](crate::Arm::needs_disable).
 pub struct ArmGuard<B: CanBus, C: Clock> {
     arms: ArmGroup<B, C>,
     settle: Duration,

@@ -6,18 +6,27 @@
 use image::RgbImage;
 use thiserror::Error;
 
+/// Why a camera buffer could not be turned into RGB.
 #[derive(Debug, Error, PartialEq)]
 pub enum PixelError {
+    /// The YUYV buffer is smaller than its size and stride need (or the height is 0).
     #[error("YUYV frame {width}x{height} (stride {stride}) needs {need} bytes, got {got}")]
     ShortYuyv {
+        /// Frame width, pixels.
         width: u32,
+        /// Frame height, pixels.
         height: u32,
+        /// Bytes per row.
         stride: usize,
+        /// Bytes the frame needs.
         need: usize,
+        /// Bytes the buffer has.
         got: usize,
     },
+    /// YUYV packs pixel pairs, so the width must be even.
     #[error("YUYV frames need an even width, got {0}")]
     OddWidth(u32),
+    /// The MJPEG buffer did not decode as a JPEG.
     #[error("MJPEG frame: {0}")]
     Jpeg(String),
 }

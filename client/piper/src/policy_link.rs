@@ -20,8 +20,10 @@ use fibvla_client::policy::{ClientError, ConnectOptions, PolicyClient, Session};
 /// Why a reconnection attempt failed.
 #[derive(Debug, Error)]
 pub enum ReconnectError {
+    /// Connecting or opening the session failed.
     #[error(transparent)]
     Client(#[from] ClientError),
+    /// The session opened, but its policy failed the [`PolicyCheck`].
     #[error("the re-opened session's policy does not fit this robot: {0}")]
     Mismatch(String),
 }
@@ -191,10 +193,12 @@ impl GrpcPolicyLink {
         self
     }
 
+    /// The current session's policy (state/action sizes, cameras, …).
     pub fn info(&self) -> &pb::PolicyInfo {
         &self.current.session.session.info
     }
 
+    /// The current session's id (it changes on reconnection).
     pub fn session_id(&self) -> &str {
         &self.current.session.session.id
     }

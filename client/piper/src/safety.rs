@@ -15,8 +15,11 @@ use super::limits::{ARM_DOF, SDK_GRIPPER_MAX_M, SDK_JOINT_MAX_DEG, SDK_JOINT_MIN
 pub struct SafetyConfig {
     /// Per-joint lower limit; must lie within the SDK limits.
     pub joint_min_deg: [f64; 6],
+    /// Per-joint upper limit; must lie within the SDK limits.
     pub joint_max_deg: [f64; 6],
+    /// Lowest gripper stroke target, m (≥ 0).
     pub gripper_min_m: f64,
+    /// Highest gripper stroke target, m (≤ the SDK's 0.07).
     pub gripper_max_m: f64,
     /// Largest change of any joint target from one command to the next
     /// (0.5° per command at 200 Hz = 100°/s).
@@ -39,6 +42,7 @@ impl Default for SafetyConfig {
 }
 
 impl SafetyConfig {
+    /// Checks that the limits are ordered and within the SDK's, and the steps positive.
     pub fn validate(&self) -> Result<(), String> {
         for j in 0..6 {
             let (lo, hi) = (self.joint_min_deg[j], self.joint_max_deg[j]);
@@ -75,10 +79,18 @@ impl SafetyConfig {
     }
 }
 
+/// Why the filter could not produce a command.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum SafetyError {
+    /// The action does not have [`ARM_DOF`] values.
     #[error("action has {got} values, the arm takes {want} (6 joints in rad + gripper in m)")]
-    WrongLength { got: usize, want: usize },
+    WrongLength {
+        /// Values in the action.
+        got: usize,
+        /// [`ARM_DOF`].
+        want: usize,
+    },
+    /// No [`SafetyFilter::reset`] yet, so there is no pose to limit the step from.
     #[error("the safety filter has no reference pose yet (enable the arm first)")]
     NotInitialised,
 }
@@ -86,23 +98,31 @@ pub enum SafetyError {
 /// Counters the bridge can export.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SafetyStats {
+    /// Finite actions filtered and passed on (clamped or not).
     pub accepted: u64,
     /// Actions with NaN/inf: never sent, the last safe command was repeated.
     pub nonfinite_held: u64,
+    /// Accepted actions with some value outside the limits.
     pub clamped: u64,
+    /// Accepted actions with some value moved back to within one step of the last command.
     pub rate_limited: u64,
 }
 
 /// One filtered command and what the filter did to it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Filtered {
+    /// What is sent: six joints (rad) then the gripper (m).
     pub command: [f32; ARM_DOF],
     /// The action was not finite: `command` is the previous safe command.
     pub held: bool,
+    /// Some value was clamped into the limits.
     pub clamped: bool,
+    /// Some value was limited to one step from the last command.
     pub rate_limited: bool,
 }
 
+/// The per-command filter: finite values only, within the configured
+/// limits, at most one step (per joint / gripper) from the previous command.
 pub struct SafetyFilter {
     lo: [f32; ARM_DOF],
     hi: [f32; ARM_DOF],
@@ -112,6 +132,8 @@ pub struct SafetyFilter {
 }
 
 impl SafetyFilter {
+    /// A filter with `cfg`'s limits, converted to rad; it needs a
+    /// [`reset`](Self::reset) before its first command.
     pub fn new(cfg: &SafetyConfig) -> Self {
         let mut lo = [0f32; ARM_DOF];
         let mut hi = [0f32; ARM_DOF];
@@ -148,10 +170,12 @@ impl SafetyFilter {
         self.last = Some(m);
     }
 
+    /// The reference for the next step: the last command, or the reset pose.
     pub fn last(&self) -> Option<[f32; ARM_DOF]> {
         self.last
     }
 
+    /// The filter's counters.
     pub fn stats(&self) -> SafetyStats {
         self.stats
     }
@@ -217,6 +241,7 @@ impl Default for WatchdogConfig {
 }
 
 impl WatchdogConfig {
+    /// Checks 0 < `hold_after_ms` < `disable_after_ms`.
     pub fn validate(&self) -> Result<(), String> {
         if self.hold_after_ms == 0 || self.disable_after_ms <= self.hold_after_ms {
             return Err("watchdog: need 0 < hold_after_ms < disable_after_ms".into());
@@ -245,6 +270,7 @@ pub struct Watchdog {
 }
 
 impl Watchdog {
+    /// A watchdog whose silence starts at `now`.
     pub fn new(cfg: &WatchdogConfig, now: Duration) -> Self {
         Self {
             hold_after: Duration::from_millis(cfg.hold_after_ms),
@@ -258,10 +284,12 @@ impl Watchdog {
         self.last_fresh = self.last_fresh.max(now);
     }
 
+    /// Time since the last fresh action (zero if `now` is earlier).
     pub fn silence(&self, now: Duration) -> Duration {
         now.saturating_sub(self.last_fresh)
     }
 
+    /// The state the silence at `now` calls for.
     pub fn tick(&self, now: Duration) -> WatchdogState {
         let s = self.silence(now);
         if s >= self.disable_after {

@@ -14,27 +14,42 @@ use super::command::{
 use super::error::RangeError;
 use super::frame::CanFrame;
 
+/// Why an SDK call given by name and text arguments cannot be turned into frames.
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum SdkCallError {
+    /// No call (or alias) of that name in [`CALLS`].
     #[error("unknown command {0:?}; `fibvla-piper frames --help` lists them")]
     UnknownCall(String),
+    /// Too few or too many arguments.
     #[error("{call}: expected {expected} but got {got} values (usage: {usage})")]
     Arity {
+        /// The call's name.
         call: &'static str,
+        /// How many were expected, e.g. `"2 to 4"`.
         expected: String,
+        /// How many were given.
         got: usize,
+        /// The call's [`CallSpec::usage`].
         usage: String,
     },
+    /// An argument that is not an integer, or does not fit its type.
     #[error("{call}: {arg} = {value:?} is not {what}")]
     BadNumber {
+        /// The call's name.
         call: &'static str,
+        /// The argument's name.
         arg: &'static str,
+        /// The text given for it.
         value: String,
+        /// What it should be, e.g. `"a byte (0..=255)"`.
         what: &'static str,
     },
+    /// The values parse but the SDK would refuse them.
     #[error("{call}")]
     Range {
+        /// The call's name.
         call: &'static str,
+        /// The refusal.
         #[source]
         source: RangeError,
     },
@@ -43,10 +58,15 @@ pub enum SdkCallError {
 /// One SDK call: its kebab name, the argument names, how many are required,
 /// the defaults of the optional rest.
 pub struct CallSpec {
+    /// Kebab-case SDK method name, e.g. `joint-ctrl`.
     pub name: &'static str,
+    /// Other names accepted for the call.
     pub aliases: &'static [&'static str],
+    /// Argument names in SDK order.
     pub args: &'static [&'static str],
+    /// Defaults of the trailing optional arguments (the last `defaults.len()` of `args`).
     pub defaults: &'static [i64],
+    /// One-line description for `--help`.
     pub help: &'static str,
 }
 
@@ -55,6 +75,7 @@ impl CallSpec {
         self.args.len() - self.defaults.len()
     }
 
+    /// `name req… [opt=default]…`, as shown in errors and help.
     pub fn usage(&self) -> String {
         let req = self.required();
         let mut s = self.name.to_string();
@@ -75,6 +96,7 @@ macro_rules! spec {
     };
 }
 
+/// Every SDK call this module knows.
 pub const CALLS: &[CallSpec] = &[
     spec!(
         "joint-ctrl",
@@ -210,6 +232,7 @@ pub const CALLS: &[CallSpec] = &[
     ),
 ];
 
+/// The call named `name` or having it as an alias.
 pub fn find(name: &str) -> Option<&'static CallSpec> {
     CALLS
         .iter()

@@ -42,6 +42,7 @@ pub struct TwinConfig {
     pub max_joint_speed_deg_s: f64,
     /// First-order lag of the joint position loop.
     pub time_constant_ms: f64,
+    /// Gripper stroke speed cap, m/s.
     pub gripper_speed_m_s: f64,
     /// Status, end pose, joints, gripper, high-speed driver frames.
     pub fast_feedback_hz: f64,
@@ -49,7 +50,9 @@ pub struct TwinConfig {
     pub low_speed_hz: f64,
     /// Integration step.
     pub step_ms: f64,
+    /// Joint angles at power-on, deg (within the SDK limits).
     pub initial_joints_deg: [f64; 6],
+    /// Gripper stroke at power-on, m (0..=0.07).
     pub initial_gripper_m: f64,
 }
 
@@ -69,6 +72,7 @@ impl Default for TwinConfig {
 }
 
 impl TwinConfig {
+    /// Checks that rates, times and speeds are positive and the initial pose within the limits.
     pub fn validate(&self) -> Result<(), String> {
         let pos = |k: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
@@ -98,15 +102,22 @@ impl TwinConfig {
     }
 }
 
+/// Counters of a [`PiperTwin`] since it was made.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct TwinStats {
+    /// Frames received.
     pub frames_in: u64,
+    /// Feedback frames sent.
     pub frames_out: u64,
+    /// Frames that are not commands, or carry an invalid enable flag.
     pub undecodable: u64,
+    /// Joint targets for a motor that is not enabled.
     pub ignored_disabled: u64,
+    /// Joint and gripper targets during an emergency stop.
     pub ignored_estop: u64,
     /// Joint commands outside CAN-command mode + MOVE J.
     pub ignored_mode: u64,
+    /// Commands the simulation does not model (see the module docs).
     pub unmodelled: u64,
 }
 
@@ -115,6 +126,8 @@ fn period(hz: f64) -> Duration {
     Duration::from_nanos((1e9 / hz).round() as u64)
 }
 
+/// The simulated arm: reads commands from, and streams feedback onto, its bus
+/// endpoint as [`advance`](Self::advance) moves its time on.
 pub struct PiperTwin<B: CanBus> {
     bus: B,
     cfg: TwinConfig,
@@ -167,34 +180,43 @@ impl<B: CanBus> PiperTwin<B> {
         }
     }
 
+    /// Simulated time since power-on.
     pub fn now(&self) -> Duration {
         self.now
     }
 
+    /// Current joint angles, rad.
     pub fn joints_rad(&self) -> [f64; 6] {
         self.q
     }
 
+    /// Current joint targets (clamped to the limits), rad.
     pub fn targets_rad(&self) -> [f64; 6] {
         self.target
     }
 
+    /// Current gripper stroke, m.
     pub fn gripper_m(&self) -> f64 {
         self.gripper
     }
 
+    /// Which joint motors (1..=6) are enabled.
     pub fn motor_enabled(&self) -> [bool; 6] {
         self.motor_enabled
     }
 
+    /// Whether the gripper is enabled: bit 0 of the last 0x159 status code,
+    /// cleared by a resume.
     pub fn gripper_enabled(&self) -> bool {
         self.gripper_enabled
     }
 
+    /// Whether an emergency stop is in force.
     pub fn is_estopped(&self) -> bool {
         self.estop
     }
 
+    /// The simulation's counters.
     pub fn stats(&self) -> TwinStats {
         self.stats
     }
@@ -529,6 +551,7 @@ impl TwinClock {
         Self { sims }
     }
 
+    /// Locks the `i`-th simulated arm for inspection.
     pub fn sim(&self, i: usize) -> MutexGuard<'_, PiperTwin<MemoryBus>> {
         lock(&self.sims[i])
     }
@@ -556,6 +579,7 @@ pub struct TwinThread {
 }
 
 impl TwinThread {
+    /// Locks the simulated arm for inspection (the thread waits meanwhile).
     pub fn sim(&self) -> MutexGuard<'_, PiperTwin<MemoryBus>> {
         lock(&self.sim)
     }

@@ -11,6 +11,7 @@ pub fn rad_to_joint_units(rad: f64) -> i32 {
     saturate_i32((rad * JOINT_UNITS_PER_RAD).round())
 }
 
+/// 0.001° → radians.
 pub fn joint_units_to_rad(units: i32) -> f64 {
     f64::from(units) / JOINT_UNITS_PER_RAD
 }
@@ -20,6 +21,7 @@ pub fn m_to_gripper_units(m: f64) -> i32 {
     saturate_i32((m * GRIPPER_UNITS_PER_M).round())
 }
 
+/// 0.001 mm → metres.
 pub fn gripper_units_to_m(units: i32) -> f64 {
     f64::from(units) / GRIPPER_UNITS_PER_M
 }

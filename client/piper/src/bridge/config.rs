@@ -28,6 +28,7 @@ pub struct BridgeConfig {
     pub stop_settle_ms: u64,
     /// Feedback older than this stops the bridge (cable, adapter, power).
     pub max_feedback_age_ms: u64,
+    /// How camera frames are encoded for the server (default JPEG).
     pub image_encoding: ImageEncoding,
     /// A chunk action is executed only while the observation it was planned
     /// from is at most this old; otherwise the measured pose is held.
@@ -66,6 +67,8 @@ impl Default for BridgeConfig {
 }
 
 impl BridgeConfig {
+    /// Checks 0 < `observation_hz` ≤ `control_hz`, positive timeouts and ages,
+    /// and `max_steps`/`execute_steps` ≥ 1 when set.
     pub fn validate(&self, control_hz: f64) -> Result<(), String> {
         let hz = self.observation_hz;
         if !(hz.is_finite() && hz > 0.0 && hz <= control_hz) {

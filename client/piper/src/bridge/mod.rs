@@ -44,29 +44,53 @@ pub use config::BridgeConfig;
 pub use report::{ArmReport, BridgeReport, EndReason, SafetyReport};
 pub use run::{Bridge, Pacing};
 
+/// Why a bridge run could not start, or ended with an error.
 #[derive(Debug, Error)]
 pub enum BridgeError {
+    /// An arm failed (bus, safety, enable/disable, e-stop).
     #[error(transparent)]
     Arm(#[from] ArmError),
+    /// The policy link failed (with `reconnect_window_ms` > 0 the bridge first
+    /// tries to reconnect).
     #[error("policy server")]
     Policy(#[source] ClientError),
+    /// A camera could not be opened or read.
     #[error(transparent)]
     Camera(#[from] CameraError),
+    /// The first chunk of an episode did not arrive within `first_chunk_timeout_ms`.
     #[error("no first chunk from the policy server within {0:?}")]
     FirstChunkTimeout(Duration),
     #[error("no chunk for due step {step} within {after:?}")]
-    ChunkTimeout { step: u64, after: Duration },
-    #[error("arm {arm}: feedback is {age:?} old (cable, adapter or power?)")]
-    StaleFeedback { arm: String, age: Duration },
-    #[error("the policy server was lost and not regained within {after:?} ({attempts} attempts)")]
-    ReconnectFailed {
+    /// The chunk for a due step did not arrive within `chunk_timeout_ms`.
+    ChunkTimeout {
+        /// The observation step whose action was due.
+        step: u64,
+        /// How long the bridge waited.
         after: Duration,
+    },
+    #[error("arm {arm}: feedback is {age:?} old (cable, adapter or power?)")]
+    /// An arm's feedback is older than `max_feedback_age_ms`.
+    StaleFeedback {
+        /// The arm's name.
+        arm: String,
+        /// Age of its last decoded frame.
+        age: Duration,
+    },
+    #[error("the policy server was lost and not regained within {after:?} ({attempts} attempts)")]
+    /// The link was lost and no new session opened within `reconnect_window_ms`.
+    ReconnectFailed {
+        /// Time spent trying.
+        after: Duration,
+        /// Reconnect attempts made.
         attempts: u32,
+        /// The last attempt's error.
         #[source]
         cause: ClientError,
     },
+    /// The served policy's state/action size or cameras do not match the config.
     #[error("the served policy does not fit this robot: {0}")]
     Mismatch(String),
+    /// The `[bridge]` section (or the arms given) fails its checks.
     #[error("invalid bridge config: {0}")]
     Config(String),
 }

@@ -18,20 +18,31 @@ pub enum EndReason {
     WatchdogDisabled,
 }
 
+/// One arm's part of a [`BridgeReport`].
 #[derive(Debug, Clone, Serialize)]
 pub struct ArmReport {
+    /// The arm's name.
     pub name: String,
+    /// Targets sent, holds included ([`ArmStats::commands_sent`]).
     pub commands_sent: u64,
+    /// Cycles the watchdog held the position.
     pub holds_sent: u64,
+    /// Frames received from the arm's bus.
     pub frames_in: u64,
+    /// What the safety filter did.
     pub safety: SafetyReport,
 }
 
+/// The safety filter's counters ([`SafetyStats`]) in a report.
 #[derive(Debug, Clone, Serialize)]
 pub struct SafetyReport {
+    /// Finite actions passed on.
     pub accepted: u64,
+    /// Non-finite actions: not sent, the last safe command repeated.
     pub nonfinite_held: u64,
+    /// Accepted actions clamped into the limits.
     pub clamped: u64,
+    /// Accepted actions limited to one step from the last command.
     pub rate_limited: u64,
 }
 
@@ -55,29 +66,35 @@ impl ArmReport {
 /// What a run did; also available after an error.
 #[derive(Debug, Clone, Serialize)]
 pub struct BridgeReport {
+    /// Why the run ended; `None` if it ended with an error.
     pub end: Option<EndReason>,
     /// Observation steps reached (the last executed step + 1), summed over episodes.
     pub steps: u64,
     /// Sessions run: 1 + successful reconnections.
     pub episodes: u64,
+    /// Successful reconnections to the policy server.
     pub reconnects: u64,
     /// Control cycles spent holding while reconnecting.
     pub reconnect_ticks: u64,
     /// Control cycles whose action was older than `max_chunk_age_ms`: held instead.
     pub stale_ticks: u64,
+    /// Observations handed to the transport.
     pub observations_sent: u64,
     /// Observations the transport had no room for.
     pub observations_dropped: u64,
     /// Steps the loop fell behind and skipped.
     pub steps_skipped: u64,
+    /// Action chunks received from the server.
     pub chunks_received: u64,
     /// Chunks the action queue refused (non-finite, wrong shape): never executed.
     pub chunks_rejected: u64,
     /// Chunks that arrived after their start step (joined mid-chunk).
     pub chunks_late: u64,
-    /// Control cycles; with a chunk action; in watchdog hold.
+    /// Control cycles.
     pub ticks: u64,
+    /// Control cycles that commanded a chunk action.
     pub action_ticks: u64,
+    /// Control cycles in which some arm's watchdog held the position.
     pub hold_ticks: u64,
     /// Cycles that started more than one period late.
     pub overruns: u64,
@@ -87,6 +104,7 @@ pub struct BridgeReport {
     pub latency_ms: Percentiles,
     /// Clock time from enabling to the end of the shutdown.
     pub duration_s: f64,
+    /// Per-arm counters, in config order.
     pub arms: Vec<ArmReport>,
 }
 

@@ -39,6 +39,8 @@ const LATENCY_WINDOW: usize = 256;
 /// Longest wait between two reconnection attempts.
 const MAX_BACKOFF: Duration = Duration::from_secs(2);
 
+/// The policy bridge over `arms` (held in an [`ArmGuard`]), its cameras and
+/// a policy link; see the module docs for what a run does.
 pub struct Bridge<B: CanBus, C: Clock + Clone, L: PolicyLink> {
     cfg: BridgeConfig,
     control_period: Duration,
@@ -125,6 +127,7 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         })
     }
 
+    /// The arms being driven.
     pub fn arms(&self) -> &ArmGroup<B, C> {
         &self.arms
     }
@@ -134,6 +137,7 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
         self.link
     }
 
+    /// What the run has done so far (complete once `run` returned).
     pub fn report(&self) -> BridgeReport {
         let n = self.n;
         BridgeReport {

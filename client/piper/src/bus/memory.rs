@@ -51,6 +51,7 @@ pub struct MemoryHub {
 }
 
 impl MemoryHub {
+    /// A bus with no endpoints yet.
     pub fn new() -> Self {
         Self::default()
     }
@@ -60,6 +61,7 @@ impl MemoryHub {
         self.endpoint_with_capacity(DEFAULT_QUEUE_FRAMES)
     }
 
+    /// A new node whose receive queue holds at most `capacity` frames (at least 1).
     pub fn endpoint_with_capacity(&self, capacity: usize) -> MemoryBus {
         let queue = Arc::new(Queue {
             frames: Mutex::new(VecDeque::new()),

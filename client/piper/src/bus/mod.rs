@@ -14,24 +14,39 @@ pub mod socketcan;
 
 pub use memory::{MemoryBus, MemoryHub};
 
+/// Why a bus could not be opened, or a frame not sent or received.
 #[derive(Debug, Error)]
 pub enum BusError {
+    /// An I/O error on a SocketCAN socket or an slcan adapter's serial stream.
     #[error("CAN I/O on {bus}")]
     Io {
+        /// The interface or serial device it happened on.
         bus: String,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
+    /// The serial port of an slcan adapter failed.
     #[error("serial port {device}")]
     Serial {
+        /// The serial device, e.g. `/dev/ttyACM0`.
         device: String,
+        /// The serial port error.
         #[source]
         source: serialport::Error,
     },
     #[error("slcan adapter on {device}: {reason}")]
-    Slcan { device: String, reason: String },
+    /// The slcan adapter refused a command or sent something unparseable.
+    Slcan {
+        /// The serial device.
+        device: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A frame could not be built (id or length out of range).
     #[error(transparent)]
     Frame(#[from] FrameError),
+    /// The bus kind does not exist on this OS (SocketCAN off Linux).
     #[error("{0} is not supported on this platform")]
     Unsupported(&'static str),
 }
@@ -41,12 +56,18 @@ pub enum BusError {
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum BusConfig {
     /// Linux SocketCAN interface, already up at 1 Mbit/s.
-    Socketcan { interface: String },
+    Socketcan {
+        /// Interface name, e.g. `can0`.
+        interface: String,
+    },
     /// A serial (slcan) USB-CAN adapter.
     Slcan {
+        /// Serial device, e.g. `/dev/ttyACM0`.
         device: String,
+        /// CAN bit rate, bit/s (default 1 000 000, the Piper's).
         #[serde(default = "default_bitrate")]
         bitrate: u32,
+        /// Serial line speed, baud (default 115 200).
         #[serde(default = "default_serial_baud")]
         serial_baud: u32,
     },
@@ -58,6 +79,7 @@ pub enum BusConfig {
 #[derive(Debug, Error)]
 #[error("bus {spec:?}: expected socketcan:IFACE, slcan:DEVICE[@BITRATE] or sim")]
 pub struct BusSpecError {
+    /// The spec as given.
     pub spec: String,
 }
 

@@ -41,6 +41,7 @@ pub fn encode_frame(f: &CanFrame) -> String {
 /// What one adapter line means.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum SlcanEvent {
+    /// `tIIIL…`: a received standard frame.
     Frame(CanFrame),
     /// Bare `\r`: the last command was accepted.
     Ack,
@@ -63,6 +64,8 @@ pub struct LineReader {
 }
 
 impl LineReader {
+    /// Appends the events completed by `bytes` to `out`; a partial line waits
+    /// for the next call.
     pub fn push(&mut self, bytes: &[u8], out: &mut VecDeque<SlcanEvent>) {
         for &b in bytes {
             match b {
@@ -124,6 +127,7 @@ fn parse_std_frame(line: &[u8]) -> Option<CanFrame> {
 
 /// A serial port we can bound reads on. Implemented for serialport's types.
 pub trait SerialIo: Read + Write + Send {
+    /// Bounds how long a `read` blocks.
     fn set_read_timeout(&mut self, timeout: Duration) -> io::Result<()>;
 }
 
@@ -143,6 +147,7 @@ impl SerialIo for serialport::TTYPort {
 /// How long the adapter gets to answer `S8`/`O`.
 pub const COMMAND_TIMEOUT: Duration = Duration::from_millis(1000);
 
+/// A [`CanBus`] over an slcan adapter on serial port `P`.
 pub struct SlcanBus<P: SerialIo> {
     port: P,
     device: String,
@@ -195,10 +200,12 @@ impl<P: SerialIo> SlcanBus<P> {
         Ok(bus)
     }
 
+    /// Transmits the adapter refused (BEL after a send).
     pub fn tx_errors(&self) -> u64 {
         self.tx_errors
     }
 
+    /// Adapter lines that were neither frames nor acks (see [`SlcanEvent::Other`]).
     pub fn ignored_lines(&self) -> u64 {
         self.ignored_lines
     }

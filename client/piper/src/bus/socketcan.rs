@@ -8,6 +8,7 @@ use socketcan::{CanSocket, EmbeddedFrame, Id, Socket, StandardId};
 use super::{BusError, CanBus};
 use crate::frame::CanFrame;
 
+/// A [`CanBus`] on a raw SocketCAN socket.
 pub struct SocketCanBus {
     ifname: String,
     socket: CanSocket,
