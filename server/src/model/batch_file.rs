@@ -23,36 +23,62 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+/// Why a LeRobot batch file could not be read.
 #[derive(Debug, Error)]
 pub enum BatchFileError {
+    /// The file could not be read.
     #[error("reading {path}: {source}")]
     Read {
+        /// The batch file.
         path: PathBuf,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// The file is not valid safetensors.
     #[error("{path} is not a safetensors file: {source}")]
     Format {
+        /// The batch file.
         path: PathBuf,
+        /// The safetensors parser's error.
         #[source]
         source: SafeTensorError,
     },
+    /// A tensor's dtype is none a LeRobot batch holds (fp8, fp6, fp4, complex, …).
     #[error(
         "tensor {tensor:?} has dtype {dtype:?}, which a LeRobot batch does not hold \
          (expected bool, an integer type, or f16 / bf16 / f32 / f64)"
     )]
-    UnsupportedDtype { tensor: String, dtype: Dtype },
+    UnsupportedDtype {
+        /// The tensor's name.
+        tensor: String,
+        /// Its stored dtype.
+        dtype: Dtype,
+    },
+    /// An unsigned integer tensor holds a value above `i64::MAX`.
     #[error("tensor {tensor:?} ({dtype:?}) holds {value}, which does not fit an i64")]
     OutOfRange {
+        /// The tensor's name.
         tensor: String,
+        /// Its stored dtype.
         dtype: Dtype,
+        /// The first value that does not fit.
         value: u64,
     },
+    /// A `BOOL` tensor holds a byte other than 0 or 1.
     #[error("tensor {tensor:?} is bool but holds the byte {byte} (only 0 and 1 are bools)")]
-    NotABool { tensor: String, byte: u8 },
+    NotABool {
+        /// The tensor's name.
+        tensor: String,
+        /// The offending byte.
+        byte: u8,
+    },
+    /// candle could not build the loaded tensor.
     #[error("tensor {tensor:?}: {source}")]
     Tensor {
+        /// The tensor's name.
         tensor: String,
+        /// candle's error.
         #[source]
         source: candle_core::Error,
     },

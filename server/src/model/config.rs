@@ -10,20 +10,33 @@ use std::fmt;
 use std::path::Path;
 use thiserror::Error;
 
+/// Why a checkpoint's configuration files could not be used.
 #[derive(Debug, Error)]
 pub enum ConfigError {
+    /// A configuration file could not be read.
     #[error("cannot read {path}: {source}")]
     Read {
+        /// The file's path.
         path: String,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// A configuration file is not valid JSON for its schema.
     #[error("cannot parse {path}: {source}")]
     Parse {
+        /// The file's path.
         path: String,
+        /// serde_json's error (with line and column).
         source: serde_json::Error,
     },
+    /// A configuration value is out of range or inconsistent.
     #[error("{file}: {message}")]
-    Invalid { file: &'static str, message: String },
+    Invalid {
+        /// The file at fault (`config.json`, `dims.json`, …).
+        file: &'static str,
+        /// What is wrong.
+        message: String,
+    },
 }
 
 fn invalid(file: &'static str, message: impl Into<String>) -> ConfigError {
@@ -41,11 +54,17 @@ pub(crate) fn invalid_config(file: &'static str, message: impl Into<String>) -> 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GemmaDims {
+    /// Hidden size of the residual stream.
     pub width: usize,
+    /// Number of decoder layers.
     pub depth: usize,
+    /// Hidden size of the gated MLP.
     pub mlp_dim: usize,
+    /// Query heads per layer.
     pub num_heads: usize,
+    /// Key/value heads per layer (grouped-query attention; divides `num_heads`).
     pub num_kv_heads: usize,
+    /// Width of one attention head (even, for RoPE).
     pub head_dim: usize,
 }
 
@@ -78,10 +97,15 @@ impl GemmaDims {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VisionDims {
+    /// Width of the tower's tokens.
     pub hidden_size: usize,
+    /// Hidden size of each layer's MLP.
     pub intermediate_size: usize,
+    /// Number of encoder layers.
     pub num_hidden_layers: usize,
+    /// Attention heads per layer (divides `hidden_size`).
     pub num_attention_heads: usize,
+    /// Side of a square patch, in pixels.
     pub patch_size: usize,
 }
 
@@ -102,10 +126,15 @@ impl VisionDims {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelDims {
+    /// The language model (the prefix stream).
     pub vlm: GemmaDims,
+    /// The action expert (the suffix stream).
     pub expert: GemmaDims,
+    /// The vision tower.
     pub vision: VisionDims,
+    /// Rows of the token embedding table.
     pub vocab_size: usize,
+    /// Side of the square model input image, in pixels (a multiple of the patch size).
     pub image_size: usize,
 }
 
@@ -121,11 +150,14 @@ impl ModelDims {
         }
     }
 
+    /// Vision tokens per image before any connector: `(image_size / patch_size)²`.
     pub fn patches_per_image(&self) -> usize {
         let side = self.image_size / self.vision.patch_size;
         side * side
     }
 
+    /// Checks that the sizes can be built and the two streams attend jointly
+    /// (an expert layer per VLM layer).
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.validate_with_stride(1)
     }
@@ -188,19 +220,28 @@ impl ModelDims {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "UPPERCASE")]
 pub enum FeatureType {
+    /// A camera image.
     Visual,
+    /// The robot's proprioceptive state.
     State,
+    /// The action the policy outputs.
     Action,
+    /// An environment state vector.
     Env,
+    /// Language input.
     Language,
+    /// Any type this crate does not know (kept, otherwise ignored).
     #[serde(other)]
     Other,
 }
 
+/// One `input_features` / `output_features` entry: what a feature is and its shape.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Feature {
+    /// What the feature holds (`type` in the JSON).
     #[serde(rename = "type")]
     pub kind: FeatureType,
+    /// Its shape: `[dim]` for vectors, `[C, H, W]` for images.
     pub shape: Vec<usize>,
 }
 
@@ -261,6 +302,7 @@ pub enum Policy {
 }
 
 impl Policy {
+    /// The policy a `config.json` `type` names; an error for any other.
     pub fn from_type(kind: &str) -> Result<Self, ConfigError> {
         match kind {
             "pi0" => Ok(Self::Pi0),
@@ -311,36 +353,52 @@ impl Policy {
 /// fields are kept so a checkpoint written back stays LeRobot-loadable.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pi0Config {
+    /// The policy type: `pi0`, `pi05` or `smolvla` (`type` in the JSON).
     #[serde(rename = "type", default = "default_type")]
     pub kind: String,
+    /// Observation features, in document order (the camera slot order).
     #[serde(default)]
     pub input_features: OrderedFeatures,
+    /// Output features (the action).
     #[serde(default)]
     pub output_features: OrderedFeatures,
+    /// Gemma variant of the VLM (`gemma_2b`), when no `dims.json` gives the sizes.
     #[serde(default = "default_variant_vlm")]
     pub paligemma_variant: String,
+    /// Gemma variant of the action expert (`gemma_300m`), when no `dims.json` gives the sizes.
     #[serde(default = "default_variant_expert")]
     pub action_expert_variant: String,
+    /// Actions per predicted chunk, in control steps.
     #[serde(default = "default_chunk")]
     pub chunk_size: usize,
+    /// Actions LeRobot executes per chunk (kept for LeRobot; serving uses its own horizon).
     #[serde(default = "default_chunk")]
     pub n_action_steps: usize,
+    /// Width the state is zero-padded to.
     #[serde(default = "default_pad_dim")]
     pub max_state_dim: usize,
+    /// Width the action is zero-padded to (the model's action width).
     #[serde(default = "default_pad_dim")]
     pub max_action_dim: usize,
+    /// Euler steps of the flow-matching sampler.
     #[serde(default = "default_steps")]
     pub num_inference_steps: usize,
+    /// Shortest period of the sinusoidal time embedding.
     #[serde(default = "default_min_period")]
     pub min_period: f64,
+    /// Longest period of the sinusoidal time embedding.
     #[serde(default = "default_max_period")]
     pub max_period: f64,
+    /// Model input resolution `[height, width]` in pixels; must be square.
     #[serde(default = "default_resolution")]
     pub image_resolution: Vec<usize>,
+    /// Extra camera slots LeRobot adds, always missing (masked).
     #[serde(default)]
     pub empty_cameras: usize,
+    /// Most prompt tokens kept; longer prompts are truncated.
     #[serde(default = "default_tokens")]
     pub tokenizer_max_length: usize,
+    /// Every other field, kept verbatim so the file round-trips.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
 }
@@ -376,8 +434,11 @@ fn default_tokens() -> usize {
     48
 }
 
+/// Prefix of camera feature names in `input_features`.
 pub const IMAGE_FEATURE_PREFIX: &str = "observation.images.";
+/// Name of the state feature.
 pub const STATE_FEATURE: &str = "observation.state";
+/// Name of the action feature.
 pub const ACTION_FEATURE: &str = "action";
 
 impl Pi0Config {
@@ -399,11 +460,13 @@ impl Pi0Config {
         cams
     }
 
+    /// The state's width from the STATE feature's shape, else `max_state_dim`.
     pub fn state_dim(&self) -> usize {
         self.feature_dim(&self.input_features, FeatureType::State)
             .unwrap_or(self.max_state_dim)
     }
 
+    /// The action's width from the ACTION feature's shape, else `max_action_dim`.
     pub fn action_dim(&self) -> usize {
         self.feature_dim(&self.output_features, FeatureType::Action)
             .unwrap_or(self.max_action_dim)
@@ -422,6 +485,8 @@ impl Pi0Config {
         Policy::from_type(&self.kind)
     }
 
+    /// Checks the policy type, a square resolution, positive chunk, steps and
+    /// token limit, state / action widths within their pads, and at least one camera.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = "config.json";
         self.policy()?;
@@ -477,6 +542,7 @@ pub enum Fusion {
 }
 
 impl Fusion {
+    /// The `fusion` value in `fibvla.json`.
     pub fn name(self) -> &'static str {
         match self {
             Self::None => "none",
@@ -486,6 +552,7 @@ impl Fusion {
         }
     }
 
+    /// Whether the hindsight image (the CTE) is fed to the model (channel or slot fusion).
     pub fn uses_cte(self) -> bool {
         matches!(self, Self::Channels | Self::Slot)
     }
@@ -495,12 +562,15 @@ impl Fusion {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HistoryConfig {
+    /// Which past frames (offsets) each request uses.
     pub sampling: SamplingScheme,
+    /// How the hindsight image reaches the vision encoder.
     #[serde(default)]
     pub fusion: Fusion,
     /// One state token per offset of K' (else pi0's single state token).
     #[serde(default)]
     pub state_history: bool,
+    /// How the hindsight image is built from the sampled frames.
     #[serde(default)]
     pub cte: CteConfig,
     /// The execute horizon L the checkpoint was trained for (a Fibonacci
@@ -616,6 +686,7 @@ impl HistoryConfig {
         })
     }
 
+    /// The offsets `sampling` describes; an error when its parameters are invalid.
     pub fn sampling_set(&self) -> Result<SamplingSet, ConfigError> {
         self.sampling
             .build()
@@ -636,6 +707,7 @@ impl HistoryConfig {
         }
     }
 
+    /// Checks the sampling scheme, the CTE, `execute_steps >= 1` and the noise scale.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.sampling_set()?;
         self.cte
@@ -660,8 +732,11 @@ impl HistoryConfig {
 /// Everything a checkpoint directory says about the model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CheckpointConfig {
+    /// LeRobot's `config.json`.
     pub pi0: Pi0Config,
+    /// The network's sizes (`dims.json`, or derived from the Gemma variants).
     pub dims: ModelDims,
+    /// The history extensions (`fibvla.json`; plain pi0 when absent).
     pub history: HistoryConfig,
     /// Whether dims came from dims.json (else from the variants).
     pub custom_dims: bool,
@@ -670,9 +745,13 @@ pub struct CheckpointConfig {
     pub smol: Option<super::smolvla::SmolDims>,
 }
 
+/// LeRobot's policy configuration.
 pub const CONFIG_FILE: &str = "config.json";
+/// Non-standard network sizes (optional).
 pub const DIMS_FILE: &str = "dims.json";
+/// FibVLA's history extensions (optional).
 pub const HISTORY_FILE: &str = "fibvla.json";
+/// The policy's weights.
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ConfigError> {

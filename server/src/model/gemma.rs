@@ -119,7 +119,9 @@ pub struct Stream {
 /// One layer's keys and values after RoPE: `[B, KV, T, D]` each.
 #[derive(Debug, Clone)]
 pub struct LayerKv {
+    /// Keys `[B, KV, T, D]`, rotated.
     pub k: Tensor,
+    /// Values `[B, KV, T, D]`.
     pub v: Tensor,
 }
 
@@ -128,8 +130,12 @@ pub struct LayerKv {
 /// buffer preallocated once per request whose tail each denoising step
 /// overwrites (inference: no per-step copy of the prefix).
 pub enum Past<'a> {
+    /// Nothing earlier: the pass attends only to itself.
     None,
+    /// Earlier segments, each one [`LayerKv`] per layer, concatenated along
+    /// time in this call.
     Segments(&'a [Vec<LayerKv>]),
+    /// Per layer, a preallocated buffer whose tail this pass fills.
     Buffer(&'a [KvBuffer]),
 }
 
@@ -167,11 +173,15 @@ impl KvBuffer {
 /// What a pass returns: the last layer's hidden states (after the stream's
 /// final norm) unless skipped, and the pass's own K/V per layer.
 pub struct PassOutput {
+    /// `[B, T, width]` after the final norm; `None` when the pass was asked to skip it.
     pub hidden: Option<Tensor>,
+    /// This pass's own keys and values, one entry per layer.
     pub kv: Vec<LayerKv>,
 }
 
 impl Stream {
+    /// The stream under `prefix` in `w` (e.g. [`LANGUAGE`](super::weights::LANGUAGE)),
+    /// with plain RMSNorms; fails when one of its tensors is missing.
     pub fn new(
         w: &Weights,
         prefix: &str,
@@ -216,6 +226,7 @@ impl Stream {
         })
     }
 
+    /// The stream's geometry.
     pub fn dims(&self) -> &GemmaDims {
         &self.dims
     }
@@ -299,6 +310,7 @@ pub struct Rope {
 }
 
 impl Rope {
+    /// Gemma's (transformers') frequencies for `head_dim`-wide heads and base `base`.
     pub fn new(head_dim: usize, base: f32) -> Self {
         let inv_freq = (0..head_dim / 2)
             .map(|i| 1.0f32 / base.powf((2 * i) as f32 / head_dim as f32))

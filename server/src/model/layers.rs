@@ -25,6 +25,7 @@ pub fn linear(w: Tensor, b: Option<Tensor>) -> Linear {
     Linear::new(w, b)
 }
 
+/// `x · Wᵀ + b` over the last dimension.
 pub fn apply(layer: &Linear, x: &Tensor) -> Result<Tensor> {
     layer.forward(x)
 }
@@ -38,6 +39,7 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, eps: f32, k: Kernels) -> Result<Tens
     }
 }
 
+/// LayerNorm over the last dimension with weight `w`, bias `b` and epsilon `eps`.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32, k: Kernels) -> Result<Tensor> {
     match k {
         Kernels::Fast => candle_nn::ops::layer_norm(&x.contiguous()?, w, b, eps),
@@ -45,6 +47,7 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32, k: Kernels) -> R
     }
 }
 
+/// Softmax over the last dimension.
 pub fn softmax_last(x: &Tensor, k: Kernels) -> Result<Tensor> {
     match k {
         Kernels::Fast => candle_nn::ops::softmax_last_dim(&x.contiguous()?),

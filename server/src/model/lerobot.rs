@@ -13,12 +13,16 @@ use candle_core::{DType, Tensor};
 use std::collections::HashMap;
 use std::sync::Arc;
 
+/// The prompt's token ids `[B, T]` (padded).
 pub const TOKENS: &str = "observation.language.tokens";
+/// Which token positions are valid `[B, T]` (bool or 0 / 1); all valid when absent.
 pub const TOKEN_MASK: &str = "observation.language.attention_mask";
+/// Optional starting noise `[B, chunk, max_action_dim]`; drawn from the seed when absent.
 pub const NOISE: &str = "noise";
 /// FibVLA extras: states at every offset of K' `[B, N+1, S]`, and each
 /// camera's hindsight image `[B, 3, S, S]` in [0, 1].
 pub const STATE_HISTORY: &str = "observation.state_history";
+/// Prefix of a camera's hindsight image; the camera's name follows.
 pub const HINDSIGHT_PREFIX: &str = "observation.hindsight.";
 
 fn input(msg: impl Into<String>) -> ModelError {

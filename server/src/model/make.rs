@@ -35,6 +35,7 @@ pub enum Preset {
 }
 
 impl Preset {
+    /// The network sizes of this preset.
     pub fn dims(self) -> ModelDims {
         match self {
             Self::Tiny => ModelDims {
@@ -99,12 +100,20 @@ impl Preset {
 /// What to generate.
 #[derive(Debug, Clone)]
 pub struct MakeOptions {
+    /// The network's sizes; [`Self::set_policy`] replaces them for SmolVLA
+    /// with those its VLM's configuration gives.
     pub dims: ModelDims,
+    /// Seed of the random weights (each tensor's own stream derives from it and its name).
     pub seed: u64,
+    /// Camera names (without `observation.images.`), in slot order.
     pub cameras: Vec<String>,
+    /// Width of the state feature.
     pub state_dim: usize,
+    /// Width of the action feature.
     pub action_dim: usize,
+    /// Actions per chunk (`chunk_size`), in control steps.
     pub chunk: usize,
+    /// The history extensions written to `fibvla.json`.
     pub history: HistoryConfig,
     /// Write dims.json even for the standard sizes.
     pub standard_dims: bool,
@@ -143,6 +152,8 @@ pub fn smolvla_vlm(preset: Preset) -> (VlmConfig, usize) {
 }
 
 impl MakeOptions {
+    /// A pi0 checkpoint of `preset`'s sizes: two cameras (`image`, `wrist_image`),
+    /// an 8-dim state, a 7-dim action, 50-step chunks, no history.
     pub fn new(preset: Preset, seed: u64) -> Self {
         Self {
             dims: preset.dims(),

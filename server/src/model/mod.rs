@@ -28,20 +28,28 @@ use candle_core::Device;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+/// Why a checkpoint could not be loaded or generated, or a model call failed.
 #[derive(Debug, Error)]
 pub enum ModelError {
+    /// `config.json`, `dims.json`, `fibvla.json` or `vlm_config.json` is unreadable or invalid.
     #[error(transparent)]
     Config(#[from] config::ConfigError),
+    /// `model.safetensors` is unreadable or does not match the expected manifest.
     #[error(transparent)]
     Weights(#[from] weights::WeightsError),
+    /// The tokenizer could not be loaded, built or run.
     #[error(transparent)]
     Text(#[from] text::TextError),
+    /// The normalisation statistics could not be read or do not fit the features.
     #[error(transparent)]
     Normalize(#[from] normalize::NormalizeError),
+    /// A tensor operation failed.
     #[error("model computation failed: {0}")]
     Candle(#[from] candle_core::Error),
+    /// A file could not be read or written: the path, then the reason.
     #[error("{0}: {1}")]
     Io(String, String),
+    /// A batch or generation request is malformed (missing or misshapen tensors, bad options).
     #[error("invalid input: {0}")]
     Input(String),
 }
@@ -49,9 +57,13 @@ pub enum ModelError {
 /// A checkpoint loaded for inference: the model, its tokenizer (if the
 /// checkpoint ships one) and its normaliser.
 pub struct LoadedCheckpoint {
+    /// The network with its weights.
     pub model: Pi0Model,
+    /// The prompt tokenizer from `tokenizer.json`; `None` when the checkpoint ships none.
     pub tokenizer: Option<text::PromptTokenizer>,
+    /// State / action (un)normalisation with the checkpoint's statistics.
     pub normalizer: normalize::Normalizer,
+    /// The checkpoint directory it was loaded from.
     pub dir: PathBuf,
 }
 

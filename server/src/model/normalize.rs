@@ -9,15 +9,25 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+/// LeRobot's preprocessor pipeline; its normalizer step names the statistics file.
 pub const PREPROCESSOR_FILE: &str = "policy_preprocessor.json";
+/// LeRobot's postprocessor pipeline (the action's unnormaliser).
 pub const POSTPROCESSOR_FILE: &str = "policy_postprocessor.json";
 /// LeRobot's epsilon in `(x − mean) / (std + eps)`.
 pub const EPS: f32 = 1e-8;
 
+/// Why the normalisation statistics could not be used.
 #[derive(Debug, Error)]
 pub enum NormalizeError {
+    /// The statistics file (or the processor file naming it) could not be read or parsed.
     #[error("cannot read normalisation stats {path}: {reason}")]
-    Read { path: String, reason: String },
+    Read {
+        /// The file (or directory searched).
+        path: String,
+        /// Why it failed.
+        reason: String,
+    },
+    /// The statistics are malformed or do not fit the feature's width.
     #[error("normalisation stats: {0}")]
     Invalid(String),
 }
@@ -25,19 +35,28 @@ pub enum NormalizeError {
 /// Per-dimension statistics of one feature.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Stats {
+    /// No normalisation (LeRobot IDENTITY).
     Identity,
+    /// LeRobot MEAN_STD: `(x − mean) / (std + EPS)`.
     MeanStd {
+        /// Per-dimension mean.
         mean: Vec<f32>,
+        /// Per-dimension standard deviation.
         std: Vec<f32>,
     },
+    /// LeRobot MIN_MAX: `[min, max]` maps to `[−1, 1]` (`EPS` added to the range).
     MinMax {
+        /// Per-dimension minimum.
         min: Vec<f32>,
+        /// Per-dimension maximum.
         max: Vec<f32>,
     },
     /// LeRobot QUANTILES (pi0.5's default): the 1st and 99th percentiles map
     /// to −1 and 1; a zero range divides by `EPS` instead.
     Quantiles {
+        /// Per-dimension 1st percentile.
         q01: Vec<f32>,
+        /// Per-dimension 99th percentile.
         q99: Vec<f32>,
     },
 }
@@ -51,6 +70,8 @@ impl Stats {
         }
     }
 
+    /// Normalises `x` in place, dimension by dimension (extra values past the
+    /// statistics are left as they are).
     pub fn normalize(&self, x: &mut [f32]) {
         match self {
             Self::Quantiles { q01, q99 } => {
@@ -72,6 +93,7 @@ impl Stats {
         }
     }
 
+    /// The inverse of [`Self::normalize`], in place.
     pub fn unnormalize(&self, x: &mut [f32]) {
         match self {
             Self::Quantiles { q01, q99 } => {
@@ -123,11 +145,14 @@ fn quantile_range(q01: f32, q99: f32) -> f32 {
 /// The checkpoint's normaliser for the state and the action.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Normalizer {
+    /// Statistics of `observation.state`.
     pub state: Stats,
+    /// Statistics of `action`.
     pub action: Stats,
 }
 
 impl Normalizer {
+    /// No normalisation of either feature.
     pub fn identity() -> Self {
         Self {
             state: Stats::Identity,

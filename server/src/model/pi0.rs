@@ -41,7 +41,9 @@ pub enum SlotInput {
     /// Pixels in [0, 1] at model resolution (3 planes), with the hindsight
     /// image for channel fusion.
     Image {
+        /// The camera frame.
         pixels: Arc<PlanarImage>,
+        /// The camera's hindsight image (channel fusion); `None` elsewhere.
         hindsight: Option<Arc<PlanarImage>>,
     },
     /// Image tokens computed earlier (`[P, vlm_width]`), e.g. a cached
@@ -52,6 +54,7 @@ pub enum SlotInput {
 /// One row of a batch, prepared by the temporal core and the engine.
 #[derive(Debug, Clone)]
 pub struct PreparedRow {
+    /// One input per image slot, [`ModelSpec::slot_count`] long.
     pub slots: Vec<SlotInput>,
     /// Valid language token ids (no padding).
     pub tokens: Vec<u32>,
@@ -66,12 +69,16 @@ pub struct PreparedRow {
 /// Milliseconds per stage of one model call.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ModelTiming {
+    /// Vision tower over every image slot, in ms.
     pub vision_ms: f64,
+    /// Prefix pass (VLM over images, language and state; K/V cached), in ms.
     pub prefix_ms: f64,
+    /// Each Euler step (expert pass and update), in ms, in order.
     pub denoise_ms: Vec<f64>,
 }
 
 impl ModelTiming {
+    /// All Euler steps together, in ms.
     pub fn denoise_total_ms(&self) -> f64 {
         self.denoise_ms.iter().sum()
     }
@@ -80,8 +87,11 @@ impl ModelTiming {
 /// Intermediates for parity tests.
 #[derive(Debug, Default)]
 pub struct Trace {
+    /// The prefix embeddings fed to the VLM `[B, T, vlm_width]`.
     pub prefix_embeddings: Option<Tensor>,
+    /// The prefix pass's first-layer keys and values.
     pub prefix_kv_layer0: Option<LayerKv>,
+    /// The velocity of each Euler step `[B, chunk, max_action_dim]`.
     pub velocities: Vec<Tensor>,
     /// pi0.5: the expert's adaRMS conditioning at each Euler step.
     pub conditions: Vec<Tensor>,
@@ -90,21 +100,35 @@ pub struct Trace {
 /// The sizes the model was built with.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelSpec {
+    /// The checkpoint's configuration the model was built from.
     pub config: CheckpointConfig,
+    /// Which policy (pi0, pi0.5 or SmolVLA).
     pub policy: Policy,
+    /// Camera names in slot order, including LeRobot's empty cameras.
     pub cameras: Vec<String>,
+    /// Actions per chunk, in control steps.
     pub chunk: usize,
+    /// Euler steps per chunk.
     pub steps: usize,
+    /// Width the state is zero-padded to (`max_state_dim`).
     pub state_pad: usize,
+    /// Width of the model's actions (`max_action_dim`).
     pub action_pad: usize,
+    /// Real width of the state.
     pub state_dim: usize,
+    /// Real width of the action (the first dims of each padded action).
     pub action_dim: usize,
+    /// State tokens per request: one per offset with state history, else 1.
     pub state_tokens: usize,
+    /// Side of the square model input, in pixels.
     pub image_size: usize,
+    /// Most prompt tokens (`tokenizer_max_length`).
     pub max_tokens: usize,
 }
 
 impl ModelSpec {
+    /// The sizes a checkpoint configuration implies; fails when its policy type
+    /// or history sampling is invalid.
     pub fn new(config: CheckpointConfig) -> std::result::Result<Self, super::config::ConfigError> {
         let set = config.history.sampling_set()?;
         let p = &config.pi0;
@@ -124,6 +148,7 @@ impl ModelSpec {
         })
     }
 
+    /// How the hindsight image reaches the vision encoder.
     pub fn fusion(&self) -> Fusion {
         self.config.history.fusion
     }
@@ -177,6 +202,8 @@ enum Streams {
     Smol(smolvla::Streams),
 }
 
+/// The whole policy network: vision tower, language model, action expert and
+/// the action / state / time heads, ready to sample chunks.
 pub struct Pi0Model {
     spec: ModelSpec,
     vision: VisionTower,
@@ -206,6 +233,8 @@ fn head(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
 }
 
 impl Pi0Model {
+    /// Builds the model `spec` describes from `w` on `device`; fails when a tensor
+    /// it needs is missing.
     pub fn new(
         spec: ModelSpec,
         w: &Weights,
@@ -273,10 +302,12 @@ impl Pi0Model {
         })
     }
 
+    /// The sizes the model was built with.
     pub fn spec(&self) -> &ModelSpec {
         &self.spec
     }
 
+    /// The device its weights live on.
     pub fn device(&self) -> &Device {
         &self.device
     }

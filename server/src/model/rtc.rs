@@ -44,6 +44,7 @@ pub enum PrefixSchedule {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RtcParams {
+    /// How the soft mask falls from 1 to 0.
     pub schedule: PrefixSchedule,
     /// β: the clip of the guidance weight (large early in denoising).
     pub max_guidance_weight: f32,
@@ -63,6 +64,7 @@ impl Default for RtcParams {
 }
 
 impl RtcParams {
+    /// Checks that `max_guidance_weight` is finite and positive.
     pub fn validate(&self) -> Result<(), RtcError> {
         if !(self.max_guidance_weight.is_finite() && self.max_guidance_weight > 0.0) {
             return Err(RtcError::GuidanceWeight(self.max_guidance_weight));
@@ -71,22 +73,43 @@ impl RtcParams {
     }
 }
 
+/// Why RTC guidance cannot be built: bad parameters, or a leftover that
+/// does not fit the chunk.
 #[derive(Debug, Error)]
 pub enum RtcError {
+    /// `max_guidance_weight` is not finite and positive (the value given).
     #[error("rtc max_guidance_weight must be finite and > 0, got {0}")]
     GuidanceWeight(f32),
+    /// `actions` does not hold `steps × dims` values.
     #[error("rtc leftover has {got} values, expected {steps} steps × {dims} dims")]
     LeftoverShape {
+        /// Values given.
         got: usize,
+        /// Steps the leftover claims.
         steps: usize,
+        /// Dims per step the leftover claims.
         dims: usize,
     },
+    /// The leftover has more steps than the chunk being sampled.
     #[error("rtc leftover has {steps} steps, more than the chunk's {chunk}")]
-    LeftoverTooLong { steps: usize, chunk: usize },
+    LeftoverTooLong {
+        /// Steps of the leftover.
+        steps: usize,
+        /// Steps of the chunk.
+        chunk: usize,
+    },
+    /// The leftover is wider than the model's padded action width.
     #[error("rtc leftover has {dims} action dims, more than the model's {max}")]
-    LeftoverTooWide { dims: usize, max: usize },
+    LeftoverTooWide {
+        /// Dims per step of the leftover.
+        dims: usize,
+        /// The model's padded action width.
+        max: usize,
+    },
+    /// A leftover value is NaN or infinite (its index in `actions`).
     #[error("rtc leftover is not finite at value {0}")]
     LeftoverNotFinite(usize),
+    /// A tensor operation failed while building the guidance.
     #[error("building the rtc guidance: {0}")]
     Tensor(#[from] candle_core::Error),
 }
@@ -97,10 +120,13 @@ pub struct Leftover {
     /// Row-major `[steps, dims]`, normalised model space; step 0 is the
     /// action due at this request's step.
     pub actions: Vec<f32>,
+    /// Steps of the leftover (at most the chunk).
     pub steps: usize,
+    /// Action dims per step (at most the model's padded action width).
     pub dims: usize,
     /// Steps that run before this chunk can arrive (d).
     pub inference_delay: usize,
+    /// How the leftover steers the new chunk.
     pub params: RtcParams,
 }
 

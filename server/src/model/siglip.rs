@@ -36,6 +36,8 @@ enum Head {
     Connector { scale: usize, proj: Linear },
 }
 
+/// The vision encoder and its head to the language model's width: PaliGemma's
+/// SigLIP with its projector, or SmolVLM's tower with its pixel-shuffle connector.
 pub struct VisionTower {
     /// `[hidden, 3·p·p]`: the RGB part of the patch embedding as a matrix.
     patch_rgb: Tensor,
@@ -100,6 +102,8 @@ pub fn bucketed_positions(side: usize, grid: usize) -> Vec<u32> {
 }
 
 impl VisionTower {
+    /// PaliGemma's SigLIP tower and projector, sized by `dims`; fails when a
+    /// tensor is missing.
     pub fn new(
         w: &Weights,
         dims: &ModelDims,

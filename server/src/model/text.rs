@@ -9,21 +9,38 @@ use std::path::Path;
 use thiserror::Error;
 use tokenizers::Tokenizer;
 
+/// The checkpoint's tokenizer file.
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
+/// PaliGemma's padding token id.
 pub const PAD_ID: u32 = 0;
+/// PaliGemma's end-of-sequence token id.
 pub const EOS_ID: u32 = 1;
+/// PaliGemma's beginning-of-sequence token id.
 pub const BOS_ID: u32 = 2;
 
+/// Why a prompt could not be tokenised.
 #[derive(Debug, Error)]
 pub enum TextError {
+    /// The tokenizer file could not be read or parsed.
     #[error("cannot load tokenizer {path}: {reason}")]
-    Load { path: String, reason: String },
+    Load {
+        /// The file's path.
+        path: String,
+        /// Why it failed.
+        reason: String,
+    },
+    /// The tokenizer failed on the prompt, or a pi0.5 tokenizer was asked to
+    /// encode a prompt without the state ([`PromptTokenizer::encode`]).
     #[error("cannot tokenize the prompt: {0}")]
     Encode(String),
+    /// A tokenizer could not be built in memory (reserved: nothing in this
+    /// crate returns it at present).
     #[error("cannot build the tokenizer: {0}")]
     Build(String),
 }
 
+/// Turns a task prompt into token ids as LeRobot's processor does for the
+/// checkpoint's policy (see the module documentation).
 pub struct PromptTokenizer {
     inner: Tokenizer,
     max_len: usize,
@@ -31,6 +48,8 @@ pub struct PromptTokenizer {
 }
 
 impl PromptTokenizer {
+    /// Loads `tokenizer.json` from `path`, keeping at most `max_len` tokens per
+    /// prompt; a pi0 tokenizer until [`Self::for_policy`].
     pub fn load(path: &Path, max_len: usize) -> Result<Self, TextError> {
         let inner = Tokenizer::from_file(path).map_err(|e| TextError::Load {
             path: path.display().to_string(),
@@ -50,6 +69,7 @@ impl PromptTokenizer {
         self
     }
 
+    /// Vocabulary size, added tokens included.
     pub fn vocab_size(&self) -> usize {
         self.inner.get_vocab_size(true)
     }

@@ -8,38 +8,79 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use thiserror::Error;
 
+/// Parameter prefix of PaliGemma's SigLIP vision tower.
 pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+/// Parameter prefix of PaliGemma's projector from vision to language width.
 pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+/// Parameter prefix of PaliGemma's Gemma language model (the VLM stream).
 pub const LANGUAGE: &str = "paligemma_with_expert.paligemma.model.language_model";
+/// Parameter prefix of the Gemma action expert.
 pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+/// PaliGemma's language-model head: skipped on load, except that it stands in
+/// for the (tied) token embedding when a checkpoint lacks that.
 pub const VLM_LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+/// The expert's language-model head: skipped on load.
 pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+/// PaliGemma's token embedding table.
 pub const EMBED_TOKENS: &str =
     "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 /// FibVLA: one learned embedding per offset of K', added to the state tokens.
 pub const STATE_OFFSET_EMBEDDING: &str = "state_offset_embedding.weight";
+/// SigLIP's patch embedding (`[hidden, C, p, p]`; C = 6 with channel fusion).
 pub const PATCH_EMBEDDING: &str =
     "paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight";
 
+/// Why a checkpoint's weights could not be loaded.
 #[derive(Debug, Error)]
 pub enum WeightsError {
+    /// The safetensors file could not be read or parsed.
     #[error("cannot read weights {path}: {reason}")]
-    Read { path: String, reason: String },
+    Read {
+        /// The file's path.
+        path: String,
+        /// Why it failed.
+        reason: String,
+    },
+    /// A parameter the model needs is not in the file.
     #[error("missing tensor {name} (expected shape {expected:?})")]
-    Missing { name: String, expected: Vec<usize> },
+    Missing {
+        /// The parameter's name.
+        name: String,
+        /// Its expected shape (empty when not known).
+        expected: Vec<usize>,
+    },
+    /// A tensor's shape differs from the one the model's dims require.
     #[error("tensor {name} has shape {actual:?} but the model expects {expected:?}")]
     Shape {
+        /// The parameter's name.
         name: String,
+        /// The shape the model expects.
         expected: Vec<usize>,
+        /// The shape the file holds.
         actual: Vec<usize>,
     },
+    /// The file holds a tensor that is no parameter of this policy and dims.
     #[error("unexpected tensor {name} {shape:?}: not a parameter of this policy (config.json type) and dims")]
-    Unexpected { name: String, shape: Vec<usize> },
+    Unexpected {
+        /// The tensor's name.
+        name: String,
+        /// Its shape.
+        shape: Vec<usize>,
+    },
+    /// More than one of the problems above, all reported at once.
     #[error("{count} problems loading the checkpoint:\n  {}", .problems.join("\n  "))]
-    Many { count: usize, problems: Vec<String> },
+    Many {
+        /// How many problems.
+        count: usize,
+        /// Each problem's message.
+        problems: Vec<String>,
+    },
+    /// A tensor operation (dtype conversion, widening) failed.
     #[error("tensor op failed while loading {name}: {source}")]
     Candle {
+        /// The parameter's name.
         name: String,
+        /// candle's error.
         source: candle_core::Error,
     },
 }
@@ -47,7 +88,9 @@ pub enum WeightsError {
 /// One expected parameter.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub struct ParamSpec {
+    /// The parameter's name as LeRobot's state dict spells it.
     pub name: String,
+    /// Its shape.
     pub shape: Vec<usize>,
 }
 
@@ -278,10 +321,12 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// Weights from named tensors, without checks.
     pub fn from_map(tensors: HashMap<String, Tensor>) -> Self {
         Self { tensors }
     }
 
+    /// The tensor `name`; [`WeightsError::Missing`] (with no expected shape) when absent.
     pub fn get(&self, name: &str) -> Result<Tensor, WeightsError> {
         self.tensors
             .get(name)
@@ -292,18 +337,22 @@ impl Weights {
             })
     }
 
+    /// Whether a tensor `name` is held.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
     }
 
+    /// Adds or replaces the tensor `name`.
     pub fn insert(&mut self, name: impl Into<String>, t: Tensor) {
         self.tensors.insert(name.into(), t);
     }
 
+    /// The names of all tensors held, in no particular order.
     pub fn names(&self) -> impl Iterator<Item = &String> {
         self.tensors.keys()
     }
 
+    /// The named tensors.
     pub fn into_map(self) -> HashMap<String, Tensor> {
         self.tensors
     }

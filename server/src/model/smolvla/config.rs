@@ -12,16 +12,22 @@ use super::super::config::{
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// The VLM's configuration file beside `config.json`.
 pub const VLM_CONFIG_FILE: &str = "vlm_config.json";
+/// LeRobot's default `vlm_model_name`, whose configuration is built in.
 pub const SMOLVLM2_500M: &str = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct";
 
 /// The parts of transformers' `SmolVLMConfig` the model depends on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VlmConfig {
+    /// Pixel-shuffle factor of the connector (2 when absent).
     #[serde(default = "default_scale")]
     pub scale_factor: usize,
+    /// The vision tower's configuration.
     pub vision_config: VisionConfig,
+    /// The text decoder's configuration.
     pub text_config: TextConfig,
+    /// Every other field, kept verbatim so the file round-trips.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
 }
@@ -30,20 +36,31 @@ fn default_scale() -> usize {
     2
 }
 
+/// The SigLIP-style vision tower's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {
+    /// Width of the tower's tokens.
     pub hidden_size: usize,
+    /// Hidden size of each layer's MLP.
     pub intermediate_size: usize,
+    /// Number of encoder layers.
     pub num_hidden_layers: usize,
+    /// Attention heads per layer.
     pub num_attention_heads: usize,
+    /// Input channels; only 3 is supported.
     #[serde(default = "default_channels")]
     pub num_channels: usize,
+    /// The tower's input resolution, in pixels.
     pub image_size: usize,
+    /// Side of a square patch, in pixels.
     pub patch_size: usize,
+    /// MLP activation; only `gelu_pytorch_tanh` is supported.
     #[serde(default = "default_gelu")]
     pub hidden_act: String,
+    /// Epsilon of the tower's LayerNorms.
     #[serde(default = "default_ln_eps")]
     pub layer_norm_eps: f64,
+    /// Every other field, kept verbatim so the file round-trips.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
 }
@@ -61,22 +78,34 @@ fn default_ln_eps() -> f64 {
 /// The SmolLM2 (Llama) decoder's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TextConfig {
+    /// Width of the residual stream.
     pub hidden_size: usize,
+    /// Hidden size of the gated MLP.
     pub intermediate_size: usize,
+    /// Decoder layers in the full VLM (the policy keeps the first `num_vlm_layers`).
     pub num_hidden_layers: usize,
+    /// Query heads per layer.
     pub num_attention_heads: usize,
+    /// Key/value heads per layer (grouped-query attention).
     pub num_key_value_heads: usize,
+    /// Width of one head; `hidden_size / num_attention_heads` when absent.
     #[serde(default)]
     pub head_dim: Option<usize>,
+    /// Rows of the token embedding table.
     pub vocab_size: usize,
+    /// Epsilon of the RMSNorms.
     #[serde(default = "default_rms_eps")]
     pub rms_norm_eps: f64,
+    /// MLP activation; only `silu` is supported.
     #[serde(default = "default_silu")]
     pub hidden_act: String,
+    /// Whether the attention projections have biases; must be false.
     #[serde(default)]
     pub attention_bias: bool,
+    /// Whether the MLP projections have biases; must be false.
     #[serde(default)]
     pub mlp_bias: bool,
+    /// Every other field, kept verbatim so the file round-trips.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
 }
@@ -154,7 +183,9 @@ pub struct SmolDims {
     /// The vision tower's own resolution: its position grid is
     /// `(vision_image_size / patch)²`.
     pub vision_image_size: usize,
+    /// Epsilon of the vision tower's LayerNorms.
     pub vision_eps: f32,
+    /// Epsilon of the decoders' RMSNorms (VLM and expert).
     pub rms_eps: f32,
     /// Layers `i % n == 0` self-attend; the others cross-attend to the
     /// prefix K/V. `None`: every layer self-attends (`attention_mode`

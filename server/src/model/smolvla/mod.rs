@@ -23,10 +23,15 @@ use super::weights::{patch_channels, ParamSpec, Weights, WeightsError, STATE_OFF
 use candle_core::{Device, Result, Tensor};
 use llama::Decoder;
 
+/// Parameter prefix of SmolVLM2's vision tower.
 pub const VISION: &str = "vlm_with_expert.vlm.model.vision_model";
+/// Parameter prefix of the connector's linear projection (after the pixel shuffle).
 pub const CONNECTOR: &str = "vlm_with_expert.vlm.model.connector.modality_projection.proj";
+/// Parameter prefix of the VLM's SmolLM2 decoder.
 pub const TEXT: &str = "vlm_with_expert.vlm.model.text_model";
+/// Parameter prefix of the action expert.
 pub const EXPERT: &str = "vlm_with_expert.lm_expert";
+/// The VLM's token embedding table.
 pub const EMBED_TOKENS: &str = "vlm_with_expert.vlm.model.text_model.embed_tokens.weight";
 /// In LeRobot's state dict, never read (the VLM only fills the cache).
 pub const LM_HEAD: &str = "vlm_with_expert.vlm.lm_head.weight";
@@ -168,6 +173,7 @@ pub struct Streams {
 }
 
 impl Streams {
+    /// The kept VLM layers and the expert from `w`; fails when a tensor is missing.
     pub fn new(
         w: &Weights,
         dims: &ModelDims,
