@@ -8,6 +8,8 @@ use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder};
 use tonic::Status;
 use tonic_prost::{ProstCodec, ProstDecoder, ProstEncoder};
 
+/// A tonic [`Codec`] for prost messages (`T` encoded, `U` decoded) whose
+/// decode failures are INVALID_ARGUMENT instead of INTERNAL.
 #[derive(Debug, Clone, Copy)]
 pub struct StrictCodec<T, U>(PhantomData<(T, U)>);
 
@@ -36,6 +38,8 @@ where
     }
 }
 
+/// The decoder of [`StrictCodec`]: prost's, with malformed input mapped to
+/// INVALID_ARGUMENT naming the message type.
 #[derive(Debug)]
 pub struct StrictDecoder<U>(ProstDecoder<U>);
 

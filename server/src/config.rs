@@ -29,44 +29,79 @@ pub const DEFAULT_CONFIG: &str = include_str!("../../configs/default.toml");
 /// [`EngineError`]: crate::engine::EngineError
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ConfigError {
+    /// The configuration text is not valid TOML for [`ServerConfig`].
     #[error("invalid configuration: {0}")]
     Toml(#[from] toml::de::Error),
+    /// A configuration file is not valid TOML for [`ServerConfig`].
     #[error("{}: invalid configuration: {source}", path.display())]
     TomlFile {
+        /// The file.
         path: PathBuf,
+        /// The parse error, with its position.
         source: toml::de::Error,
     },
+    /// A configuration file could not be read.
     #[error("cannot read {}: {reason}", path.display())]
-    Read { path: PathBuf, reason: String },
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error's text.
+        reason: String,
+    },
     /// A TLS certificate or key file named by `<section>.tls_cert`/`tls_key`.
     #[error("{door} TLS file {}: {reason}", path.display())]
     TlsFile {
+        /// The door whose file it is: `gRPC` or `HTTP`.
         door: &'static str,
+        /// The file named.
         path: PathBuf,
+        /// Why it could not be read.
         reason: String,
     },
+    /// A `<section>.listen` that is not a socket address.
     #[error("{section}.listen = {value:?} is not HOST:PORT ({source})")]
     Listen {
+        /// The section: `grpc`, `http` or `openpi`.
         section: &'static str,
+        /// The value given.
         value: String,
+        /// The parse error.
         source: AddrParseError,
     },
     /// A key that takes one of a few values.
     #[error("{key} = {value:?}: use {allowed}")]
     Choice {
+        /// The key, in full (`section.key`).
         key: &'static str,
+        /// The value given.
         value: String,
+        /// The values it takes, as worded for the message.
         allowed: &'static str,
     },
+    /// `model.device` names a CUDA device that could not be opened.
     #[error("model.device = {device:?}: {reason}")]
-    Device { device: String, reason: String },
+    Device {
+        /// The value given.
+        device: String,
+        /// Why the CUDA device could not be opened.
+        reason: String,
+    },
+    /// A key that must be set is empty.
     #[error("{key} must not be empty")]
-    Empty { key: &'static str },
+    Empty {
+        /// The key, in full.
+        key: &'static str,
+    },
+    /// Only one of `<section>.tls_cert` and `<section>.tls_key` is set.
     #[error("{section}.tls_cert and {section}.tls_key must be set together")]
-    TlsHalf { section: &'static str },
+    TlsHalf {
+        /// The section: `grpc` or `http`.
+        section: &'static str,
+    },
     /// A bound on one or more keys, stated in full (naming them).
     #[error("{0}")]
     Bound(&'static str),
+    /// `engine.noise_scale` (the value given) is not finite or is out of range.
     #[error(
         "engine.noise_scale = {0}: use a finite scale within 0..={max}",
         max = crate::model::config::MAX_NOISE_SCALE
@@ -75,36 +110,62 @@ pub enum ConfigError {
     /// `[engine.rtc]`, from its own check (which names the key).
     #[error("{0}")]
     Rtc(crate::engine::rtc::RtcSettingError),
+    /// An `openpi.cameras` entry names a camera the model does not have.
     #[error("openpi.cameras.{key:?} = {camera:?}: the model's cameras are {cameras:?}")]
     UnknownCamera {
+        /// The openpi observation key.
         key: String,
+        /// The camera it names.
         camera: String,
+        /// The model's cameras.
         cameras: Vec<String>,
     },
+    /// Two `openpi.cameras` entries map to the same model camera.
     #[error("openpi.cameras: {first:?} and {second:?} both map to camera {camera:?}")]
     SharedCamera {
+        /// One observation key.
         first: String,
+        /// The other observation key.
         second: String,
+        /// The camera both name.
         camera: String,
     },
+    /// `openpi.steps_per_request` exceeds the model's chunk length.
     #[error("openpi.steps_per_request = {steps} exceeds the model's chunk length {chunk}")]
-    StepsPerRequest { steps: u32, chunk: u32 },
+    StepsPerRequest {
+        /// The value given, in control steps.
+        steps: u32,
+        /// The model's chunk length, in actions.
+        chunk: u32,
+    },
 }
 
+/// The server's whole configuration (the TOML file), one field per section.
+/// Every section and key is optional: missing ones take their defaults.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServerConfig {
+    /// `[model]`: the checkpoint and the device.
     pub model: ModelConfig,
+    /// `[engine]`: sessions, sampling and inference settings.
     pub engine: EngineConfig,
+    /// `[grpc]`: the gRPC server.
     pub grpc: GrpcConfig,
+    /// `[http]`: the HTTP server (health, metrics, dashboard).
     pub http: HttpConfig,
+    /// `[openpi]`: the openpi-compatible websocket server.
     pub openpi: OpenpiConfig,
+    /// `[zenoh]`: the Zenoh transport.
     pub zenoh: ZenohConfig,
+    /// `[log]`: log format and filter.
     pub log: LogConfig,
+    /// `[auth]`: API keys.
     pub auth: AuthConfig,
+    /// `[fleet]`: this replica's place among several.
     pub fleet: FleetConfig,
 }
 
+/// `[model]`: which checkpoint to load, and where to run it.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -157,14 +218,17 @@ impl ModelConfig {
     }
 }
 
+/// `[grpc]`: the gRPC server's address, message limit and TLS.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct GrpcConfig {
     /// HOST:PORT; empty disables gRPC.
     pub listen: String,
+    /// Largest request or reply message accepted, in bytes.
     pub max_message_bytes: usize,
     /// PEM files; both set enables TLS.
     pub tls_cert: String,
+    /// PEM private key for `tls_cert`.
     pub tls_key: String,
 }
 
@@ -179,12 +243,15 @@ impl Default for GrpcConfig {
     }
 }
 
+/// `[http]`: the HTTP server's address and TLS.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct HttpConfig {
     /// HOST:PORT; empty disables HTTP.
     pub listen: String,
+    /// PEM certificate chain; set together with `tls_key` to enable TLS.
     pub tls_cert: String,
+    /// PEM private key for `tls_cert`.
     pub tls_key: String,
 }
 
@@ -202,7 +269,9 @@ impl Default for HttpConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct OpenpiKeys {
+    /// Key of the state vector ("a/b" for nested maps).
     pub state: String,
+    /// Key of the instruction text.
     pub prompt: String,
 }
 
@@ -215,6 +284,8 @@ impl Default for OpenpiKeys {
     }
 }
 
+/// `[openpi]`: the openpi-compatible websocket server and how its
+/// observations map onto the model's inputs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct OpenpiConfig {
@@ -228,6 +299,7 @@ pub struct OpenpiConfig {
     /// openpi observation key ("a/b" for nested maps) → model camera. A
     /// preset maps by camera name where the model has it, else by position.
     pub cameras: BTreeMap<String, String>,
+    /// Where the state and prompt are in an observation.
     pub keys: OpenpiKeys,
     /// Prompt used when an observation has none.
     pub default_prompt: String,
@@ -246,6 +318,7 @@ impl Default for OpenpiConfig {
     }
 }
 
+/// `[zenoh]`: the Zenoh session and the keys it serves.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZenohConfig {
@@ -261,6 +334,7 @@ pub struct ZenohConfig {
     /// Multicast scouting (off by default: nothing leaves the host unless
     /// configured).
     pub multicast_scouting: bool,
+    /// Whether the Zenoh transport runs at all.
     pub enabled: bool,
     /// Fleet mode: one replica of several behind Zenoh routers. It
     /// announces itself (a liveliness token `<prefix>/@fleet/<replica>`),
@@ -284,6 +358,7 @@ impl Default for ZenohConfig {
     }
 }
 
+/// `[log]`: how logs are written.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct LogConfig {
@@ -338,6 +413,7 @@ impl FleetConfig {
     }
 }
 
+/// `[auth]`: the API keys clients must present.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
@@ -380,8 +456,11 @@ fn choice(
 /// Listen addresses resolved from the config.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Addresses {
+    /// gRPC address; `None`: gRPC disabled.
     pub grpc: Option<SocketAddr>,
+    /// HTTP address; `None`: HTTP disabled.
     pub http: Option<SocketAddr>,
+    /// openpi websocket address; `None`: openpi disabled.
     pub openpi: Option<SocketAddr>,
 }
 

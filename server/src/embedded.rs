@@ -11,7 +11,9 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 #[error("cannot write the embedded model to {}: {source} (set FIBVLA_CACHE_DIR)", dir.display())]
 pub struct MaterializeError {
+    /// The cache directory it was to be written under.
     pub dir: PathBuf,
+    /// The I/O error.
     pub source: std::io::Error,
 }
 

@@ -12,13 +12,18 @@ pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// A planar (CHW) float image, `channels` planes of `height × width`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanarImage {
+    /// Number of planes (3 for RGB, 1 for luma).
     pub channels: usize,
+    /// Rows, in pixels.
     pub height: usize,
+    /// Columns, in pixels.
     pub width: usize,
+    /// `channels × height × width` values, plane after plane, each row-major.
     pub data: Vec<f32>,
 }
 
 impl PlanarImage {
+    /// An all-zero (black) image of the given shape.
     pub fn zeros(channels: usize, height: usize, width: usize) -> Self {
         Self {
             channels,
@@ -28,11 +33,13 @@ impl PlanarImage {
         }
     }
 
+    /// Plane `c`, `height × width` values row-major. Panics if `c >= channels`.
     pub fn plane(&self, c: usize) -> &[f32] {
         let n = self.height * self.width;
         &self.data[c * n..(c + 1) * n]
     }
 
+    /// Plane `c`, mutably. Panics if `c >= channels`.
     pub fn plane_mut(&mut self, c: usize) -> &mut [f32] {
         let n = self.height * self.width;
         &mut self.data[c * n..(c + 1) * n]
@@ -73,13 +80,16 @@ impl PlanarImage {
 /// How a client's image bytes are encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ImageFormat {
+    /// JPEG, decoded.
     Jpeg,
+    /// PNG, decoded.
     Png,
     /// Row-major HWC, 3 bytes per pixel.
     RawRgb,
 }
 
 impl ImageFormat {
+    /// The format's wire name: `jpeg`, `png` or `raw_rgb`.
     pub fn name(self) -> &'static str {
         match self {
             Self::Jpeg => "jpeg",
@@ -89,34 +99,57 @@ impl ImageFormat {
     }
 }
 
+/// Why a client's image was refused: each variant is the client's input
+/// that is wrong.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ImageError {
+    /// No bytes were sent; holds the format's name.
     #[error("image is empty (no {0} bytes)")]
     Empty(&'static str),
+    /// A declared side is 0 or above [`MAX_IMAGE_SIDE`].
     #[error(
         "image size {width}x{height} is invalid: each side must be between 1 and {MAX_IMAGE_SIDE}"
     )]
-    BadSize { width: u32, height: u32 },
+    BadSize {
+        /// Declared width, in pixels.
+        width: u32,
+        /// Declared height, in pixels.
+        height: u32,
+    },
+    /// A `raw_rgb` buffer whose length is not `width × height × 3`.
     #[error("raw_rgb has {got} bytes but {width}x{height}x3 = {expected} were expected")]
     RawLength {
+        /// Declared width, in pixels.
         width: u32,
+        /// Declared height, in pixels.
         height: u32,
+        /// Bytes the size implies.
         expected: u64,
+        /// Bytes received.
         got: usize,
     },
+    /// The encoded bytes could not be decoded.
     #[error("cannot decode {format} image: {reason}")]
     Decode {
+        /// The format's name.
         format: &'static str,
+        /// The decoder's error.
         reason: String,
     },
+    /// The decoded image's size differs from the declared one.
     #[error(
         "decoded {format} image is {actual_w}x{actual_h} but the message says {width}x{height}"
     )]
     SizeMismatch {
+        /// The format's name.
         format: &'static str,
+        /// Declared width, in pixels.
         width: u32,
+        /// Declared height, in pixels.
         height: u32,
+        /// Decoded width, in pixels.
         actual_w: u32,
+        /// Decoded height, in pixels.
         actual_h: u32,
     },
 }

@@ -17,36 +17,52 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::{JoinError, JoinSet};
 
+/// Why a server could not start ([`RunningServer::start`]), or why it stopped
+/// with a failure.
 #[derive(Debug, Error)]
 pub enum ServeError {
+    /// The configuration is invalid.
     #[error("configuration: {0}")]
     Config(#[from] ConfigError),
+    /// The embedded model could not be written to the cache directory.
     #[error(transparent)]
     Embedded(#[from] MaterializeError),
     // Boxed: a model error is large, and every serve function returns this.
+    /// The checkpoint (or the tokenizer file given for it) could not be loaded.
     #[error("loading the model from {path}: {source}")]
     Model {
+        /// The checkpoint directory or tokenizer file that failed.
         path: String,
+        /// What was wrong with it.
         source: Box<ModelError>,
     },
+    /// The engine could not be built from the model and `[engine]`.
     #[error("starting the engine: {0}")]
     Engine(#[from] EngineError),
+    /// A listen address could not be bound.
     #[error("cannot listen on {what} {addr}: {source}")]
     Bind {
+        /// The door: gRPC, HTTP or openpi.
         what: &'static str,
+        /// The address.
         addr: SocketAddr,
+        /// The bind error (in use, permission, …).
         source: std::io::Error,
     },
     /// A door (gRPC, HTTP, openpi, Zenoh) failed while serving.
     #[error("{what}: {source}")]
     Transport {
+        /// The door.
         what: &'static str,
+        /// Its own error.
         source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// A bug, not a configuration: `task` names the door or job.
     #[error("the {task} task panicked: {source}")]
     Panicked {
+        /// The task that panicked.
         task: &'static str,
+        /// The join error carrying the panic.
         source: JoinError,
     },
 }
@@ -127,12 +143,17 @@ async fn drain(engine: &Engine, timeout: Duration) -> usize {
 
 /// A server started in this process.
 pub struct RunningServer {
+    /// The engine serving every door; tests use it to inspect sessions.
     pub engine: Engine,
+    /// Bound gRPC address (the real port when configured with port 0); `None`: disabled.
     pub grpc: Option<SocketAddr>,
+    /// Bound HTTP address; `None`: disabled.
     pub http: Option<SocketAddr>,
+    /// Bound openpi websocket address; `None`: disabled.
     pub openpi: Option<SocketAddr>,
     /// The Zenoh endpoints the server listens on.
     pub zenoh: Vec<String>,
+    /// The checkpoint directory the model was loaded from.
     pub checkpoint: PathBuf,
     /// How long a drain waits for the open sessions to close.
     pub drain_timeout: Duration,

@@ -9,16 +9,22 @@ use thiserror::Error;
 /// Why HTTPS could not be set up or stopped accepting.
 #[derive(Debug, Error)]
 pub enum TlsError {
+    /// The certificate file is not valid PEM.
     #[error("bad TLS certificate PEM: {0}")]
     CertificatePem(pem::Error),
+    /// The certificate file holds no certificate.
     #[error("the TLS certificate file holds no certificate")]
     NoCertificate,
+    /// The key file is not valid PEM or holds no private key.
     #[error("bad TLS private key PEM: {0}")]
     KeyPem(pem::Error),
+    /// rustls refused its safe default protocol versions.
     #[error("TLS protocol versions: {0}")]
     Protocols(rustls::Error),
+    /// rustls refused the certificate and key (they do not match, or the key is unsupported).
     #[error("TLS certificate and key do not match: {0}")]
     Mismatch(rustls::Error),
+    /// The listener could not accept a TCP connection.
     #[error("accepting a connection: {0}")]
     Accept(std::io::Error),
 }

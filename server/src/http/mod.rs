@@ -20,6 +20,7 @@ const INDEX_HTML: &str = include_str!("assets/index.html");
 const DASHBOARD_JS: &str = include_str!("assets/dashboard.js");
 const DASHBOARD_CSS: &str = include_str!("assets/dashboard.css");
 
+/// What every HTTP handler shares: the engine and the API keys.
 #[derive(Clone)]
 pub struct AppState {
     engine: Engine,
@@ -303,8 +304,10 @@ async fn hindsight(
 /// Why the HTTP server could not start or stopped serving.
 #[derive(Debug, thiserror::Error)]
 pub enum HttpError {
+    /// Accepting or serving a connection failed.
     #[error(transparent)]
     Io(#[from] std::io::Error),
+    /// The TLS configuration could not be built, or a handshake failed.
     #[error(transparent)]
     Tls(#[from] crate::tls::TlsError),
 }

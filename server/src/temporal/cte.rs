@@ -41,24 +41,45 @@ impl Default for CteConfig {
     }
 }
 
+/// Why a CTE configuration or input was rejected.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum CteError {
+    /// A parameter (`xi`, `tau`, `delta`) is out of range.
     #[error("cte.{name} = {value} is invalid: {why}")]
     BadParameter {
+        /// The parameter's name.
         name: &'static str,
+        /// The value given.
         value: String,
+        /// The range it must be in.
         why: &'static str,
     },
+    /// `split` is not two pair indices with `mid_start <= far_start <= pairs`.
     #[error(
         "cte.split {split:?} does not fit {pairs} pairs: need mid_start <= far_start <= {pairs}"
     )]
-    BadSplit { split: Vec<usize>, pairs: usize },
+    BadSplit {
+        /// The split given.
+        split: Vec<usize>,
+        /// Number of frame pairs (|K'| − 1).
+        pairs: usize,
+    },
+    /// The number of frames is not |K'|.
     #[error("CTE needs {expected} frames (|K'|), got {got}")]
-    FrameCount { expected: usize, got: usize },
+    FrameCount {
+        /// Frames needed, |K'|.
+        expected: usize,
+        /// Frames given.
+        got: usize,
+    },
+    /// A frame (or motion mask) does not have `height × width` pixels.
     #[error("frame {index} has {got} pixels, expected {expected}")]
     FrameSize {
+        /// Its position in the input.
         index: usize,
+        /// Pixels expected.
         expected: usize,
+        /// Pixels it has.
         got: usize,
     },
 }
@@ -66,12 +87,16 @@ pub enum CteError {
 /// The pair ranges `[0, mid) [mid, far) [far, pairs)` for Near/Mid/Far.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Ranges {
+    /// First pair of the Mid range (end of Near).
     pub mid_start: usize,
+    /// First pair of the Far range (end of Mid).
     pub far_start: usize,
+    /// Number of pairs, |K'| − 1 (end of Far).
     pub pairs: usize,
 }
 
 impl Ranges {
+    /// The pair range of channel `c`: 0 Near, 1 Mid, 2 (or more) Far.
     pub fn channel(&self, c: usize) -> std::ops::Range<usize> {
         match c {
             0 => 0..self.mid_start,
@@ -82,6 +107,8 @@ impl Ranges {
 }
 
 impl CteConfig {
+    /// Checks each parameter's range and the split's shape; the first
+    /// problem found is the error.
     pub fn validate(&self) -> Result<(), CteError> {
         let bad = |name, value: f32, why| CteError::BadParameter {
             name,
@@ -147,6 +174,7 @@ impl MotionMask {
         Self(vec![0; pixels])
     }
 
+    /// Number of pixels that moved.
     pub fn moving_pixels(&self) -> usize {
         self.0.iter().map(|&v| v as usize).sum()
     }

@@ -18,21 +18,38 @@ pub const MAX_OFFSETS: usize = 64;
 #[serde(tag = "scheme", rename_all = "snake_case", deny_unknown_fields)]
 pub enum SamplingScheme {
     /// The distinct Fibonacci numbers 1, 2, 3, 5, 8, 13, …
-    Fibonacci { n: usize },
+    Fibonacci {
+        /// Number of offsets, N.
+        n: usize,
+    },
     /// `k_i = floor(q_min · r^i)`, i = 1, 2, …, duplicates dropped, until `n`
     /// distinct offsets. The sparse constraint is enforced unless
     /// `allow_violation` is set.
     Logarithmic {
+        /// Smallest scale: `k_1 = floor(q_min · r)`.
         q_min: f64,
+        /// Growth ratio between successive offsets (> 1).
         r: f64,
+        /// Number of distinct offsets, N.
         n: usize,
+        /// Accept a set that breaks the sparse constraint.
         #[serde(default)]
         allow_violation: bool,
     },
     /// `1..=short`, then `short + stride·j` for j = 1..=long.
-    LongShort { short: u32, stride: u32, long: u32 },
+    LongShort {
+        /// Length of the dense recent window, in steps.
+        short: u32,
+        /// Spacing of the long-range offsets, in steps.
+        stride: u32,
+        /// Number of long-range offsets.
+        long: u32,
+    },
     /// `1..=window`: a continuous window (TraceVLA / HiF-VLA style).
-    Dense { window: u32 },
+    Dense {
+        /// Window length, in steps.
+        window: u32,
+    },
     /// No history: plain pi0.
     None,
 }
@@ -81,12 +98,17 @@ impl SamplingScheme {
 /// Why a sampling configuration was rejected.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum SamplingError {
+    /// A scheme parameter is out of range.
     #[error("sampling parameter {name} = {value} is out of range: {why}")]
     BadParameter {
+        /// The parameter's name.
         name: &'static str,
+        /// The value given.
         value: String,
+        /// The range it must be in.
         why: &'static str,
     },
+    /// An offset breaks the sparse constraint `k_i >= k_{i-1} + k_{i-2}`.
     #[error(
         "sparse constraint violated at i = {index}: k_{index} = {k} < k_{prev1_index} + k_{prev2_index} = {prev1} + {prev2} \
          (set allow_violation to use this set anyway)",
@@ -96,12 +118,17 @@ pub enum SamplingError {
     SparseConstraint {
         /// The 1-based index i of the offending offset k_i (k_0 = 0).
         index: usize,
+        /// The offending offset k_i, in steps.
         k: u32,
+        /// k_{i-1}, in steps.
         prev1: u32,
+        /// k_{i-2}, in steps.
         prev2: u32,
     },
+    /// The offsets (given) are not strictly increasing and positive.
     #[error("sampling offsets must be strictly increasing and positive, got {0:?}")]
     NotIncreasing(Vec<u32>),
+    /// The set has more offsets (given) than the maximum.
     #[error("sampling set has {0} offsets, more than the maximum {MAX_OFFSETS}")]
     TooMany(usize),
 }
@@ -243,6 +270,7 @@ impl SamplingSet {
         self.with_zero.len() - 1
     }
 
+    /// Whether the set has no offsets (no history).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

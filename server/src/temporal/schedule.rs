@@ -25,15 +25,20 @@ pub struct Schedule {
 /// clamping, and whether an earlier aligned request sampled that step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Sample {
+    /// The offset `k`, in steps before the request's step (0: the current frame).
     pub offset: u32,
+    /// The absolute step it samples, clamped to the episode's first step.
     pub step: u64,
+    /// Whether an earlier aligned request already sampled this step.
     pub reused: bool,
 }
 
 /// What a request at step `t` samples, per offset of K' (ascending).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RequestPlan {
+    /// The request's absolute step `t`.
     pub step: u64,
+    /// One sample per offset of K', ascending.
     pub samples: Vec<Sample>,
 }
 
@@ -82,18 +87,22 @@ impl Schedule {
         }
     }
 
+    /// The sampling set K.
     pub fn set(&self) -> &SamplingSet {
         &self.set
     }
 
+    /// L, the actions executed per chunk (≥ 1).
     pub fn execute_steps(&self) -> u32 {
         self.execute_steps
     }
 
+    /// The first aligned step `t_0`.
     pub fn origin(&self) -> u64 {
         self.origin
     }
 
+    /// The episode's first step; earlier sampled steps clamp to it.
     pub fn episode_start(&self) -> u64 {
         self.episode_start
     }

@@ -15,6 +15,7 @@ use serde::Serialize;
 /// clamp to the episode's first frame as every client's do).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct SparseMapping {
+    /// R, the control steps a client executes between frames it sends.
     pub steps_per_request: u32,
     /// The model's offsets K'.
     pub offsets: Vec<u32>,

@@ -10,12 +10,25 @@
 use std::collections::VecDeque;
 use thiserror::Error;
 
+/// Why an observation's step cannot be stored: steps must strictly increase.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum StepError {
+    /// The step equals the newest stored step.
     #[error("step {step} repeats the previous step {last}: each step is observed once")]
-    Duplicate { step: u64, last: u64 },
+    Duplicate {
+        /// The step given.
+        step: u64,
+        /// The newest stored step.
+        last: u64,
+    },
+    /// The step is older than the newest stored step.
     #[error("step {step} is older than the last observed step {last}: steps must increase")]
-    OutOfOrder { step: u64, last: u64 },
+    OutOfOrder {
+        /// The step given.
+        step: u64,
+        /// The newest stored step.
+        last: u64,
+    },
 }
 
 /// Entries ascending by step.
@@ -33,6 +46,7 @@ impl<T> Default for StepStore<T> {
 }
 
 impl<T> StepStore<T> {
+    /// An empty store.
     pub fn new() -> Self {
         Self::default()
     }
@@ -53,22 +67,27 @@ impl<T> StepStore<T> {
         Ok(())
     }
 
+    /// Number of entries.
     pub fn len(&self) -> usize {
         self.entries.len()
     }
 
+    /// Whether the store has no entries.
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
     }
 
+    /// Step of the newest entry; `None` when empty.
     pub fn latest_step(&self) -> Option<u64> {
         self.entries.back().map(|(s, _)| *s)
     }
 
+    /// Step of the oldest entry; `None` when empty.
     pub fn first_step(&self) -> Option<u64> {
         self.entries.front().map(|(s, _)| *s)
     }
 
+    /// Removes every entry (a new episode).
     pub fn clear(&mut self) {
         self.entries.clear();
     }
@@ -97,10 +116,12 @@ impl<T> StepStore<T> {
         self.resolve(t.saturating_sub(k as u64))
     }
 
+    /// Entry `index` (0: oldest) with its step.
     pub fn get(&self, index: usize) -> Option<(u64, &T)> {
         self.entries.get(index).map(|(s, v)| (*s, v))
     }
 
+    /// Entry `index` (0: oldest) with its step, mutably.
     pub fn get_mut(&mut self, index: usize) -> Option<(u64, &mut T)> {
         self.entries.get_mut(index).map(|(s, v)| (*s, v))
     }
@@ -110,6 +131,7 @@ impl<T> StepStore<T> {
         self.entries.get(index + 1).map(|(s, _)| *s)
     }
 
+    /// Every entry with its step, oldest first.
     pub fn iter(&self) -> impl Iterator<Item = (u64, &T)> {
         self.entries.iter().map(|(s, v)| (*s, v))
     }

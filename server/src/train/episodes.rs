@@ -8,29 +8,46 @@ use safetensors::{Dtype, SafeTensors};
 use serde::Deserialize;
 use std::path::Path;
 
+/// One camera of a dataset, as `meta.json` lists it.
 #[derive(Debug, Clone, Deserialize)]
 pub struct CameraMeta {
+    /// The camera's name (the model's camera it feeds).
     pub name: String,
+    /// Frame width, in pixels.
     pub width: u32,
+    /// Frame height, in pixels.
     pub height: u32,
 }
 
+/// One episode of a dataset, as `meta.json` lists it.
 #[derive(Debug, Clone, Deserialize)]
 pub struct EpisodeMeta {
+    /// Its safetensors file, relative to the dataset directory.
     pub file: String,
+    /// Number of control steps.
     pub length: usize,
+    /// Whether the episode's task was accomplished.
     pub success: bool,
+    /// The instruction given for the episode.
     pub instruction: String,
 }
 
+/// A dataset's `meta.json` (docs/episodes.md).
 #[derive(Debug, Clone, Deserialize)]
 pub struct DatasetMeta {
+    /// Format version; this reader knows 1.
     pub format_version: u32,
+    /// Name of the environment that recorded it.
     pub env: String,
+    /// The cameras, in the order the episode files store them.
     pub cameras: Vec<CameraMeta>,
+    /// Length of a state vector.
     pub state_dim: usize,
+    /// Length of an action vector.
     pub action_dim: usize,
+    /// Control rate, in steps per second.
     pub fps: f64,
+    /// The episodes.
     pub episodes: Vec<EpisodeMeta>,
 }
 
@@ -38,18 +55,23 @@ pub struct DatasetMeta {
 /// and actions, row `t` being control step `t`.
 #[derive(Debug, Clone)]
 pub struct Episode {
+    /// The instruction given for the episode.
     pub instruction: String,
     /// `(camera, width, height, T·H·W·3 bytes)`.
     pub cameras: Vec<(String, u32, u32, Vec<u8>)>,
+    /// State vector of each step.
     pub states: Vec<Vec<f32>>,
+    /// Action taken at each step.
     pub actions: Vec<Vec<f32>>,
 }
 
 impl Episode {
+    /// Number of control steps, `T`.
     pub fn len(&self) -> usize {
         self.actions.len()
     }
 
+    /// Whether the episode has no steps.
     pub fn is_empty(&self) -> bool {
         self.actions.is_empty()
     }
@@ -69,6 +91,8 @@ fn bad(path: &Path, why: impl Into<String>) -> TrainError {
     }
 }
 
+/// Reads and checks `meta.json` in the dataset directory `dir`; fails if it
+/// cannot be read or parsed, or has another format version.
 pub fn read_meta(dir: &Path) -> Result<DatasetMeta, TrainError> {
     let path = dir.join("meta.json");
     let text = std::fs::read_to_string(&path).map_err(|e| {

@@ -37,32 +37,55 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+/// Why a training run could not start or stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    /// The dataset is unreadable or inconsistent.
     #[error("dataset {path}: {why}")]
-    Dataset { path: String, why: String },
-    #[error("replaying episode {episode} at step {step}: {why}")]
-    Replay {
-        episode: usize,
-        step: usize,
+    Dataset {
+        /// The dataset directory or file.
+        path: String,
+        /// What is wrong with it.
         why: String,
     },
+    /// Replaying an episode through the history pipeline failed.
+    #[error("replaying episode {episode} at step {step}: {why}")]
+    Replay {
+        /// Index of the episode in the dataset.
+        episode: usize,
+        /// The control step within it.
+        step: usize,
+        /// What failed.
+        why: String,
+    },
+    /// The options are inconsistent; says which bound was broken.
     #[error("invalid training option: {0}")]
     Option(String),
+    /// Building, loading or saving the model failed.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// A tensor operation failed.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    /// Reading or writing a run file failed.
     #[error("{path}: {why}")]
-    Io { path: String, why: String },
+    Io {
+        /// The file or directory.
+        path: String,
+        /// The I/O (or encoding) error's text.
+        why: String,
+    },
 }
 
 /// Episode steps `[from, to]` drawn `factor` times as often as the others
 /// (e.g. the decision window of the memory task).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Oversample {
+    /// First episode step drawn more often.
     pub from: usize,
+    /// Last episode step drawn more often (inclusive).
     pub to: usize,
+    /// How many times as often (> 0).
     pub factor: f64,
 }
 
@@ -70,13 +93,16 @@ pub struct Oversample {
 /// deeper streams).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct DimsOverride {
+    /// Side of the (square) input image, in pixels.
     pub image_size: Option<usize>,
+    /// Side of a vision patch, in pixels.
     pub patch_size: Option<usize>,
     /// Layers of both Gemma streams (pi0 pairs them layer by layer).
     pub depth: Option<usize>,
 }
 
 impl DimsOverride {
+    /// Writes the overridden sizes into `dims`, leaving the others.
     pub fn apply(&self, dims: &mut crate::model::ModelDims) {
         if let Some(s) = self.image_size {
             dims.image_size = s;
@@ -94,31 +120,46 @@ impl DimsOverride {
 /// What to train.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainOptions {
+    /// The episode dataset directory.
     pub data: PathBuf,
+    /// Output directory: the checkpoint, `training.json` and the run's state.
     pub out: PathBuf,
     /// What a run from scratch trains: pi0, pi0.5 or SmolVLA (a fine-tune
     /// takes its checkpoint's).
     #[serde(default)]
     pub policy: crate::model::config::Policy,
+    /// The model size a run from scratch builds.
     pub preset: Preset,
+    /// Size changes on top of `preset`.
     #[serde(default)]
     pub dims: DimsOverride,
+    /// The history (sampling set, execute steps, CTE) the model is trained with.
     pub history: HistoryConfig,
+    /// Actions per predicted chunk.
     pub chunk: usize,
+    /// Optimiser steps of the whole run.
     pub steps: usize,
+    /// Rows (samples) per step.
     pub batch: usize,
+    /// Peak learning rate, reached after warm-up.
     pub lr: f64,
+    /// Learning rate at the end of the decay.
     pub min_lr: f64,
+    /// Steps of linear warm-up.
     pub warmup: usize,
     /// Steps of the final cosine decay (None: every step after warm-up).
     pub decay_steps: Option<usize>,
+    /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
+    /// Maximum global gradient norm; larger gradients are scaled down to it.
     pub clip: f64,
+    /// Seed of the initial weights and of each step's draws (rows, noise).
     pub seed: u64,
     /// Use only the first N episodes (all when `None`).
     pub episodes: Option<usize>,
     /// Maximum EMA decay of the saved weights (0: no EMA, save the raw ones).
     pub ema_decay: f64,
+    /// Draw some episode steps more often (`None`: uniformly).
     pub oversample: Option<Oversample>,
     /// Save the run's state (and the checkpoint) every K steps (0: at the end only).
     pub checkpoint_every: usize,
@@ -139,42 +180,61 @@ pub const BUCKET_STEPS: usize = 4;
 /// point, overall and per episode-step bucket (`[4k, 4k + 4)`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CurvePoint {
+    /// Steps done when the point was taken.
     pub step: usize,
+    /// Mean loss over the steps since the previous point.
     pub loss: f64,
+    /// Mean loss per bucket over those steps; `None` where no row fell in it.
     pub bucket_loss: Vec<Option<f64>>,
+    /// Rows per bucket over those steps.
     pub bucket_rows: Vec<u32>,
 }
 
 /// The loss of one episode-step bucket.
 #[derive(Debug, Clone, Serialize)]
 pub struct BucketLoss {
+    /// First episode step of the bucket.
     pub from_step: usize,
+    /// Last episode step of the bucket (inclusive).
     pub to_step: usize,
+    /// Mean loss; `None` if no row fell in the bucket.
     pub loss: Option<f64>,
+    /// Rows the mean is over.
     pub rows: u64,
 }
 
 /// What a run measured; written to `training.json` beside the weights.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {
+    /// The dataset's environment.
     pub env: String,
+    /// Episodes trained on.
     pub episodes: usize,
+    /// Training samples (rows) replayed from them.
     pub samples: usize,
+    /// Number of trained parameters (scalars).
     pub parameters: usize,
     /// Training seconds over all sittings of the run.
     pub seconds: f64,
     /// This sitting's training throughput (rows per second).
     pub samples_per_second: f64,
+    /// Seconds spent replaying episodes into samples (this sitting).
     pub replay_seconds: f64,
+    /// Steps done, over all sittings.
     pub steps_done: usize,
     /// Mean loss over the first and the last 5 % of steps.
     pub first_loss: f64,
+    /// Mean loss over the last 5 % of steps.
     pub final_loss: f64,
     /// Loss by episode step over the last 10 % of steps.
     pub final_bucket_loss: Vec<BucketLoss>,
+    /// Which weights were saved: `ema` or `raw`.
     pub weights: &'static str,
+    /// The loss curve, one point per `log_every` steps.
     pub curve: Vec<CurvePoint>,
+    /// The options the run was trained with.
     pub options: TrainOptions,
+    /// The command line that started (or resumed) the run.
     pub command: String,
 }
 
@@ -231,8 +291,11 @@ impl TrainOptions {
 pub struct StepInfo {
     /// 0-based step just taken.
     pub step: usize,
+    /// Steps of the whole run.
     pub steps: usize,
+    /// Loss of this step.
     pub loss: f64,
+    /// Learning rate used for this step.
     pub lr: f64,
 }
 
@@ -430,9 +493,13 @@ fn start_from_checkpoint(opts: &TrainOptions, from: &Path) -> Result<Parameters,
 /// stay the run's own, fixed in its checkpoint).
 #[derive(Debug, Clone, Default)]
 pub struct ResumeOverrides {
+    /// Replace the dataset for the remaining steps.
     pub data: Option<PathBuf>,
+    /// New total number of steps.
     pub steps: Option<usize>,
+    /// New length of the final decay, in steps.
     pub decay_steps: Option<usize>,
+    /// New save interval, in steps (0: at the end only).
     pub checkpoint_every: Option<usize>,
 }
 

@@ -50,11 +50,16 @@ pub fn clip_grad_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
     norm
 }
 
+/// AdamW's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamParams {
+    /// Decay rate of the first-moment (mean) estimate.
     pub beta1: f64,
+    /// Decay rate of the second-moment (uncentred variance) estimate.
     pub beta2: f64,
+    /// Added to the denominator's square root, for stability.
     pub eps: f64,
+    /// Decoupled weight decay, applied as `w ← w · (1 − lr · weight_decay)`.
     pub weight_decay: f64,
 }
 
@@ -72,14 +77,18 @@ impl Default for AdamParams {
 /// Decoupled-weight-decay Adam over a list of flat parameter buffers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AdamW {
+    /// The hyper-parameters.
     pub params: AdamParams,
     /// Updates taken so far (the bias corrections' exponent).
     pub t: u64,
+    /// First-moment estimates, one buffer per parameter buffer.
     pub m: Vec<Vec<f32>>,
+    /// Second-moment estimates, one buffer per parameter buffer.
     pub v: Vec<Vec<f32>>,
 }
 
 impl AdamW {
+    /// A fresh optimiser (zero moments, `t = 0`) for buffers of the given lengths.
     pub fn new(params: AdamParams, sizes: &[usize]) -> Self {
         Self {
             params,
@@ -120,12 +129,16 @@ impl AdamW {
 /// averages are not dominated by the random initialisation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ema {
+    /// Upper bound of the decay.
     pub max_decay: f64,
+    /// Updates taken so far, `n`.
     pub updates: u64,
+    /// The averaged weights, in the layout of the trained ones.
     pub weights: Vec<Vec<f32>>,
 }
 
 impl Ema {
+    /// An average starting at `theta`, with no updates yet.
     pub fn new(max_decay: f64, theta: &[Vec<f32>]) -> Self {
         Self {
             max_decay,
@@ -134,11 +147,14 @@ impl Ema {
         }
     }
 
+    /// The decay the next update uses: `min(max_decay, (1 + n) / (10 + n))`.
     pub fn decay(&self) -> f64 {
         let n = self.updates as f64;
         ((1.0 + n) / (10.0 + n)).min(self.max_decay)
     }
 
+    /// Folds `theta` into the average with the current decay, then counts
+    /// the update.
     pub fn update(&mut self, theta: &[Vec<f32>]) {
         let d = self.decay() as f32;
         self.updates += 1;

@@ -17,6 +17,8 @@ use bytes::Bytes;
 /// One training example.
 #[derive(Clone)]
 pub struct Sample {
+    /// The model inputs at that step: image slots, prompt tokens, normalised
+    /// states.
     pub row: PreparedRow,
     /// `chunk × action_pad` normalised target actions (zero padded dims;
     /// past the episode's end the last action is held).

@@ -12,6 +12,8 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+/// Name of the directory, inside a run's output directory, that holds its
+/// saved state.
 pub const STATE_DIR: &str = "train-state";
 const TENSORS: &str = "tensors.safetensors";
 const JSON: &str = "state.json";
@@ -19,12 +21,17 @@ const JSON: &str = "state.json";
 /// What `state.json` holds.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunMeta {
+    /// The options the run was started (or last resumed) with.
     pub options: TrainOptions,
     /// The next step to take.
     pub step: usize,
+    /// AdamW's update count `t`.
     pub adam_t: u64,
+    /// The EMA's update count.
     pub ema_updates: u64,
+    /// The loss of every step taken so far.
     pub losses: Vec<f64>,
+    /// The loss curve so far.
     pub curve: Vec<CurvePoint>,
     /// Per-bucket (loss sum, rows) since the last curve point.
     #[serde(default)]
@@ -35,11 +42,17 @@ pub struct RunMeta {
 
 /// Everything a run needs to take its next step.
 pub struct RunState {
+    /// Step, options and history.
     pub meta: RunMeta,
+    /// Parameter names, in the order of `theta`.
     pub names: Vec<String>,
+    /// Each parameter's tensor shape.
     pub shapes: Vec<Vec<usize>>,
+    /// The parameters, flattened, one buffer per name.
     pub theta: Vec<Vec<f32>>,
+    /// The optimiser and its moments.
     pub adam: AdamW,
+    /// The weight average; `None` when the run keeps none (EMA decay 0).
     pub ema: Option<Ema>,
 }
 
@@ -50,6 +63,7 @@ fn io(path: &Path, e: impl std::fmt::Display) -> TrainError {
     }
 }
 
+/// The state directory of the run whose output directory is `out`.
 pub fn dir(out: &Path) -> PathBuf {
     out.join(STATE_DIR)
 }

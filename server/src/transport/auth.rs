@@ -5,6 +5,7 @@
 use std::collections::HashSet;
 use std::sync::Arc;
 
+/// The accepted API keys, cheap to clone; empty: authentication off.
 #[derive(Debug, Clone, Default)]
 pub struct ApiKeys {
     keys: Arc<HashSet<String>>,
@@ -13,21 +14,25 @@ pub struct ApiKeys {
 /// Why a request was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum AuthError {
+    /// The request carried no key.
     #[error(
         "missing API key: send `Authorization: Bearer <key>` (or `Api-Key <key>`, or `x-api-key`)"
     )]
     Missing,
+    /// The key is not one of the accepted ones.
     #[error("invalid API key")]
     Invalid,
 }
 
 impl ApiKeys {
+    /// The set of `keys` (duplicates collapse).
     pub fn new(keys: &[String]) -> Self {
         Self {
             keys: Arc::new(keys.iter().cloned().collect()),
         }
     }
 
+    /// Whether keys are required, i.e. any are configured.
     pub fn enabled(&self) -> bool {
         !self.keys.is_empty()
     }

@@ -31,12 +31,15 @@ impl From<EngineError> for Status {
 
 /// What the gRPC door is configured with besides the engine and the keys.
 pub struct GrpcOptions {
+    /// Largest request or reply message, in bytes.
     pub max_message_bytes: usize,
+    /// TLS for the server; `None`: plain HTTP/2.
     pub tls: Option<tonic::transport::ServerTlsConfig>,
     /// This replica's name, sent back as `x-fibvla-replica`.
     pub replica: String,
 }
 
+/// The `fibvla.v1.Policy` gRPC service over an [`Engine`].
 pub struct PolicyService {
     engine: Engine,
     keys: ApiKeys,
@@ -47,6 +50,8 @@ pub struct PolicyService {
 }
 
 impl PolicyService {
+    /// A service over `engine` checking `keys`, with messages up to
+    /// `max_message_bytes` bytes, naming itself `replica` on OpenSession replies.
     pub fn new(engine: Engine, keys: ApiKeys, max_message_bytes: usize, replica: &str) -> Self {
         Self {
             engine,

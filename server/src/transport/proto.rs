@@ -5,6 +5,8 @@ use crate::engine::{self, EngineError};
 use crate::imaging::ImageFormat;
 use fibvla_proto::v1 as pb;
 
+/// An observation from the wire; fails (invalid argument) on an image with
+/// no data.
 pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineError> {
     let images = o
         .images
@@ -41,6 +43,7 @@ pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineErro
     })
 }
 
+/// The policy's description for the wire.
 pub fn policy_info(i: &engine::PolicyInfo) -> pb::PolicyInfo {
     pb::PolicyInfo {
         cameras: i.cameras.clone(),
@@ -69,6 +72,9 @@ pub fn session_info(i: &engine::PolicyInfo, execute_steps: u32) -> pb::PolicyInf
     }
 }
 
+/// An OpenSession request from the wire, opened by `client` under
+/// `session_id` (`None`: the engine names it); fails (invalid argument) on
+/// an unknown `rtc.schedule`.
 pub fn open_session(
     r: pb::OpenSessionRequest,
     client: String,
@@ -105,6 +111,7 @@ pub fn open_session(
     })
 }
 
+/// An action chunk, with its timing, cache and RTC reports, for the wire.
 pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
     pb::ActionChunk {
         session_id: c.session_id,
@@ -139,6 +146,8 @@ pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
     }
 }
 
+/// The wire form of `e` (its code and message), for the reply to
+/// `session_id` at `step`.
 pub fn error_reply(e: &EngineError, session_id: &str, step: u64) -> pb::ErrorReply {
     pb::ErrorReply {
         code: e.code().as_str().to_string(),

@@ -31,10 +31,13 @@ fn preset_keys(preset: &str) -> (&'static str, &'static str) {
 /// The resolved mapping.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeyMap {
+    /// The preset the mapping came from (for messages).
     pub preset: String,
     /// (openpi key, model camera), in the model's camera order.
     pub cameras: Vec<(String, String)>,
+    /// Key of the state vector ("a/b" for nested maps).
     pub state: String,
+    /// Key of the instruction text.
     pub prompt: String,
 }
 

@@ -56,10 +56,14 @@ pub enum OpenpiError {
     /// `[openpi]` does not fit the served model.
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// The HTTP server under the websocket failed.
     #[error(transparent)]
     Io(#[from] std::io::Error),
 }
 
+/// Serves openpi's websocket protocol on `listener` until `shutdown`, each
+/// connection an engine session. Fails at once if `config` does not fit
+/// the engine's model ([`OpenpiError::Config`]).
 pub async fn serve(
     engine: Engine,
     keys: ApiKeys,

@@ -13,8 +13,11 @@ use bytes::Bytes;
 /// What one frame carries, ready for `engine.infer`.
 #[derive(Debug)]
 pub struct Parsed {
+    /// One image per model camera the observation has, in camera order.
     pub images: Vec<ImageInput>,
+    /// The state vector, `state_dim` values (empty when the model takes none).
     pub state: Vec<f32>,
+    /// The instruction, if the observation has one.
     pub prompt: Option<String>,
 }
 
@@ -30,6 +33,9 @@ fn keys_of(v: &Value) -> Vec<String> {
     }
 }
 
+/// Parses one msgpack observation `frame` with the key mapping `map`; fails
+/// (naming the key) when it is not a map, has no camera image, lacks a state
+/// the model needs, or a field has the wrong type or size.
 pub fn parse(frame: &Bytes, map: &KeyMap, state_dim: usize) -> Result<Parsed, RequestError> {
     let root = msgpack::decode(frame)?;
     if !matches!(root, Value::Map(_)) {

@@ -10,21 +10,29 @@ use thiserror::Error;
 /// Why the transport could not start or stop.
 #[derive(Debug, Error)]
 pub enum ZenohError {
+    /// `[zenoh]` could not be turned into a zenoh configuration.
     #[error("zenoh configuration: {0}")]
     Config(String),
+    /// The zenoh session could not be opened.
     #[error("cannot open the zenoh session: {0}")]
     Open(String),
+    /// A subscriber, queryable or liveliness token could not be declared.
     #[error("cannot declare the {what} on {key}: {message}")]
     Declare {
+        /// What was being declared.
         what: &'static str,
+        /// The key expression.
         key: String,
+        /// Zenoh's error.
         message: String,
     },
     /// Zenoh dropped the callbacks feeding the dispatcher.
     #[error("the zenoh inbox closed: {0}")]
     InboxClosed(String),
+    /// A transport task panicked.
     #[error("a zenoh task panicked: {0}")]
     Panicked(#[from] tokio::task::JoinError),
+    /// The zenoh session did not close cleanly.
     #[error("cannot close the zenoh session: {0}")]
     Close(String),
 }

@@ -46,6 +46,7 @@ const SWEEP: Duration = Duration::from_millis(500);
 /// What `<prefix>/@fleet/<replica>` answers (JSON).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Status {
+    /// This replica's name.
     pub replica: String,
     /// Sessions this replica takes (`engine.max_sessions`).
     pub capacity: usize,

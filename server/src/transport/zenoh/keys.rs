@@ -33,6 +33,8 @@ impl Op {
     }
 }
 
+/// The key expressions under one prefix: `<prefix>/<session>/<op>`,
+/// `<prefix>/info` and the fleet's `<prefix>/@fleet/<replica>`.
 #[derive(Debug, Clone)]
 pub struct Layout {
     prefix: String,
@@ -46,6 +48,7 @@ impl Layout {
         }
     }
 
+    /// The policy-info queryable: `<prefix>/info`.
     pub fn info(&self) -> String {
         format!("{}/info", self.prefix)
     }
@@ -77,6 +80,7 @@ impl Layout {
             .filter(|r| !r.is_empty() && !r.contains('/'))
     }
 
+    /// Session `session`'s key for `op`: `<prefix>/<session>/<op>`.
     pub fn key(&self, session: &str, op: Op) -> String {
         format!("{}/{session}/{}", self.prefix, op.as_str())
     }
