@@ -8,15 +8,22 @@ use thiserror::Error;
 /// Transport-neutral error classes, named after gRPC's codes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ErrorCode {
+    /// The request is malformed.
     InvalidArgument,
+    /// What the request names (a session, a camera) does not exist.
     NotFound,
+    /// Well-formed, but not acceptable in the current state.
     FailedPrecondition,
+    /// A limit was reached (queue, sessions, message size).
     ResourceExhausted,
+    /// The server cannot serve now (not ready, shutting down, draining).
     Unavailable,
+    /// The server's own fault.
     Internal,
 }
 
 impl ErrorCode {
+    /// The code's snake_case name, as error replies and metric labels carry it.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::InvalidArgument => "invalid_argument",
@@ -29,11 +36,19 @@ impl ErrorCode {
     }
 }
 
+/// Why the engine refused or failed a request; [`EngineError::code`] gives
+/// its transport-neutral class.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum EngineError {
     /// A field of the request is malformed, whatever the server's state.
     #[error("{field}: {message}")]
-    InvalidArgument { field: String, message: String },
+    InvalidArgument {
+        /// The offending field, as the client named it (e.g. `state[3]`).
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// What was asked for does not exist (e.g. an unknown session).
     #[error("{0}")]
     NotFound(String),
     /// Well-formed, but not acceptable in the session's current state (e.g.
@@ -46,6 +61,7 @@ pub enum EngineError {
     /// The model is not ready or the server is shutting down.
     #[error("{0}")]
     Unavailable(String),
+    /// A failure of the server's own (e.g. the model failed or panicked).
     #[error("internal error: {0}")]
     Internal(String),
     /// The server's own configuration, refused at start-up.
@@ -54,6 +70,7 @@ pub enum EngineError {
 }
 
 impl EngineError {
+    /// An [`EngineError::InvalidArgument`] about `field`.
     pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
         Self::InvalidArgument {
             field: field.into(),
@@ -61,6 +78,7 @@ impl EngineError {
         }
     }
 
+    /// The error's class, for the transport's status.
     pub fn code(&self) -> ErrorCode {
         match self {
             Self::InvalidArgument { .. } => ErrorCode::InvalidArgument,
@@ -73,6 +91,7 @@ impl EngineError {
         }
     }
 
+    /// The [`EngineError::NotFound`] for a session id that is not open.
     pub fn unknown_session(id: &str) -> Self {
         Self::NotFound(format!(
             "session_id: no open session {id:?} (closed, expired, or never opened)"

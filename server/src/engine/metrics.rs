@@ -17,28 +17,43 @@ use std::collections::VecDeque;
 use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+/// The `stage` label of `fibvla_stage_duration_seconds`: one per stage
+/// field of [`Timing`].
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
 #[allow(non_camel_case_types)]
 pub enum Stage {
+    /// Waiting in the model queue.
     queue,
+    /// Preparing the observation's frames and state.
     preprocess,
+    /// The vision encoder.
     vision,
+    /// The model's prefix pass.
     prefix,
+    /// The flow-matching denoising steps.
     denoise,
+    /// From arrival at the engine to the finished chunk.
     total,
 }
 
+/// The `transport` label: which front end served a request.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
 #[allow(non_camel_case_types)]
 pub enum Transport {
+    /// The gRPC service.
     grpc,
+    /// The Zenoh transport.
     zenoh,
+    /// The openpi-compatible websocket server.
     openpi,
+    /// The HTTP API.
     http,
+    /// The engine called directly (no transport).
     engine,
 }
 
 impl Transport {
+    /// The label's value.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::grpc => "grpc",
@@ -50,16 +65,25 @@ impl Transport {
     }
 }
 
+/// The `code` label of `fibvla_requests`: `ok` or the [`ErrorCode`]'s name.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
 #[allow(non_camel_case_types)]
 pub enum Outcome {
+    /// Answered without an error.
     ok,
+    /// [`ErrorCode::InvalidArgument`].
     invalid_argument,
+    /// [`ErrorCode::NotFound`].
     not_found,
+    /// [`ErrorCode::FailedPrecondition`].
     failed_precondition,
+    /// [`ErrorCode::ResourceExhausted`].
     resource_exhausted,
+    /// [`ErrorCode::Unavailable`].
     unavailable,
+    /// [`ErrorCode::Internal`].
     internal,
+    /// A missing or refused credential (no [`ErrorCode`] of the engine's).
     unauthenticated,
 }
 
@@ -76,31 +100,43 @@ impl From<ErrorCode> for Outcome {
     }
 }
 
+/// The `result` label of the cache counters.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
 #[allow(non_camel_case_types)]
 pub enum CacheResult {
+    /// Reused from the cache.
     hit,
+    /// Computed for the request.
     miss,
 }
 
+/// Labels of `fibvla_stage_duration_seconds`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct StageLabel {
+    /// The inference stage.
     pub stage: Stage,
 }
 
+/// Labels of `fibvla_transport_round_trip_seconds`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct TransportLabel {
+    /// The transport that measured the round trip.
     pub transport: Transport,
 }
 
+/// Labels of `fibvla_requests`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RequestLabel {
+    /// The transport that served the request.
     pub transport: Transport,
+    /// How the request ended.
     pub code: Outcome,
 }
 
+/// Labels of `fibvla_cache_frames` and `fibvla_cache_pairs`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct CacheLabel {
+    /// Whether the work was reused or computed.
     pub result: CacheResult,
 }
 
@@ -116,13 +152,17 @@ pub enum OffsetKind {
     distinct_frames,
 }
 
+/// Labels of `fibvla_openpi_history_offsets`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct OffsetLabel {
+    /// What the gauge counts.
     pub kind: OffsetKind,
 }
 
+/// Labels of `fibvla_chunks`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct AlignedLabel {
+    /// `"true"` or `"false"`: whether the chunk's step was a scheduled one.
     pub aligned: String,
 }
 
@@ -145,25 +185,39 @@ fn batch_histogram() -> Histogram {
 /// One completed chunk or transport round trip, for the dashboard.
 #[derive(Debug, Clone)]
 pub enum Event {
+    /// A chunk the model finished.
     Chunk {
+        /// When it finished.
         at: Instant,
+        /// Its stage times.
         timing: Timing,
+        /// What the caches saved for it.
         cache: CacheReport,
     },
+    /// A request as a transport answered it.
     Request {
+        /// When it was answered.
         at: Instant,
+        /// The transport that served it.
         transport: Transport,
+        /// Arrival to response in ms; `None` when no chunk was returned.
         round_trip_ms: Option<f64>,
+        /// Whether it ended without an error.
         ok: bool,
     },
+    /// A periodic sample of the gauges.
     Gauges {
+        /// When it was taken.
         at: Instant,
+        /// Open sessions.
         sessions: i64,
+        /// Requests waiting for the model thread.
         queue_depth: i64,
     },
 }
 
 impl Event {
+    /// When the event happened.
     pub fn at(&self) -> Instant {
         match self {
             Self::Chunk { at, .. } | Self::Request { at, .. } | Self::Gauges { at, .. } => *at,
@@ -191,6 +245,7 @@ impl Recent {
         q.push_back(e);
     }
 
+    /// A copy of the events held, oldest first.
     pub fn snapshot(&self) -> Vec<Event> {
         self.events
             .lock()
@@ -201,26 +256,54 @@ impl Recent {
     }
 }
 
+/// The engine's metrics: the Prometheus registry and the handles the engine
+/// and transports update, registered by [`Metrics::new`] under the names
+/// below.
 pub struct Metrics {
+    /// The registry [`Metrics::render`] encodes.
     pub registry: Registry,
+    /// `fibvla_stage_duration_seconds`: seconds per request in each stage.
     pub stage: Family<StageLabel, Histogram, fn() -> Histogram>,
+    /// `fibvla_transport_round_trip_seconds`: request to response, per transport.
     pub round_trip: Family<TransportLabel, Histogram, fn() -> Histogram>,
+    /// `fibvla_requests_total`: requests by transport and outcome.
     pub requests: Family<RequestLabel, Counter>,
+    /// `fibvla_chunks_total`: chunks produced, by alignment.
     pub chunks: Family<AlignedLabel, Counter>,
+    /// `fibvla_cache_frames_total`: sampled frames reused or computed.
     pub cache_frames: Family<CacheLabel, Counter>,
+    /// `fibvla_cache_pairs_total`: CTE motion masks reused or computed.
     pub cache_pairs: Family<CacheLabel, Counter>,
+    /// `fibvla_observations_total`: observations ingested.
     pub observations: Counter,
+    /// `fibvla_dropped_client_gone_total`: queued requests dropped because the
+    /// client went away.
     pub dropped_client_gone: Counter,
+    /// `fibvla_overloaded_total`: requests refused because the model queue was
+    /// full.
     pub overloaded: Counter,
+    /// `fibvla_superseded_total`: streaming requests replaced by a newer one of
+    /// their session while they waited.
     pub superseded: Counter,
+    /// `fibvla_sessions`: open sessions.
     pub sessions: Gauge,
+    /// `fibvla_queue_depth`: requests waiting for the model thread.
     pub queue_depth: Gauge,
+    /// `fibvla_batch_size`: requests per model call.
     pub batch_size: Histogram,
+    /// `fibvla_last_batch_size`: requests in the latest model call.
     pub last_batch_size: Gauge,
+    /// `fibvla_openpi_steps_per_request`: control steps an openpi client
+    /// executes between two requests.
     pub openpi_steps_per_request: Gauge,
+    /// `fibvla_openpi_history_offsets`: what an openpi client's frames give the
+    /// history, by [`OffsetKind`].
     pub openpi_history: Family<OffsetLabel, Gauge>,
+    /// Recent events for the live dashboard (15 minutes, at most 100 000).
     pub recent: Recent,
+    /// When the metrics (and so the engine) were created.
     pub started: Instant,
+    /// The same moment as Unix time in ms (0 if the clock is before 1970).
     pub started_unix_ms: u128,
 }
 
@@ -231,6 +314,7 @@ impl Default for Metrics {
 }
 
 impl Metrics {
+    /// Empty metrics with every family registered.
     pub fn new() -> Self {
         let stage = Family::<StageLabel, Histogram, fn() -> Histogram>::new_with_constructor(
             latency_histogram as fn() -> Histogram,

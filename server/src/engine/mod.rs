@@ -48,10 +48,13 @@ use worker::{
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct EngineConfig {
+    /// The most sessions open at once.
     pub max_sessions: usize,
+    /// The most sessions one client (API key or peer address) holds at once.
     pub max_sessions_per_client: usize,
     /// Idle sessions are closed after this many seconds.
     pub session_ttl_s: f64,
+    /// The most requests one model call batches.
     pub max_batch: usize,
     /// How long the first request of a batch waits for others, in ms.
     pub batch_wait_ms: f64,
@@ -66,6 +69,7 @@ pub struct EngineConfig {
     /// The sampler's starting-noise scale, over the checkpoint's
     /// (`fibvla.json` `noise_scale`, else 1).
     pub noise_scale: Option<f32>,
+    /// Longest accepted instruction or prompt, in bytes.
     pub max_prompt_bytes: usize,
     /// Every model call takes at least this long (ms): emulates a bigger
     /// model's latency with a small one, for latency sweeps. 0 in service.
@@ -95,6 +99,7 @@ impl Default for EngineConfig {
 }
 
 impl EngineConfig {
+    /// Checks the limits (≥ 1), the times, the noise scale and `[engine.rtc]`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.max_sessions == 0 || self.max_sessions_per_client == 0 {
             return Err(ConfigError::Bound(
@@ -205,16 +210,20 @@ struct TicketMeta {
 /// How a streaming request ends.
 #[derive(Debug)]
 pub enum Answer {
+    /// The chunk for the request's step.
     Chunk(Chunk),
     /// A newer due observation of the session replaced this request before
     /// the model reached it; that one's chunk lists this step.
     Superseded {
+        /// The step of the replaced request.
         step: u64,
+        /// The step of the request that replaced it.
         by: u64,
     },
 }
 
 impl ChunkTicket {
+    /// The session step the ticket's chunk answers.
     pub fn step(&self) -> u64 {
         self.meta.step
     }
@@ -294,7 +303,7 @@ impl ChunkTicket {
 }
 
 impl Engine {
-    /// Starts the model thread and the session reaper. Call [`warm_up`]
+    /// Starts the model thread and the session reaper. Call [`Engine::warm_up`]
     /// before reporting ready.
     pub fn start(ckpt: LoadedCheckpoint, config: EngineConfig) -> Result<Self, EngineError> {
         config.validate()?;
@@ -374,6 +383,7 @@ impl Engine {
         Ok(engine)
     }
 
+    /// What the served model expects and how chunks are scheduled.
     pub fn info(&self) -> &PolicyInfo {
         &self.inner.info
     }
@@ -383,10 +393,12 @@ impl Engine {
         self.inner.ctx.noise_scale
     }
 
+    /// The engine's settings.
     pub fn config(&self) -> &EngineConfig {
         &self.inner.config
     }
 
+    /// The engine's metrics registry.
     pub fn metrics(&self) -> &Arc<Metrics> {
         &self.inner.metrics
     }
@@ -509,6 +521,11 @@ impl Engine {
         )
     }
 
+    /// Opens a session. Fails with `Unavailable` while shutting down or
+    /// draining, `InvalidArgument` for a bad id, cameras, L, instruction or RTC
+    /// setting, `FailedPrecondition` when the id is taken, and
+    /// `ResourceExhausted` when the model queue is full or a session limit is
+    /// reached.
     pub async fn open_session(&self, open: OpenSession) -> Result<SessionOpened, EngineError> {
         self.check_open()?;
         if self.inner.draining.load(Ordering::Relaxed) {
@@ -601,6 +618,7 @@ impl Engine {
             .ok_or_else(|| EngineError::unknown_session(id))
     }
 
+    /// Whether a session `id` is open.
     pub fn has_session(&self, id: &str) -> bool {
         self.sessions().contains_key(id)
     }
@@ -708,12 +726,15 @@ impl Engine {
         }
     }
 
+    /// Starts a new episode of the session: its history is cleared, the next
+    /// observation starts the schedule again. `NotFound` for an unknown id.
     pub async fn reset_session(&self, id: &str) -> Result<(), EngineError> {
         let handle = self.session(id)?;
         handle.lock().await.reset();
         Ok(())
     }
 
+    /// Closes the session; `NotFound` for an unknown id.
     pub fn close_session(&self, id: &str) -> Result<(), EngineError> {
         let mut sessions = self.sessions();
         sessions
@@ -746,6 +767,8 @@ impl Engine {
         out
     }
 
+    /// The session's summary, waiting for its lock; `NotFound` for an unknown
+    /// id.
     pub async fn session_summary(&self, id: &str) -> Result<SessionSummary, EngineError> {
         let handle = self.session(id)?;
         let s = handle.lock().await;

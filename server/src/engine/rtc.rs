@@ -14,10 +14,19 @@ use thiserror::Error;
 /// session's overrides (the key named as the client or operator wrote it).
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RtcSettingError {
+    /// The guidance-weight clip β is not finite or not positive.
     #[error("{key} must be finite and > 0, got {value}")]
-    GuidanceWeight { key: &'static str, value: f32 },
+    GuidanceWeight {
+        /// The setting's key (`engine.rtc.max_guidance_weight` or
+        /// `rtc.max_guidance_weight`).
+        key: &'static str,
+        /// The refused value.
+        value: f32,
+    },
+    /// `engine.rtc.latency_percentile` (the value) is outside `0..=100`.
     #[error("engine.rtc.latency_percentile must be within 0..=100, got {0}")]
     Percentile(f64),
+    /// The session's control rate (the value, in Hz) is not finite or not positive.
     #[error("control_hz must be finite and > 0, got {0}")]
     ControlHz(f32),
 }
@@ -27,9 +36,13 @@ pub enum RtcSettingError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RtcConfig {
+    /// Whether real-time chunking is on for sessions that do not say otherwise.
     pub enabled: bool,
+    /// How the guidance weight falls over the leftover's steps.
     pub schedule: PrefixSchedule,
+    /// β: the clip of the guidance weight.
     pub max_guidance_weight: f32,
+    /// Where the soft mask ends, in chunk steps (capped at the leftover's length).
     pub execution_horizon: usize,
     /// Which percentile of the session's recent latencies estimates the
     /// delay when the client does not send it (100: the maximum, as
@@ -51,6 +64,7 @@ impl Default for RtcConfig {
 }
 
 impl RtcConfig {
+    /// Checks β and the percentile.
     pub fn validate(&self) -> Result<(), RtcSettingError> {
         check_weight("engine.rtc.max_guidance_weight", self.max_guidance_weight)?;
         if !(self.latency_percentile.is_finite()
@@ -117,17 +131,25 @@ fn check_weight(key: &'static str, value: f32) -> Result<(), RtcSettingError> {
 /// What a client may set for its session (`OpenSessionRequest.rtc`).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct RtcOverrides {
+    /// Turns real-time chunking on or off for the session.
     pub enabled: Option<bool>,
+    /// Replaces [`RtcConfig::schedule`].
     pub schedule: Option<PrefixSchedule>,
+    /// Replaces [`RtcConfig::max_guidance_weight`].
     pub max_guidance_weight: Option<f32>,
+    /// Replaces [`RtcConfig::execution_horizon`] (chunk steps).
     pub execution_horizon: Option<usize>,
 }
 
 /// A session's resolved settings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionRtc {
+    /// The sampler's guidance settings.
     pub params: RtcParams,
+    /// The percentile of recent latencies that estimates the delay (0..=100).
     pub latency_percentile: f64,
+    /// The client's control rate in Hz, to turn latencies into steps; `None`
+    /// when the client declared none.
     pub control_hz: Option<f32>,
 }
 
@@ -161,8 +183,11 @@ fn percentile(values: &[f64], p: f64) -> Option<f64> {
 /// A session's last chunk as it was sent: unnormalised, absolute.
 #[derive(Debug, Clone)]
 pub struct SentChunk {
+    /// The session episode the chunk belongs to.
     pub episode: u64,
+    /// The step of its first action.
     pub start: u64,
+    /// Values per action.
     pub action_dim: usize,
     /// Row-major `horizon × action_dim`.
     pub actions: Vec<f32>,
@@ -171,8 +196,12 @@ pub struct SentChunk {
 /// What a chunk reports of its guidance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct RtcReport {
+    /// The delay d in steps: actions before `start_step + d` were steered to
+    /// equal the previous chunk's (already committed).
     pub inference_delay: u32,
+    /// `start_step + d`: the first action the client should take from the chunk.
     pub first_fresh_step: u64,
+    /// Steps of the previous chunk that were left to steer towards.
     pub leftover_steps: u32,
 }
 

@@ -27,8 +27,11 @@ use tokio::sync::oneshot;
 pub struct JobOutput {
     /// `chunk × max_action_dim`, normalised.
     pub actions: Vec<f32>,
+    /// The model's own stage times for the batch.
     pub timing: ModelTiming,
+    /// How long the job waited in the queue before its batch ran, in ms.
     pub queue_ms: f64,
+    /// Jobs in the model call that answered this one.
     pub batch_size: usize,
     /// Image tokens computed for `Image` slots whose tokens the session
     /// caches (frame stacking).
@@ -58,7 +61,9 @@ pub trait RtcHook: Send {
 /// The image tokens of one slot of a job's row.
 #[derive(Debug)]
 pub struct SlotTokens {
+    /// The slot's index in the row.
     pub slot: usize,
+    /// The vision encoder's output for the slot's image.
     pub tokens: Tensor,
 }
 
@@ -66,6 +71,7 @@ pub struct SlotTokens {
 /// batch gets the same error, hence the shared candle error.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum JobError {
+    /// The model call failed.
     #[error("{0}")]
     Model(Arc<candle_core::Error>),
     /// The model thread is marked unhealthy after this.
@@ -74,7 +80,12 @@ pub enum JobError {
     /// A newer due request of the same session took this one's place
     /// before the model reached it.
     #[error("the request for step {step} was superseded by the one for step {by}")]
-    Superseded { step: u64, by: u64 },
+    Superseded {
+        /// The step of the replaced request.
+        step: u64,
+        /// The step of the request that replaced it.
+        by: u64,
+    },
 }
 
 impl From<candle_core::Error> for JobError {
@@ -94,21 +105,27 @@ impl From<JobError> for EngineError {
     }
 }
 
+/// What the model thread sends back for a job.
 pub type JobResult = Result<JobOutput, JobError>;
 
+/// One request for the model thread.
 pub struct Job {
     /// The session step it answers.
     pub step: u64,
     /// Steps whose waiting requests this one replaced.
     pub superseded: Vec<u64>,
+    /// The model inputs.
     pub row: PreparedRow,
     /// Slots whose tokens should be computed one image at a time and
     /// returned (frame stacking caches them per frame).
     pub cache_tokens: Vec<usize>,
     /// Real-time chunking for the job's session, `None` when off.
     pub rtc: Option<Box<dyn RtcHook>>,
+    /// When the job was queued, for `queue_ms`.
     pub enqueued: Instant,
+    /// The request's tracing span, entered while its batch runs.
     pub span: tracing::Span,
+    /// Where the answer goes.
     pub reply: oneshot::Sender<JobResult>,
 }
 
@@ -147,6 +164,7 @@ pub enum Placed {
 /// Batching policy.
 #[derive(Debug, Clone, Copy)]
 pub struct BatchPolicy {
+    /// The most jobs one model call takes.
     pub max_batch: usize,
     /// How long the first request of a batch waits for company.
     pub max_wait: Duration,
@@ -155,12 +173,15 @@ pub struct BatchPolicy {
     pub min_latency: Duration,
 }
 
+/// Why a job was not queued.
 #[derive(Debug, thiserror::Error)]
 pub enum SubmitError {
+    /// The queue is full; the value is its capacity in requests.
     #[error(
         "the model queue is full ({0} requests waiting): the server is overloaded, retry later"
     )]
     Full(usize),
+    /// The model thread has exited.
     #[error("the model thread has stopped")]
     Stopped,
 }
@@ -177,6 +198,8 @@ pub struct Worker {
 }
 
 impl Worker {
+    /// Starts the model thread with a queue of `capacity` requests; fails
+    /// when the thread cannot be spawned.
     pub fn start(
         model: Pi0Model,
         policy: BatchPolicy,
@@ -269,6 +292,7 @@ impl Worker {
         })
     }
 
+    /// False once the model has panicked.
     pub fn is_healthy(&self) -> bool {
         self.healthy.load(Ordering::Relaxed)
     }

@@ -40,24 +40,39 @@ use validate::{step_error, tokenize};
 /// What every session of one engine shares: the model's input contract and
 /// the history configuration.
 pub struct SessionContext {
+    /// The model's camera names, in slot order.
     pub cameras: Vec<String>,
+    /// The model's square input size in pixels.
     pub image_size: usize,
     /// How frames are padded to `image_size` (the policy's convention).
     pub padding: crate::imaging::Padding,
+    /// Values in an observation's state.
     pub state_dim: usize,
+    /// Actions per predicted chunk.
     pub chunk: usize,
+    /// The padded action width the model works in (≥ the action dimension).
     pub action_pad: usize,
+    /// State tokens per request: 1, or one per offset with state history.
     pub state_tokens: usize,
+    /// How the hindsight image reaches the vision encoder.
     pub fusion: Fusion,
+    /// The sampling set: the history offsets each request samples.
     pub set: SamplingSet,
+    /// Channel-wise temporal encoding (motion masks) settings.
     pub cte: CteConfig,
+    /// L for sessions that do not set their own.
     pub default_execute_steps: u32,
+    /// The prompt tokenizer, `None` for checkpoints without one.
     pub tokenizer: Option<Arc<PromptTokenizer>>,
+    /// Normalisation statistics of states and actions.
     pub normalizer: Normalizer,
     /// Reuse per-frame and per-pair work (off: recompute from raw frames).
     pub cache: bool,
+    /// Largest accepted jump between consecutive steps.
     pub max_step_gap: u64,
+    /// Longest accepted instruction or prompt, in bytes.
     pub max_prompt_bytes: usize,
+    /// The model's vocabulary size: token ids at or above it are refused.
     pub vocab_size: usize,
     /// The checkpoint predicts actions relative to the current state.
     pub relative_actions: bool,
@@ -103,15 +118,24 @@ impl SessionContext {
 /// Counters shown by the HTTP API.
 #[derive(Debug, Clone, Default)]
 pub struct SessionStats {
+    /// Observations ingested.
     pub steps_seen: u64,
+    /// Requests prepared for the model.
     pub requests: u64,
+    /// Of `requests`, those at a scheduled step.
     pub aligned_requests: u64,
+    /// Frames reused from the cache, summed over requests.
     pub cache_hits: u64,
+    /// Frames computed, summed over requests.
     pub cache_misses: u64,
 }
 
+/// One client's session: its prompt, schedule and the frame and state
+/// history its requests sample.
 pub struct Session {
+    /// The session's id.
     pub id: String,
+    /// Who opened it (API key or peer address).
     pub client: String,
     instruction: String,
     prompt: String,
@@ -129,11 +153,15 @@ pub struct Session {
     /// Shared with the engine's session table, which fills it without this
     /// session's lock.
     write_back: Arc<WriteBack>,
+    /// Counters for the HTTP API.
     pub stats: SessionStats,
+    /// The last open, ingest or reset, for the idle timeout.
     pub last_active: Instant,
 }
 
 impl Session {
+    /// A session for `open`; fails when its cameras, L or instruction are
+    /// invalid for the model.
     pub fn new(id: String, open: &OpenSession, ctx: &SessionContext) -> Result<Self, EngineError> {
         let present = validate::present_cameras(open, ctx)?;
         let execute_steps = validate::execute_steps(open, ctx)?;
@@ -161,6 +189,7 @@ impl Session {
         })
     }
 
+    /// The session's L.
     pub fn execute_steps(&self) -> u32 {
         self.execute_steps
     }
@@ -265,6 +294,7 @@ impl Session {
         self.last_hindsight.get(camera).cloned().flatten()
     }
 
+    /// The session as the HTTP API shows it.
     pub fn summary(&self, ctx: &SessionContext) -> SessionSummary {
         let held = self.held();
         SessionSummary {

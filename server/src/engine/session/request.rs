@@ -20,22 +20,31 @@ pub struct TokenSlot {
     pub slot: usize,
     /// The frame's camera (index into the model's cameras).
     pub camera: usize,
+    /// The frame's step.
     pub step: u64,
 }
 
 /// A request ready for the model thread.
 pub struct PreparedRequest {
+    /// The model inputs: image slots, tokens, states and noise.
     pub row: PreparedRow,
     /// Image slots whose tokens the session will cache.
     pub cache_tokens: Vec<TokenSlot>,
     /// The episode the request belongs to: tokens of an ended one are not
     /// cached.
     pub episode: u64,
+    /// The step the request answers.
     pub step: u64,
+    /// Whether the step is a scheduled one.
     pub aligned: bool,
+    /// The step at which the session's next chunk is due.
     pub next_step: u64,
+    /// The session's L.
     pub execute_steps: u32,
+    /// What the history caches saved.
     pub cache: CacheReport,
+    /// From the start of the observation's ingest to the prepared request,
+    /// in ms (set by the ingest).
     pub preprocess_ms: f64,
     /// The raw current state, added back to relative actions after
     /// unnormalising (None for absolute actions).

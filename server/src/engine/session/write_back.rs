@@ -19,8 +19,11 @@ const LATENCY_WINDOW: usize = 32;
 pub struct FrameTokens {
     /// The episode of the request that computed them.
     pub episode: u64,
+    /// The frame's camera (index into the model's cameras).
     pub camera: usize,
+    /// The frame's step.
     pub step: u64,
+    /// The vision encoder's output for the frame.
     pub tokens: Tensor,
 }
 
@@ -45,22 +48,27 @@ impl WriteBack {
         self.0.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Leaves computed frame tokens for the session's next ingest.
     pub fn push_tokens(&self, tokens: impl IntoIterator<Item = FrameTokens>) {
         self.lock().tokens.extend(tokens);
     }
 
+    /// Records the timing of the session's latest chunk.
     pub fn set_last_timing(&self, timing: Timing) {
         self.lock().last_timing = Some(timing);
     }
 
+    /// The timing of the session's latest chunk, if any.
     pub fn last_timing(&self) -> Option<Timing> {
         self.lock().last_timing.clone()
     }
 
+    /// Counts one of the session's requests replaced while it waited.
     pub fn count_superseded(&self) {
         self.lock().superseded += 1;
     }
 
+    /// The session's requests replaced while they waited, so far.
     pub fn superseded(&self) -> u64 {
         self.lock().superseded
     }
