@@ -5,7 +5,7 @@
 //! its own MLP, conditions the expert's adaRMS norms instead of being mixed
 //! into the action tokens; and SmolVLA, whose streams (SmolLM2 layers, an
 //! expert that cross-attends in every other layer) live in
-//! [`smolvla`](super::smolvla) while its vision tower, embeddings, action
+//! [`super::smolvla`] while its vision tower, embeddings, action
 //! heads and Euler loop are this model's.
 //!
 //! Inference per request: vision over every present image slot, one VLM
