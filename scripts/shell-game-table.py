@@ -23,6 +23,7 @@ variants = [("fibvla-64-refine", "FibVLA at 64 px: `fibvla-64-finetune` fine-tun
             ("pi0-64-refine", "pi0 (no history) at 64 px, the same four stages and steps as `fibvla-64-refine`"),
             ("fibvla-64-finetune", "FibVLA at 64 px: `fibvla-64-curriculum` fine-tuned 4 k steps on pushes without DART at 2e-4, 20 k steps in all"),
             ("pi0-64-finetune", "pi0 (no history) at 64 px, the same three stages and steps as `fibvla-64-finetune`"),
+            ("wo-cte-64-finetune", "w/o CTE (state history only) at 64 px, the same three stages and steps as `fibvla-64-finetune`"),
             ("fibvla-64-curriculum", "FibVLA at 64 px, DART + pushes, then pushes without DART"),
             ("pi0-64-curriculum", "pi0 (no history) at 64 px, the same stages and steps as `fibvla-64-curriculum`"),
             ("wo-cte-64-curriculum", "w/o CTE (state history only) at 64 px, the same stages and steps as `fibvla-64-curriculum`"),
