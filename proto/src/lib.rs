@@ -15,6 +15,12 @@ pub const SESSION_HEADER: &str = "x-fibvla-session";
 /// the session.
 pub const REPLICA_HEADER: &str = "x-fibvla-replica";
 
+/// gRPC trailer metadata on the UNAVAILABLE status of a session that moved
+/// to another replica (a drained replica's handoff): the first step the new
+/// replica has not seen. The client opens its stream again through the
+/// balancer and sends its observations from that step on.
+pub const MOVED_HEADER: &str = "x-fibvla-moved-step";
+
 pub mod v1 {
     #![allow(clippy::all, missing_docs)]
     tonic::include_proto!("fibvla.v1");

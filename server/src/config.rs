@@ -388,6 +388,11 @@ pub struct FleetConfig {
     /// open sessions still served until they close or this many seconds
     /// pass (a second signal stops at once).
     pub drain_timeout_s: f64,
+    /// The gRPC URL of the balancer in front of the replicas
+    /// (`http://HOST:PORT`): a draining replica first hands each open
+    /// session through it to another replica, where it continues
+    /// bit-exact. Empty: no handoff, sessions finish here.
+    pub handoff_to: String,
 }
 
 impl Default for FleetConfig {
@@ -395,6 +400,7 @@ impl Default for FleetConfig {
         Self {
             replica: String::new(),
             drain_timeout_s: 30.0,
+            handoff_to: String::new(),
         }
     }
 }
@@ -498,6 +504,15 @@ impl ServerConfig {
         if !self.fleet.replica.is_empty() && !is_header_safe(&self.fleet.replica) {
             return Err(ConfigError::Bound(
                 "fleet.replica must be at most 64 characters of A-Z, a-z, 0-9, '-', '_' or '.'",
+            ));
+        }
+        let handoff = &self.fleet.handoff_to;
+        let handoff_ok = handoff.is_empty()
+            || (handoff.starts_with("http://")
+                && handoff.parse::<tonic::codegen::http::Uri>().is_ok());
+        if !handoff_ok {
+            return Err(ConfigError::Bound(
+                "fleet.handoff_to must be empty or the balancer's gRPC URL, http://HOST:PORT",
             ));
         }
         let addrs = Addresses {

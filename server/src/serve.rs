@@ -7,6 +7,7 @@ use crate::embedded::MaterializeError;
 use crate::engine::{Engine, EngineError};
 use crate::model::{Kernels, LoadedCheckpoint, ModelError};
 use crate::transport::auth::ApiKeys;
+use crate::transport::handoff::{hand_off_all, HandoffTarget};
 use crate::transport::openpi::OpenpiError;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -123,9 +124,24 @@ const DRAIN_POLL: Duration = Duration::from_millis(50);
 
 /// [`RunningServer::drain`], on the engine alone (so that the server's
 /// tasks can be watched meanwhile).
-async fn drain(engine: &Engine, timeout: Duration) -> usize {
+async fn drain(engine: &Engine, timeout: Duration, handoff: Option<&HandoffTarget>) -> usize {
     engine.begin_drain();
     let deadline = tokio::time::Instant::now() + timeout;
+    if let Some(target) = handoff {
+        let r = hand_off_all(engine, target).await;
+        if r.moved + r.stayed > 0 {
+            tracing::info!(
+                moved = r.moved,
+                stayed = r.stayed,
+                bytes = r.bytes,
+                max_ms = r.max_ms,
+                max_hold_ms = r.max_hold_ms,
+                max_import_ms = r.max_import_ms,
+                to = %target.url,
+                "handed the open sessions to other replicas"
+            );
+        }
+    }
     let mut open = engine.session_count();
     if open > 0 {
         tracing::info!(
@@ -157,6 +173,8 @@ pub struct RunningServer {
     pub checkpoint: PathBuf,
     /// How long a drain waits for the open sessions to close.
     pub drain_timeout: Duration,
+    /// Where a drain hands the open sessions first, if anywhere.
+    pub handoff: Option<HandoffTarget>,
     stop: watch::Sender<bool>,
     tasks: JoinSet<Result<(), ServeError>>,
     /// Which door each task serves, to name one that panics.
@@ -307,6 +325,10 @@ impl RunningServer {
             zenoh,
             checkpoint,
             drain_timeout: Duration::from_secs_f64(config.fleet.drain_timeout_s),
+            handoff: (!config.fleet.handoff_to.is_empty()).then(|| HandoffTarget {
+                url: config.fleet.handoff_to.clone(),
+                api_key: config.auth.api_keys.first().cloned(),
+            }),
             stop,
             tasks,
             doors,
@@ -339,7 +361,7 @@ impl RunningServer {
         if failed.is_none() {
             let engine = self.engine.clone();
             tokio::select! {
-                left = drain(&engine, self.drain_timeout) => {
+                left = drain(&engine, self.drain_timeout, self.handoff.as_ref()) => {
                     if left > 0 {
                         tracing::warn!(sessions = left, "drain timed out; closing the sessions still open");
                     }
@@ -366,11 +388,13 @@ impl RunningServer {
 
     /// Drains this replica: readiness turns false (a balancer stops
     /// sending it new sessions), opening a session is refused as
-    /// UNAVAILABLE naming the drain, and the open sessions are still
-    /// served until their clients close them or `timeout` passes. Returns
+    /// UNAVAILABLE naming the drain; with `[fleet] handoff_to` the open
+    /// sessions are handed to other replicas first, and those that stay
+    /// are still served until their clients close them or `timeout`
+    /// passes. Returns
     /// how many sessions were still open at the end.
     pub async fn drain(&self, timeout: Duration) -> usize {
-        drain(&self.engine, timeout).await
+        drain(&self.engine, timeout, self.handoff.as_ref()).await
     }
 
     /// Graceful shutdown: stop accepting, let in-flight requests finish,

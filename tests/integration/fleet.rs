@@ -9,6 +9,7 @@
 //! chunks/s with 1, 2 and 3 replicas and writes the figures to FILE.
 
 use fibvla::config::ServerConfig;
+use fibvla_client::link::Link;
 use fibvla_client::{ConnectOptions, PolicyClient};
 use fibvla_proto::v1 as pb;
 use fibvla_tests::observation::tiny_obs;
@@ -51,6 +52,12 @@ fn replica_process() {
             std::process::exit(1);
         }
     });
+    // The drain's handoff summary, read back by the handoff phase.
+    let _ = tracing_subscriber::fmt()
+        .json()
+        .with_env_filter("warn,fibvla::serve=info")
+        .with_writer(std::io::stderr)
+        .try_init();
     let rt = tokio::runtime::Runtime::new().expect("a runtime");
     rt.block_on(async move {
         let server = fibvla::serve::RunningServer::start(config)
@@ -94,12 +101,17 @@ impl Replica {
     /// Starts replica `name` on these ports (a fresh pair when None), with
     /// the settings of [`config`].
     fn spawn(name: &str, ckpt: &Path, ports: Option<(u16, u16)>) -> Self {
+        Self::spawn_with(name, ckpt, ports, "")
+    }
+
+    /// As [`Replica::spawn`], with more `[fleet]` settings.
+    fn spawn_with(name: &str, ckpt: &Path, ports: Option<(u16, u16)>, fleet: &str) -> Self {
         let (grpc, http) = ports.unwrap_or_else(|| (free_port(), free_port()));
         let toml = format!(
             "[model]\ncheckpoint = {ckpt:?}\n[engine]\nmax_batch = 1\nqueue_capacity = 4096\n\
              [grpc]\nlisten = \"127.0.0.1:{grpc}\"\n[http]\nlisten = \"127.0.0.1:{http}\"\n\
              [openpi]\nlisten = \"\"\n[zenoh]\nenabled = false\n[log]\nlevel = \"warn\"\n\
-             [fleet]\nreplica = {name:?}\ndrain_timeout_s = 30.0\n",
+             [fleet]\nreplica = {name:?}\ndrain_timeout_s = 30.0\n{fleet}\n",
             ckpt = ckpt.display().to_string(),
         );
         Self::spawn_config(name, &toml, grpc, http)
@@ -126,6 +138,10 @@ impl Replica {
             http,
             child,
         }
+    }
+
+    fn log_path(&self) -> PathBuf {
+        scratch().join("fleet").join(format!("{}.log", self.name))
     }
 
     async fn wait_ready(&self) {
@@ -617,6 +633,71 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
     }
     replicas.push(added);
 
+    // 5. Handoff: a replica in r1's slot that hands its sessions through the
+    //    balancer when drained. SIGTERM mid-episode: its sessions go on
+    //    on the others, every chunk exact, no new session opened, and it
+    //    exits as soon as they have moved.
+    let handing = Replica::spawn_with(
+        "r1h",
+        &ckpt,
+        Some(slots[0]),
+        &format!("handoff_to = {:?}", lb.url),
+    );
+    handing.wait_ready().await;
+    lb.wait_state("r1", "UP").await;
+    let links = open_links(&lb.url, 0..SESSIONS).await;
+    let on_handing: Vec<usize> = links
+        .iter()
+        .filter(|(_, l)| l.replica() == Some("r1h"))
+        .map(|(k, _)| *k)
+        .collect();
+    assert!(!on_handing.is_empty(), "no session on r1h");
+    let run = tokio::spawn(run_links(links, PACE));
+    tokio::time::sleep(PACE * (STEPS as u32) / 3).await;
+    let signalled = Instant::now();
+    handing.signal("-TERM");
+    let mut handing = handing;
+    let status = handing.wait_exit(Duration::from_secs(30)).await;
+    let exit_s = signalled.elapsed().as_secs_f64();
+    assert!(
+        status.success(),
+        "the handing replica exits cleanly: {status}"
+    );
+    let mut moved_exact = true;
+    for (k, link, ep) in run.await.expect("the episodes") {
+        assert!(ep.error.is_none(), "session {k}: {:?}", ep.error);
+        let moved = on_handing.contains(&k);
+        assert_eq!(link.moves(), u64::from(moved), "session {k}'s moves");
+        if moved {
+            assert_ne!(link.replica(), Some("r1h"), "session {k} still names r1h");
+        }
+        moved_exact &= ep.chunks == expected[k];
+        assert_eq!(ep.chunks, expected[k], "session {k} (moved: {moved})");
+        link.close().await;
+    }
+    let summary = handoff_summary(&handing.log_path());
+    assert_eq!(
+        summary["moved"].as_u64(),
+        Some(on_handing.len() as u64),
+        "{summary}"
+    );
+    assert_eq!(summary["stayed"].as_u64(), Some(0), "{summary}");
+    let bytes = summary["bytes"].as_u64().unwrap_or(0);
+    report.insert(
+        "handoff".into(),
+        serde_json::json!({
+            "built": "a drained replica hands each session through the balancer to another replica; the client follows it (MOVED status) and it continues bit-exact",
+            "sessions": on_handing.len(),
+            "bit_exact": moved_exact,
+            "bytes_per_session": bytes as f64 / on_handing.len() as f64,
+            "max_ms_per_session": summary["max_ms"],
+            "max_hold_ms": summary["max_hold_ms"],
+            "max_import_ms": summary["max_import_ms"],
+            "sigterm_to_exit_s": exit_s,
+        }),
+    );
+    replicas.push(handing);
+
     if let Some(path) = std::env::var_os("FIBVLA_FLEET_REPORT") {
         let back = Replica::spawn("r1b", &ckpt, Some(slots[0]));
         back.wait_ready().await;
@@ -631,15 +712,79 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
         report.insert("recover_s".into(), recover_s.into());
         report.insert("first_chunk_s".into(), first_chunk_s.into());
         report.insert("drain_lost_chunks".into(), drain_lost_chunks.into());
-        report.insert(
-            "handoff".into(),
-            "none: a drained or dead replica's clients open a new session (a new episode)".into(),
-        );
         report.insert("chunks_per_s".into(), throughput(&mut lb).await);
         for (key, value) in report {
             add_to_report(&path, &key, value);
         }
     }
+}
+
+/// Opens sessions `ks` one after another through the balancer as
+/// [`Link`]s, the client that follows a moved session.
+async fn open_links(url: &str, ks: impl IntoIterator<Item = usize>) -> Vec<(usize, Link)> {
+    let mut out = Vec::new();
+    for k in ks {
+        let (link, _) = Link::grpc(url, None, open_request(k))
+            .await
+            .expect("open through the balancer");
+        out.push((k, link));
+    }
+    out
+}
+
+/// Every link's episode, concurrently: an observation per step (paced),
+/// a chunk awaited at every due step.
+async fn run_links(links: Vec<(usize, Link)>, pace: Duration) -> Vec<(usize, Link, Episode)> {
+    let tasks: Vec<_> = links
+        .into_iter()
+        .map(|(k, mut link)| {
+            tokio::spawn(async move {
+                let mut chunks = Vec::new();
+                let mut error = None;
+                let mut next_due = 0;
+                for step in 0..STEPS {
+                    if let Err(e) = link.send(tiny_obs("", step)).await {
+                        error = Some(e.to_string());
+                        break;
+                    }
+                    if step == next_due {
+                        match link.next_chunk(Duration::from_secs(60)).await {
+                            Ok(c) => {
+                                next_due = c.next_step;
+                                chunks.push(c.actions);
+                            }
+                            Err(e) => {
+                                error = Some(e.to_string());
+                                break;
+                            }
+                        }
+                    }
+                    tokio::time::sleep(pace).await;
+                }
+                let ep = Episode {
+                    chunks,
+                    error,
+                    first_chunk: None,
+                };
+                (k, link, ep)
+            })
+        })
+        .collect();
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.expect("an episode task"));
+    }
+    out
+}
+
+/// The draining replica's handoff summary, from its JSON log.
+fn handoff_summary(log: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(log).expect("the replica's log");
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| v["fields"].clone())
+        .find(|f| f["message"] == "handed the open sessions to other replicas")
+        .unwrap_or_else(|| panic!("no handoff summary in {}", log.display()))
 }
 
 /// Sets `key` in the JSON object in `path` (both fleet tests write there).

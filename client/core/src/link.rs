@@ -2,9 +2,12 @@
 //! interface: open, send an observation every step, take chunks as they
 //! come, reset between episodes.
 
-use crate::policy::{ChunkReceiver, ClientError, ConnectOptions, ObservationSender, PolicyClient};
+use crate::policy::{
+    ChunkReceiver, ClientError, ConnectOptions, ObservationSender, PolicyClient, MAX_MOVES,
+};
 use fibvla_proto::v1 as pb;
 use prost::Message;
+use std::collections::VecDeque;
 use std::time::Duration;
 use thiserror::Error;
 
@@ -75,7 +78,8 @@ fn grpc_error(session: &str, e: ClientError) -> LinkError {
             code,
             Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled | Code::Aborted
         ),
-        ClientError::Closed => true,
+        // Followed where it can be; here it moved again and again.
+        ClientError::Closed | ClientError::Moved { .. } => true,
         ClientError::Connect { .. } | ClientError::Url(_) => false,
     };
     if lost {
@@ -107,10 +111,91 @@ pub struct GrpcLink {
     session: String,
     replica: Option<String>,
     stream: Option<(ObservationSender, ChunkReceiver)>,
+    /// Behind a fleet (the open named its replica): the observations sent
+    /// since the last chunk, which a session moved to another replica may
+    /// need again (from the step its MOVED status names).
+    unanswered: VecDeque<pb::Observation>,
+    /// Moves followed so far.
+    moves: u64,
     /// How the session was opened, to open a new one after a loss.
     url: String,
     api_key: Option<String>,
     open: pb::OpenSessionRequest,
+}
+
+impl GrpcLink {
+    async fn send(&mut self, obs: pb::Observation) -> Result<(), LinkError> {
+        if self.stream.is_none() {
+            let stream = self.client.stream_session(&self.session).await;
+            self.stream = Some(stream.map_err(|e| grpc_error(&self.session, e))?);
+        }
+        let fleet = self.replica.is_some();
+        if fleet {
+            // Cheap: image data is reference-counted.
+            self.unanswered.push_back(obs.clone());
+        }
+        let (tx, _) = self.stream.as_ref().ok_or(LinkError::Closed)?;
+        match tx.send(obs).await {
+            Ok(()) => Ok(()),
+            // Behind a fleet the stream may have ended because the session
+            // moved: the next chunk's wait reads why and sends it again.
+            Err(_) if fleet => Ok(()),
+            Err(e) => Err(grpc_error(&self.session, e)),
+        }
+    }
+
+    async fn next_chunk(&mut self) -> Result<pb::ActionChunk, LinkError> {
+        let mut moves = 0;
+        loop {
+            let (_, rx) = self.stream.as_mut().ok_or(LinkError::Closed)?;
+            match rx.next().await {
+                Ok(Some(c)) => {
+                    while self
+                        .unanswered
+                        .front()
+                        .is_some_and(|o| o.step <= c.start_step)
+                    {
+                        self.unanswered.pop_front();
+                    }
+                    return Ok(c);
+                }
+                Ok(None) => return Err(LinkError::Closed),
+                Err(ClientError::Moved {
+                    next_step,
+                    replica,
+                    message,
+                }) if self.replica.is_some() && moves < MAX_MOVES => {
+                    moves += 1;
+                    if replica.is_some() {
+                        self.replica = replica;
+                    }
+                    tracing::info!(session = %self.session, next_step, %message, "following the moved session");
+                    self.resume(next_step).await?;
+                }
+                Err(e) => return Err(grpc_error(&self.session, e)),
+            }
+        }
+    }
+
+    /// Goes on with a session that moved: a new stream through the
+    /// balancer (to the replica holding it now), and the observations
+    /// from `next_step` on sent again.
+    async fn resume(&mut self, next_step: u64) -> Result<(), LinkError> {
+        self.stream = None;
+        self.moves += 1;
+        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
+            self.unanswered.pop_front();
+        }
+        let stream = self.client.stream_session(&self.session).await;
+        let (tx, rx) = stream.map_err(|e| grpc_error(&self.session, e))?;
+        for obs in &self.unanswered {
+            tx.send(obs.clone())
+                .await
+                .map_err(|e| grpc_error(&self.session, e))?;
+        }
+        self.stream = Some((tx, rx));
+        Ok(())
+    }
 }
 
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
@@ -167,6 +252,8 @@ impl Link {
                 session: s.id,
                 replica: s.replica,
                 stream: None,
+                unanswered: VecDeque::new(),
+                moves: 0,
                 url: url.to_string(),
                 api_key,
                 open,
@@ -198,6 +285,15 @@ impl Link {
                 *z = fresh;
                 Ok(info)
             }
+        }
+    }
+
+    /// How many times the session moved to another replica and was
+    /// followed there (gRPC behind a fleet; a Zenoh session never moves).
+    pub fn moves(&self) -> u64 {
+        match self {
+            Self::Grpc(g) => g.moves,
+            Self::Zenoh(_) => 0,
         }
     }
 
@@ -247,14 +343,7 @@ impl Link {
     pub async fn send(&mut self, mut obs: pb::Observation) -> Result<(), LinkError> {
         obs.session_id = self.session_id().to_string();
         match self {
-            Self::Grpc(g) => {
-                if g.stream.is_none() {
-                    let stream = g.client.stream_session(&g.session).await;
-                    g.stream = Some(stream.map_err(|e| grpc_error(&g.session, e))?);
-                }
-                let (tx, _) = g.stream.as_ref().ok_or(LinkError::Closed)?;
-                tx.send(obs).await.map_err(|e| grpc_error(&g.session, e))
-            }
+            Self::Grpc(g) => g.send(obs).await,
             Self::Zenoh(z) => {
                 let key = format!("{}/{}/obs", z.prefix, z.id);
                 // `put` defaults to `Drop`: under load an observation could
@@ -275,14 +364,7 @@ impl Link {
     pub async fn next_chunk(&mut self, timeout: Duration) -> Result<pb::ActionChunk, LinkError> {
         let wait = async {
             match self {
-                Self::Grpc(g) => {
-                    let (_, rx) = g.stream.as_mut().ok_or(LinkError::Closed)?;
-                    match rx.next().await {
-                        Ok(Some(c)) => Ok(c),
-                        Ok(None) => Err(LinkError::Closed),
-                        Err(e) => Err(grpc_error(&g.session, e)),
-                    }
-                }
+                Self::Grpc(g) => g.next_chunk().await,
                 Self::Zenoh(z) => z.next_chunk().await,
             }
         };
@@ -301,6 +383,7 @@ impl Link {
                     drop(tx);
                     while let Ok(Some(_)) = rx.next().await {}
                 }
+                g.unanswered.clear();
                 let id = g.session.clone();
                 g.client.reset(&id).await.map_err(|e| grpc_error(&id, e))
             }

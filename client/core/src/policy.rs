@@ -40,13 +40,41 @@ pub enum ClientError {
     /// no stream left to send on.
     #[error("the stream to the server closed")]
     Closed,
+    /// The session moved to another replica (its replica drained and
+    /// handed it over): send its observations from `next_step` on, again
+    /// through the balancer. [`crate::Link`] does this by itself.
+    #[error("{message}")]
+    Moved {
+        /// The first step the session's new replica has not seen.
+        next_step: u64,
+        /// The replica holding it now (`x-fibvla-replica`), when named.
+        replica: Option<String>,
+        /// The server's message.
+        message: String,
+    },
 }
 
 impl From<Status> for ClientError {
     fn from(s: Status) -> Self {
-        Self::Status {
-            code: s.code(),
-            message: s.message().to_string(),
+        let moved = s
+            .metadata()
+            .get(fibvla_proto::MOVED_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse().ok());
+        match moved {
+            Some(next_step) => Self::Moved {
+                next_step,
+                replica: s
+                    .metadata()
+                    .get(fibvla_proto::REPLICA_HEADER)
+                    .and_then(|v| v.to_str().ok())
+                    .map(str::to_string),
+                message: s.message().to_string(),
+            },
+            None => Self::Status {
+                code: s.code(),
+                message: s.message().to_string(),
+            },
         }
     }
 }
@@ -56,6 +84,7 @@ impl ClientError {
     pub fn code(&self) -> Option<tonic::Code> {
         match self {
             Self::Status { code, .. } => Some(*code),
+            Self::Moved { .. } => Some(tonic::Code::Unavailable),
             _ => None,
         }
     }
@@ -107,6 +136,10 @@ impl tonic::service::Interceptor for ApiKey {
 pub struct PolicyClient {
     raw: Raw<InterceptedService<Channel, ApiKey>>,
 }
+
+/// Moves of one session a single call follows (a session moves once per
+/// drain; more means replicas are handing it around).
+pub(crate) const MAX_MOVES: u32 = 3;
 
 /// Attempts of an OpenSession answered UNAVAILABLE, and the first pause.
 const OPEN_ATTEMPTS: u32 = 5;
@@ -232,14 +265,21 @@ impl PolicyClient {
     }
 
     /// One chunk for one observation (unary `Infer`), for the session its
-    /// `session_id` names.
+    /// `session_id` names. A session that moved to another replica is
+    /// followed there (through the balancer).
     pub async fn infer(&mut self, obs: pb::Observation) -> Result<pb::ActionChunk, ClientError> {
         let session = obs.session_id.clone();
-        Ok(self
-            .raw
-            .infer(for_session(obs, &session))
-            .await?
-            .into_inner())
+        let mut moves = 0;
+        loop {
+            // Cheap: image data is reference-counted.
+            match self.raw.infer(for_session(obs.clone(), &session)).await {
+                Ok(r) => return Ok(r.into_inner()),
+                Err(s) => match ClientError::from(s) {
+                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
+                    e => return Err(e),
+                },
+            }
+        }
     }
 
     /// Clears session `session_id`'s history on the server: a new episode.
@@ -247,8 +287,20 @@ impl PolicyClient {
         let req = pb::ResetSessionRequest {
             session_id: session_id.to_string(),
         };
-        self.raw.reset_session(for_session(req, session_id)).await?;
-        Ok(())
+        let mut moves = 0;
+        loop {
+            match self
+                .raw
+                .reset_session(for_session(req.clone(), session_id))
+                .await
+            {
+                Ok(_) => return Ok(()),
+                Err(s) => match ClientError::from(s) {
+                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
+                    e => return Err(e),
+                },
+            }
+        }
     }
 
     /// Closes session `session_id` on the server.
@@ -256,8 +308,20 @@ impl PolicyClient {
         let req = pb::CloseSessionRequest {
             session_id: session_id.to_string(),
         };
-        self.raw.close_session(for_session(req, session_id)).await?;
-        Ok(())
+        let mut moves = 0;
+        loop {
+            match self
+                .raw
+                .close_session(for_session(req.clone(), session_id))
+                .await
+            {
+                Ok(_) => return Ok(()),
+                Err(s) => match ClientError::from(s) {
+                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
+                    e => return Err(e),
+                },
+            }
+        }
     }
 
     /// Opens a bidirectional stream: send an observation every control

@@ -82,6 +82,10 @@ pub struct ServeArgs {
     /// ones meanwhile) before stopping.
     #[arg(long, env = "FIBVLA_DRAIN_TIMEOUT_S")]
     pub drain_timeout_s: Option<f64>,
+    /// On SIGTERM, hand the open sessions through this balancer
+    /// (http://HOST:PORT) to other replicas instead of waiting for them.
+    #[arg(long, env = "FIBVLA_HANDOFF_TO")]
+    pub handoff_to: Option<String>,
 }
 
 impl ServeArgs {
@@ -150,6 +154,9 @@ impl ServeArgs {
         }
         if let Some(v) = self.drain_timeout_s {
             c.fleet.drain_timeout_s = v;
+        }
+        if let Some(v) = &self.handoff_to {
+            c.fleet.handoff_to = v.clone();
         }
         c.validate().map_err(anyhow::Error::msg)?;
         Ok(c)

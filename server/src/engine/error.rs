@@ -61,6 +61,18 @@ pub enum EngineError {
     /// The model is not ready or the server is shutting down.
     #[error("{0}")]
     Unavailable(String),
+    /// The session moved to another replica (this one drained and handed
+    /// it over): its requests go there, through the balancer, from
+    /// `next_step` on.
+    #[error("session {session:?} moved to replica {replica} (this replica is draining): send its observations from step {next_step} on through the balancer")]
+    Moved {
+        /// The session's id.
+        session: String,
+        /// The first step the new replica has not seen.
+        next_step: u64,
+        /// The replica holding it now.
+        replica: String,
+    },
     /// A failure of the server's own (e.g. the model failed or panicked).
     #[error("internal error: {0}")]
     Internal(String),
@@ -85,7 +97,7 @@ impl EngineError {
             Self::NotFound(_) => ErrorCode::NotFound,
             Self::FailedPrecondition(_) => ErrorCode::FailedPrecondition,
             Self::ResourceExhausted(_) => ErrorCode::ResourceExhausted,
-            Self::Unavailable(_) => ErrorCode::Unavailable,
+            Self::Unavailable(_) | Self::Moved { .. } => ErrorCode::Unavailable,
             // Nothing a client sent: to one it is the server's fault.
             Self::Internal(_) | Self::Config(_) => ErrorCode::Internal,
         }

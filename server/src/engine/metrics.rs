@@ -159,6 +159,34 @@ pub struct OffsetLabel {
     pub kind: OffsetKind,
 }
 
+/// Which way a handoff went.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq, EncodeLabelValue)]
+#[allow(non_camel_case_types)]
+pub enum Direction {
+    /// Handed to another replica.
+    exported,
+    /// Taken over from another replica.
+    imported,
+}
+
+/// Labels of the `fibvla_handoff_*` counters.
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct HandoffLabel {
+    /// Which way.
+    pub direction: Direction,
+}
+
+impl Metrics {
+    /// Counts one session moved `direction` with `bytes` of state.
+    pub fn record_handoff(&self, direction: Direction, bytes: usize) {
+        let label = HandoffLabel { direction };
+        self.handoff_sessions.get_or_create(&label).inc();
+        self.handoff_bytes
+            .get_or_create(&label)
+            .inc_by(bytes as u64);
+    }
+}
+
 /// Labels of `fibvla_chunks`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct AlignedLabel {
@@ -285,6 +313,14 @@ pub struct Metrics {
     /// `fibvla_superseded_total`: streaming requests replaced by a newer one of
     /// their session while they waited.
     pub superseded: Counter,
+    /// `fibvla_handoff_sessions_total`: sessions handed to another replica
+    /// (`direction="exported"`) or taken over from one (`"imported"`).
+    pub handoff_sessions: Family<HandoffLabel, Counter>,
+    /// `fibvla_handoff_bytes_total`: encoded session state moved, by direction.
+    pub handoff_bytes: Family<HandoffLabel, Counter>,
+    /// `fibvla_handoff_seconds`: per session handed off, from holding it still
+    /// to the importer's answer.
+    pub handoff_seconds: Histogram,
     /// `fibvla_sessions`: open sessions.
     pub sessions: Gauge,
     /// `fibvla_queue_depth`: requests waiting for the model thread.
@@ -335,6 +371,9 @@ impl Metrics {
             dropped_client_gone: Counter::default(),
             overloaded: Counter::default(),
             superseded: Counter::default(),
+            handoff_sessions: Family::default(),
+            handoff_bytes: Family::default(),
+            handoff_seconds: latency_histogram(),
             sessions: Gauge::default(),
             queue_depth: Gauge::default(),
             batch_size: batch_histogram(),
@@ -406,6 +445,21 @@ impl Metrics {
             "fibvla_superseded",
             "Streaming requests replaced by a newer one of their session while they waited (newest wins; per session in /v1/sessions)",
             self.superseded.clone(),
+        );
+        r.register(
+            "fibvla_handoff_sessions",
+            "Sessions handed to another replica (exported) or taken over from one (imported)",
+            self.handoff_sessions.clone(),
+        );
+        r.register(
+            "fibvla_handoff_bytes",
+            "Encoded session state handed off (exported) or taken over (imported)",
+            self.handoff_bytes.clone(),
+        );
+        r.register(
+            "fibvla_handoff_seconds",
+            "Per session handed off: holding it still, its chunks in flight, the importer's answer",
+            self.handoff_seconds.clone(),
         );
         r.register("fibvla_sessions", "Open sessions", self.sessions.clone());
         r.register(

@@ -4,6 +4,9 @@
 //! gRPC, Zenoh, websockets or HTTP.
 
 pub mod error;
+mod handoff;
+#[cfg(test)]
+mod handoff_tests;
 pub mod metrics;
 pub mod rtc;
 pub mod session;
@@ -24,7 +27,9 @@ mod rtc_tests;
 mod smolvla_tests;
 
 pub use error::{EngineError, ErrorCode};
+pub use handoff::{Leaving, MovedTo};
 pub use metrics::{Metrics, Transport};
+pub use session::{ScheduleState, SessionSnapshot};
 pub use types::*;
 
 use crate::config::ConfigError;
@@ -150,6 +155,9 @@ struct Inner {
     closing: AtomicBool,
     next_id: AtomicU64,
     id_salt: u64,
+    /// Sessions handed to other replicas, so that their late requests
+    /// here are told where they went.
+    moved: Mutex<HashMap<String, Arc<handoff::MoveState>>>,
 }
 
 /// A session and, outside its lock, who owns it (for per-client limits)
@@ -168,6 +176,9 @@ struct SessionSlot {
     /// The last summary listed, shown while the session is busy ingesting
     /// (so a dashboard row does not blink out during an observation).
     listed: Arc<Mutex<Option<SessionSummary>>>,
+    /// Its jobs on the model thread, and whether it is leaving.
+    in_flight: Arc<handoff::InFlight>,
+    moving: Arc<handoff::MoveState>,
 }
 
 /// What a request needs of its session's slot, taken under the map's lock.
@@ -176,6 +187,16 @@ struct SlotHandles {
     write_back: Arc<WriteBack>,
     rtc: Option<Arc<SessionRtc>>,
     waiting: Option<Arc<Waiting>>,
+    in_flight: Arc<handoff::InFlight>,
+    moving: Arc<handoff::MoveState>,
+}
+
+/// How a prepared request came: for whom, when, and what it asks.
+struct Arrival {
+    session_id: String,
+    rtc_delay: Option<u32>,
+    at: Instant,
+    when: ChunkWhen,
 }
 
 /// Cheap to clone: all clones share one engine.
@@ -375,6 +396,7 @@ impl Engine {
                 closing: AtomicBool::new(false),
                 next_id: AtomicU64::new(1),
                 id_salt: salt,
+                moved: Mutex::default(),
             }),
         };
         if tokio::runtime::Handle::try_current().is_ok() {
@@ -462,6 +484,7 @@ impl Engine {
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
+            in_flight: None,
         })?;
         rx.await
             .map_err(|_| EngineError::Unavailable("model thread stopped during warm-up".into()))?
@@ -542,13 +565,7 @@ impl Engine {
             None => self.new_id(),
         };
         let session = Session::new(id.clone(), &open, &self.inner.ctx)?;
-        let rtc = self
-            .inner
-            .config
-            .rtc
-            .for_session(&open.rtc, open.control_hz)
-            .map_err(|e| EngineError::invalid("rtc", e.to_string()))?
-            .map(Arc::new);
+        let rtc = self.session_rtc(&open)?;
         let execute_steps = session.execute_steps();
         if self.worker().is_saturated() {
             self.inner.metrics.overloaded.inc();
@@ -557,6 +574,34 @@ impl Engine {
                 self.inner.config.queue_capacity
             )));
         }
+        self.insert_session(id.clone(), session, rtc, open.every_chunk)?;
+        Ok(SessionOpened {
+            session_id: id,
+            info: self.inner.info.clone(),
+            execute_steps,
+        })
+    }
+
+    /// The session's real-time chunking, from the server's settings and
+    /// its overrides; `None` when off.
+    fn session_rtc(&self, open: &OpenSession) -> Result<Option<Arc<SessionRtc>>, EngineError> {
+        Ok(self
+            .inner
+            .config
+            .rtc
+            .for_session(&open.rtc, open.control_hz)
+            .map_err(|e| EngineError::invalid("rtc", e.to_string()))?
+            .map(Arc::new))
+    }
+
+    /// Adds a session to the table, within the session limits.
+    fn insert_session(
+        &self,
+        id: String,
+        session: Session,
+        rtc: Option<Arc<SessionRtc>>,
+        every_chunk: bool,
+    ) -> Result<(), EngineError> {
         let mut sessions = self.sessions();
         if sessions.contains_key(&id) {
             return Err(EngineError::FailedPrecondition(format!(
@@ -571,38 +616,42 @@ impl Engine {
         }
         let owned = sessions
             .values()
-            .filter(|s| s.client == open.client)
+            .filter(|s| s.client == session.client)
             .count();
         if owned >= self.inner.config.max_sessions_per_client {
             return Err(EngineError::ResourceExhausted(format!(
                 "client {:?} already holds {owned} sessions, the per-client maximum",
-                open.client
+                session.client
             )));
         }
         sessions.insert(
-            id.clone(),
+            id,
             SessionSlot {
-                client: open.client.clone(),
+                client: session.client.clone(),
                 write_back: session.write_back(),
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
                 rtc,
-                waiting: (!open.every_chunk).then(Arc::default),
+                waiting: (!every_chunk).then(Arc::default),
                 listed: Arc::default(),
+                in_flight: Arc::default(),
+                moving: Arc::default(),
             },
         );
         self.inner.metrics.sessions.set(sessions.len() as i64);
-        Ok(SessionOpened {
-            session_id: id,
-            info: self.inner.info.clone(),
-            execute_steps,
-        })
+        Ok(())
     }
 
     fn session(&self, id: &str) -> Result<Arc<tokio::sync::Mutex<Session>>, EngineError> {
-        self.sessions()
-            .get(id)
-            .map(|s| s.handle.clone())
-            .ok_or_else(|| EngineError::unknown_session(id))
+        self.session_slot(id).map(|s| s.session)
+    }
+
+    /// The error for a session not in the table: where it moved, or that
+    /// it is unknown.
+    fn missing_session(&self, id: &str) -> EngineError {
+        match self.moved_state(id).and_then(|m| m.moved()) {
+            Some(to) => handoff::moved_error(id, to),
+            None => EngineError::unknown_session(id),
+        }
     }
 
     /// The session's lock and, beside it, its write-back and RTC settings.
@@ -614,8 +663,10 @@ impl Engine {
                 write_back: s.write_back.clone(),
                 rtc: s.rtc.clone(),
                 waiting: s.waiting.clone(),
+                in_flight: s.in_flight.clone(),
+                moving: s.moving.clone(),
             })
-            .ok_or_else(|| EngineError::unknown_session(id))
+            .ok_or_else(|| self.missing_session(id))
     }
 
     /// Whether a session `id` is open.
@@ -641,6 +692,10 @@ impl Engine {
         let slot = self.session_slot(&obs.session_id)?;
         let rtc_delay = obs.rtc_delay;
         let guard = slot.session.clone().lock_owned().await;
+        // A move held the lock; once it is done the session is elsewhere.
+        if let Some(to) = slot.moving.moved() {
+            return Err(handoff::moved_error(&obs.session_id, to));
+        }
         let force = when == ChunkWhen::Always;
         let ctx = self.inner.ctx.clone();
         // Decoding, CTE and the like run on the blocking pool, never on a
@@ -655,20 +710,31 @@ impl Engine {
         self.inner.metrics.observations.inc();
         let Some(req) = result? else { return Ok(None) };
         let session_id = guard.id.clone();
+        // Counted before the lock is let go, so a move waits for it.
+        let in_flight = slot.in_flight.enter();
         drop(guard);
-        self.enqueue(req, session_id, slot, rtc_delay, arrived, when)
-            .map(Some)
+        let arrival = Arrival {
+            session_id,
+            rtc_delay,
+            at: arrived,
+            when,
+        };
+        self.enqueue(req, slot, arrival, in_flight).map(Some)
     }
 
     fn enqueue(
         &self,
         req: PreparedRequest,
-        session_id: String,
         slot: SlotHandles,
-        rtc_delay: Option<u32>,
-        arrived: Instant,
-        when: ChunkWhen,
+        arrival: Arrival,
+        in_flight: handoff::InFlightGuard,
     ) -> Result<ChunkTicket, EngineError> {
+        let Arrival {
+            session_id,
+            rtc_delay,
+            at: arrived,
+            when,
+        } = arrival;
         let rtc = slot.rtc.clone().map(|session| {
             Box::new(SessionSteer {
                 engine: self.clone(),
@@ -691,6 +757,7 @@ impl Engine {
             enqueued: Instant::now(),
             span: tracing::Span::current(),
             reply: tx,
+            in_flight: Some(in_flight),
         };
         match (when, &slot.waiting) {
             (ChunkWhen::Due, Some(waiting)) => self.submit_newest(&slot, waiting, job)?,
@@ -729,17 +796,22 @@ impl Engine {
     /// Starts a new episode of the session: its history is cleared, the next
     /// observation starts the schedule again. `NotFound` for an unknown id.
     pub async fn reset_session(&self, id: &str) -> Result<(), EngineError> {
-        let handle = self.session(id)?;
-        handle.lock().await.reset();
+        let slot = self.session_slot(id)?;
+        let mut session = slot.session.lock().await;
+        if let Some(to) = slot.moving.moved() {
+            return Err(handoff::moved_error(id, to));
+        }
+        session.reset();
         Ok(())
     }
 
     /// Closes the session; `NotFound` for an unknown id.
     pub fn close_session(&self, id: &str) -> Result<(), EngineError> {
         let mut sessions = self.sessions();
-        sessions
-            .remove(id)
-            .ok_or_else(|| EngineError::unknown_session(id))?;
+        if sessions.remove(id).is_none() {
+            drop(sessions);
+            return Err(self.missing_session(id));
+        }
         self.inner.metrics.sessions.set(sessions.len() as i64);
         Ok(())
     }

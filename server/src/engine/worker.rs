@@ -127,6 +127,9 @@ pub struct Job {
     pub span: tracing::Span,
     /// Where the answer goes.
     pub reply: oneshot::Sender<JobResult>,
+    /// Counts the job as its session's until the model thread drops it
+    /// (a handoff waits for none to be left); `None` for the warm-up.
+    pub in_flight: Option<super::handoff::InFlightGuard>,
 }
 
 /// A streaming session's place in the queue: at most one request waits

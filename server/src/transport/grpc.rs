@@ -3,11 +3,15 @@
 
 use super::auth::ApiKeys;
 use super::proto;
-use crate::engine::{Answer, ChunkTicket, ChunkWhen, Engine, EngineError, ErrorCode, Transport};
+use crate::engine::{
+    Answer, ChunkTicket, ChunkWhen, Engine, EngineError, ErrorCode, MovedTo, Transport,
+};
 use fibvla_proto::v1 as pb;
 use fibvla_proto::v1::policy_server::{Policy, PolicyServer};
 use prost::Message;
+use std::future::Future;
 use std::net::SocketAddr;
+use std::pin::Pin;
 use std::time::Instant;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -25,7 +29,21 @@ impl From<EngineError> for Status {
             ErrorCode::Unavailable => Code::Unavailable,
             ErrorCode::Internal => Code::Internal,
         };
-        Status::new(code, e.to_string())
+        let mut status = Status::new(code, e.to_string());
+        if let EngineError::Moved {
+            next_step, replica, ..
+        } = &e
+        {
+            // The client resumes from here on its new replica.
+            let m = status.metadata_mut();
+            if let Ok(v) = next_step.to_string().parse() {
+                m.insert(fibvla_proto::MOVED_HEADER, v);
+            }
+            if let Ok(v) = replica.parse() {
+                m.insert(fibvla_proto::REPLICA_HEADER, v);
+            }
+        }
+        status
     }
 }
 
@@ -75,29 +93,7 @@ impl PolicyService {
     /// The caller's identity for per-client limits: its API key when keys
     /// are configured, else its IP address.
     fn client<T>(&self, req: &Request<T>) -> Result<String, Status> {
-        let presented = req
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .map(ApiKeys::from_authorization)
-            .or_else(|| {
-                req.metadata()
-                    .get("x-api-key")
-                    .and_then(|v| v.to_str().ok())
-            });
-        match self.keys.check(presented) {
-            Ok(Some(id)) => Ok(id),
-            Ok(None) => Ok(req
-                .remote_addr()
-                .map(|a: SocketAddr| a.ip().to_string())
-                .unwrap_or_else(|| "unknown".into())),
-            Err(e) => {
-                self.engine
-                    .metrics()
-                    .record_unauthenticated(Transport::grpc);
-                Err(Status::unauthenticated(e.to_string()))
-            }
-        }
+        authenticate(&self.engine, &self.keys, req)
     }
 
     fn check_size(&self, m: &impl Message, what: &str) -> Result<(), EngineError> {
@@ -116,6 +112,55 @@ impl PolicyService {
         self.engine
             .metrics()
             .record_request(Transport::grpc, code, Some(started.elapsed()));
+    }
+}
+
+/// The caller's identity for per-client limits: its API key when keys are
+/// configured, else its IP address; UNAUTHENTICATED for a missing or wrong key.
+pub(super) fn authenticate<T>(
+    engine: &Engine,
+    keys: &ApiKeys,
+    req: &Request<T>,
+) -> Result<String, Status> {
+    let presented = req
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .map(ApiKeys::from_authorization)
+        .or_else(|| {
+            req.metadata()
+                .get("x-api-key")
+                .and_then(|v| v.to_str().ok())
+        });
+    match keys.check(presented) {
+        Ok(Some(id)) => Ok(id),
+        Ok(None) => Ok(req
+            .remote_addr()
+            .map(|a: SocketAddr| a.ip().to_string())
+            .unwrap_or_else(|| "unknown".into())),
+        Err(e) => {
+            engine.metrics().record_unauthenticated(Transport::grpc);
+            Err(Status::unauthenticated(e.to_string()))
+        }
+    }
+}
+
+/// Names the session and the replica that now holds it on a reply. A
+/// balancer in front of several replicas learns from `x-fibvla-session`
+/// which one holds the session (docs/fleet.md); the client repeats it on
+/// every later call.
+pub(super) fn mark_holder<T>(
+    reply: &mut Response<T>,
+    session_id: &str,
+    replica: Option<&MetadataValue<Ascii>>,
+) {
+    if let Ok(v) = session_id.parse::<MetadataValue<Ascii>>() {
+        reply.metadata_mut().insert(fibvla_proto::SESSION_HEADER, v);
+    }
+    if let Some(v) = replica {
+        reply
+            .metadata_mut()
+            .insert(fibvla_proto::REPLICA_HEADER, v.clone());
     }
 }
 
@@ -147,22 +192,11 @@ impl Policy for PolicyService {
         self.record(started, &r);
         let opened = r?;
         let info = proto::session_info(&opened.info, opened.execute_steps);
-        // A balancer in front of several replicas learns from this header
-        // which one holds the session (docs/fleet.md); the client repeats
-        // it on every later call.
-        let header = opened.session_id.parse::<MetadataValue<Ascii>>().ok();
         let mut reply = Response::new(pb::OpenSessionResponse {
-            session_id: opened.session_id,
+            session_id: opened.session_id.clone(),
             info: Some(info),
         });
-        if let Some(v) = header {
-            reply.metadata_mut().insert(fibvla_proto::SESSION_HEADER, v);
-        }
-        if let Some(v) = &self.replica {
-            reply
-                .metadata_mut()
-                .insert(fibvla_proto::REPLICA_HEADER, v.clone());
-        }
+        mark_holder(&mut reply, &opened.session_id, self.replica.as_ref());
         Ok(reply)
     }
 
@@ -196,6 +230,7 @@ impl Policy for PolicyService {
         let (pending_tx, mut pending_rx) = mpsc::channel::<StreamItem>(64);
         let engine = self.engine.clone();
         let limit = self.max_message_bytes;
+        let mut session_id = String::new();
         // Chunks go out in step order; an error ends the stream after the
         // chunks already due.
         let out = tx.clone();
@@ -231,10 +266,27 @@ impl Policy for PolicyService {
             }
         });
         tokio::spawn(async move {
+            // Once the session is known: resolves when it moves away, which
+            // ends the stream after its chunks so the client goes on there.
+            let mut moved: Option<Pin<Box<dyn Future<Output = MovedTo> + Send>>> = None;
             loop {
                 let msg = tokio::select! {
                     m = inbound.message() => m,
                     _ = tx.closed() => break,
+                    Some(to) = async {
+                        match moved.as_mut() {
+                            Some(f) => Some(f.await),
+                            None => std::future::pending().await,
+                        }
+                    } => {
+                        let e = EngineError::Moved {
+                            session: session_id.clone(),
+                            next_step: to.next_step,
+                            replica: to.replica,
+                        };
+                        let _ = pending_tx.send(StreamItem::Fail(e.into())).await;
+                        break;
+                    }
                 };
                 let obs = match msg {
                     Ok(Some(obs)) => obs,
@@ -260,7 +312,15 @@ impl Policy for PolicyService {
                     )))
                 } else {
                     match proto::observation(obs) {
-                        Ok(o) => engine.observe(o, ChunkWhen::Due).await,
+                        Ok(o) => {
+                            if moved.is_none() {
+                                session_id.clone_from(&o.session_id);
+                                moved = engine
+                                    .watch_move(&o.session_id)
+                                    .map(|f| Box::pin(f) as Pin<Box<_>>);
+                            }
+                            engine.observe(o, ChunkWhen::Due).await
+                        }
                         Err(e) => Err(e),
                     }
                 };
@@ -347,6 +407,13 @@ pub async fn serve(
             reporter.set_serving::<PolicyServer<PolicyService>>().await;
         }
     });
+    let fleet = super::handoff::FleetService::new(
+        engine.clone(),
+        keys.clone(),
+        &options.replica,
+        options.max_message_bytes,
+    )
+    .into_server();
     let service =
         PolicyService::new(engine, keys, options.max_message_bytes, &options.replica).into_server();
     let mut builder = tonic::transport::Server::builder();
@@ -361,6 +428,7 @@ pub async fn serve(
         .add_service(reflection)
         .add_service(reflection_alpha)
         .add_service(service)
+        .add_service(fleet)
         .serve_with_incoming_shutdown(incoming, async move {
             shutdown.await;
             health

@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod grpc;
+pub mod handoff;
 pub mod openpi;
 pub mod proto;
 pub mod zenoh;

@@ -1,7 +1,7 @@
 //! Conversions between the protobuf contract (gRPC and Zenoh payloads) and
 //! the engine's types.
 
-use crate::engine::{self, EngineError};
+use crate::engine::{self, EngineError, SessionSnapshot};
 use crate::imaging::ImageFormat;
 use fibvla_proto::v1 as pb;
 
@@ -12,26 +12,7 @@ pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineErro
         .images
         .into_iter()
         .enumerate()
-        .map(|(i, img)| {
-            let (format, data) = match img.data {
-                Some(pb::image::Data::Jpeg(b)) => (ImageFormat::Jpeg, b),
-                Some(pb::image::Data::Png(b)) => (ImageFormat::Png, b),
-                Some(pb::image::Data::RawRgb(b)) => (ImageFormat::RawRgb, b),
-                None => {
-                    return Err(EngineError::invalid(
-                        format!("images[{i}].data"),
-                        "no image data: set one of jpeg, png or raw_rgb",
-                    ))
-                }
-            };
-            Ok(engine::ImageInput {
-                camera: img.camera,
-                format,
-                width: img.width,
-                height: img.height,
-                data,
-            })
-        })
+        .map(|(i, img)| image_input(img, &format!("images[{i}]")))
         .collect::<Result<_, _>>()?;
     Ok(engine::Observation {
         session_id: o.session_id,
@@ -41,6 +22,43 @@ pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineErro
         prompt: o.prompt,
         rtc_delay: o.rtc_delay,
     })
+}
+
+/// A camera image from the wire; `field` names it in the error.
+fn image_input(img: pb::Image, field: &str) -> Result<engine::ImageInput, EngineError> {
+    let (format, data) = match img.data {
+        Some(pb::image::Data::Jpeg(b)) => (ImageFormat::Jpeg, b),
+        Some(pb::image::Data::Png(b)) => (ImageFormat::Png, b),
+        Some(pb::image::Data::RawRgb(b)) => (ImageFormat::RawRgb, b),
+        None => {
+            return Err(EngineError::invalid(
+                format!("{field}.data"),
+                "no image data: set one of jpeg, png or raw_rgb",
+            ))
+        }
+    };
+    Ok(engine::ImageInput {
+        camera: img.camera,
+        format,
+        width: img.width,
+        height: img.height,
+        data,
+    })
+}
+
+/// A camera image for the wire.
+fn image(i: engine::ImageInput) -> pb::Image {
+    let data = match i.format {
+        ImageFormat::Jpeg => pb::image::Data::Jpeg(i.data),
+        ImageFormat::Png => pb::image::Data::Png(i.data),
+        ImageFormat::RawRgb => pb::image::Data::RawRgb(i.data),
+    };
+    pb::Image {
+        camera: i.camera,
+        width: i.width,
+        height: i.height,
+        data: Some(data),
+    }
 }
 
 /// The policy's description for the wire.
@@ -109,6 +127,132 @@ pub fn open_session(
             execution_horizon: rtc.execution_horizon.map(|e| e as usize),
         },
     })
+}
+
+/// A session handed off by the replica serving `model`, for the wire.
+pub fn session_state(snap: SessionSnapshot, model: &str) -> pb::SessionState {
+    let open = snap.open;
+    let rtc = pb::RtcOptions {
+        enabled: open.rtc.enabled,
+        schedule: open
+            .rtc
+            .schedule
+            .and_then(|s| match serde_json::to_value(s) {
+                Ok(serde_json::Value::String(name)) => Some(name),
+                _ => None,
+            }),
+        max_guidance_weight: open.rtc.max_guidance_weight,
+        execution_horizon: open.rtc.execution_horizon.map(|e| e as u32),
+    };
+    pb::SessionState {
+        session_id: open.session_id.unwrap_or_default(),
+        model: model.to_string(),
+        client: open.client,
+        instruction: open.instruction,
+        prompt: snap.prompt,
+        cameras: open.cameras,
+        execute_steps: open.execute_steps.unwrap_or_default(),
+        seed: open.seed.unwrap_or_default(),
+        every_chunk: open.every_chunk,
+        control_hz: open.control_hz,
+        rtc: Some(rtc),
+        episode: snap.episode,
+        schedule: snap.schedule.map(|s| pb::SessionSchedule {
+            origin: s.origin,
+            episode_start: s.episode_start,
+            next_due: s.next_due,
+        }),
+        states: snap
+            .states
+            .into_iter()
+            .map(|(step, values)| pb::StoredState { step, values })
+            .collect(),
+        frames: snap
+            .frames
+            .into_iter()
+            .map(|(step, img)| pb::StoredFrame {
+                step,
+                image: Some(image(img)),
+            })
+            .collect(),
+        last_chunk: snap.last_chunk.map(|c| pb::SentChunk {
+            episode: c.episode,
+            start_step: c.start,
+            action_dim: c.action_dim as u32,
+            actions: c.actions,
+        }),
+        latencies_ms: snap.latencies_ms,
+        counters: Some(pb::SessionCounters {
+            steps_seen: snap.stats.steps_seen,
+            requests: snap.stats.requests,
+            aligned_requests: snap.stats.aligned_requests,
+            cache_hits: snap.stats.cache_hits,
+            cache_misses: snap.stats.cache_misses,
+            superseded: snap.superseded,
+        }),
+    }
+}
+
+/// A handed-off session from the wire, and the model that served it.
+pub fn session_snapshot(s: pb::SessionState) -> Result<(SessionSnapshot, String), EngineError> {
+    let open = open_session(
+        pb::OpenSessionRequest {
+            instruction: s.instruction,
+            cameras: s.cameras,
+            execute_steps: Some(s.execute_steps),
+            seed: Some(s.seed),
+            control_hz: s.control_hz,
+            rtc: s.rtc,
+            every_chunk: Some(s.every_chunk),
+        },
+        s.client,
+        Some(s.session_id),
+    )?;
+    let frames = s
+        .frames
+        .into_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let field = format!("frames[{i}]");
+            let img = f
+                .image
+                .ok_or_else(|| EngineError::invalid(format!("{field}.image"), "missing"))?;
+            Ok((f.step, image_input(img, &field)?))
+        })
+        .collect::<Result<_, EngineError>>()?;
+    let counters = s.counters.unwrap_or_default();
+    let snap = SessionSnapshot {
+        open,
+        prompt: s.prompt,
+        episode: s.episode,
+        schedule: s.schedule.map(|s| engine::ScheduleState {
+            origin: s.origin,
+            episode_start: s.episode_start,
+            next_due: s.next_due,
+        }),
+        states: s
+            .states
+            .into_iter()
+            .map(|st| (st.step, st.values))
+            .collect(),
+        frames,
+        last_chunk: s.last_chunk.map(|c| engine::rtc::SentChunk {
+            episode: c.episode,
+            start: c.start_step,
+            action_dim: c.action_dim as usize,
+            actions: c.actions,
+        }),
+        latencies_ms: s.latencies_ms,
+        stats: engine::session::SessionStats {
+            steps_seen: counters.steps_seen,
+            requests: counters.requests,
+            aligned_requests: counters.aligned_requests,
+            cache_hits: counters.cache_hits,
+            cache_misses: counters.cache_misses,
+        },
+        superseded: counters.superseded,
+    };
+    Ok((snap, s.model))
 }
 
 /// An action chunk, with its timing, cache and RTC reports, for the wire.

@@ -4,7 +4,7 @@
 
 use super::{Session, SessionContext};
 use crate::engine::error::EngineError;
-use crate::engine::types::{CacheReport, Observation};
+use crate::engine::types::{CacheReport, ImageInput, Observation};
 use crate::imaging::{self, ImageFormat, PlanarImage};
 use crate::model::Fusion;
 use crate::temporal::cte::MotionMask;
@@ -23,6 +23,39 @@ pub(super) struct RawFrame {
     data: Bytes,
 }
 
+impl RawFrame {
+    /// The frame as camera `camera` sent it (for a handoff).
+    pub(super) fn as_input(&self, camera: &str) -> ImageInput {
+        ImageInput {
+            camera: camera.to_string(),
+            format: self.format,
+            width: self.width,
+            height: self.height,
+            data: self.data.clone(),
+        }
+    }
+
+    /// A frame received from a client or a handoff, not yet decoded.
+    pub(super) fn from_input(img: ImageInput) -> Self {
+        Self {
+            format: img.format,
+            width: img.width,
+            height: img.height,
+            data: img.data,
+        }
+    }
+
+    /// A store entry of this frame with nothing cached yet.
+    pub(super) fn into_entry(self) -> FrameEntry {
+        FrameEntry {
+            raw: self,
+            prepared: None,
+            tokens: None,
+            used: false,
+        }
+    }
+}
+
 /// A frame at model resolution: pixels in [0, 1] and luma.
 #[derive(Clone)]
 pub(super) struct PreparedFrame {
@@ -33,7 +66,7 @@ pub(super) struct PreparedFrame {
 }
 
 pub(super) struct FrameEntry {
-    raw: RawFrame,
+    pub(super) raw: RawFrame,
     prepared: Option<PreparedFrame>,
     /// Image tokens (frame stacking), computed on the model thread.
     pub(super) tokens: Option<Tensor>,
@@ -85,13 +118,7 @@ pub(super) fn entries(
             entries.push(None);
             continue;
         };
-        let img = &obs.images[i];
-        let raw = RawFrame {
-            format: img.format,
-            width: img.width,
-            height: img.height,
-            data: img.data.clone(),
-        };
+        let raw = RawFrame::from_input(obs.images[i].clone());
         let prepared = if decode_now {
             Some(
                 prepare_frame(&raw, ctx.image_size, ctx.padding).map_err(|e| {
@@ -104,12 +131,9 @@ pub(super) fn entries(
         } else {
             None
         };
-        entries.push(Some(FrameEntry {
-            raw,
-            prepared,
-            tokens: None,
-            used: false,
-        }));
+        let mut entry = raw.into_entry();
+        entry.prepared = prepared;
+        entries.push(Some(entry));
     }
     Ok(entries)
 }

@@ -14,6 +14,7 @@
 
 mod frames;
 mod request;
+mod snapshot;
 mod validate;
 mod write_back;
 
@@ -22,6 +23,7 @@ mod tests;
 
 pub use frames::Held;
 pub use request::{PreparedRequest, TokenSlot};
+pub use snapshot::{ScheduleState, SessionSnapshot};
 pub use write_back::{FrameTokens, WriteBack};
 
 use super::error::EngineError;
@@ -137,6 +139,8 @@ pub struct Session {
     pub id: String,
     /// Who opened it (API key or peer address).
     pub client: String,
+    /// How it was opened (a handoff carries it on).
+    open: OpenSession,
     instruction: String,
     prompt: String,
     tokens: Vec<u32>,
@@ -169,6 +173,7 @@ impl Session {
         Ok(Self {
             id,
             client: open.client.clone(),
+            open: open.clone(),
             instruction: open.instruction.clone(),
             prompt: open.instruction.clone(),
             tokens,

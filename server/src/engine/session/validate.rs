@@ -111,7 +111,7 @@ fn in_vocabulary(ctx: &SessionContext, ids: Vec<u32>) -> Result<Vec<u32>, Engine
 }
 
 /// Checks an encoded image's header (format and size) without decoding it.
-fn check_header(img: &ImageInput, field: &str) -> Result<(), EngineError> {
+pub(super) fn check_header(img: &ImageInput, field: &str) -> Result<(), EngineError> {
     let bad = |m: String| EngineError::invalid(format!("{field}.data"), m);
     match img.format {
         ImageFormat::RawRgb => {

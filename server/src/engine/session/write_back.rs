@@ -109,6 +109,24 @@ impl WriteBack {
         f(p.last_chunk.as_ref(), p.latencies_ms.make_contiguous())
     }
 
+    /// A handed-off session's last chunk and latencies.
+    pub(super) fn restore_last_chunk(&self, chunk: SentChunk, latencies_ms: &[f64]) {
+        let mut p = self.lock();
+        p.last_chunk = Some(chunk);
+        p.latencies_ms = latencies_ms
+            .iter()
+            .rev()
+            .take(LATENCY_WINDOW)
+            .rev()
+            .copied()
+            .collect();
+    }
+
+    /// A handed-off session's count of replaced requests.
+    pub(super) fn restore_superseded(&self, n: u64) {
+        self.lock().superseded = n;
+    }
+
     pub(super) fn take_tokens(&self) -> Vec<FrameTokens> {
         std::mem::take(&mut self.lock().tokens)
     }
