@@ -19,6 +19,9 @@ x-replica: &replica
   image: fibvla-serve:fleet
   environment: &replica-env
     FIBVLA_DRAIN_TIMEOUT_S: "30"
+    # On SIGTERM a replica hands its gRPC sessions through the balancer to
+    # the others (docs/fleet.md, Handoff).
+    FIBVLA_HANDOFF_TO: http://haproxy:50050
     FIBVLA_ZENOH_MODE: client
     FIBVLA_ZENOH_CONNECT: tcp/zenohd:7447
     FIBVLA_ZENOH_FLEET: "true"

@@ -133,6 +133,10 @@ spec:
                   fieldPath: metadata.name
             - name: FIBVLA_DRAIN_TIMEOUT_S
               value: "30"
+            # On SIGTERM the pod hands its gRPC sessions through the
+            # balancer to the other replicas (docs/fleet.md, Handoff).
+            - name: FIBVLA_HANDOFF_TO
+              value: http://fibvla-haproxy:50050
             - name: FIBVLA_ZENOH_MODE
               value: client
             - name: FIBVLA_ZENOH_CONNECT
