@@ -602,5 +602,14 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("http.listen"));
+        for bad in ["haproxy:50050", "http://", "grpc://lb:1", "http://a b"] {
+            let mut c = ServerConfig::default();
+            c.fleet.handoff_to = bad.into();
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains("fleet.handoff_to"), "{bad}: {e}");
+        }
+        let mut c = ServerConfig::default();
+        c.fleet.handoff_to = "http://fibvla-haproxy:50050".into();
+        c.validate().unwrap();
     }
 }
