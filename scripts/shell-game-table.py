@@ -21,6 +21,7 @@ def pct(rate, ci=None):
 rows = []
 variants = [("fibvla-64-refine", "FibVLA at 64 px: `fibvla-64-finetune` fine-tuned again by the same recipe on 4 000 new episodes (pushes without DART), 24 k steps in all (the default model)"),
             ("pi0-64-refine", "pi0 (no history) at 64 px, the same four stages and steps as `fibvla-64-refine`"),
+            ("wo-cte-64-refine", "w/o CTE (state history only) at 64 px, the same four stages and steps as `fibvla-64-refine`"),
             ("fibvla-64-finetune", "FibVLA at 64 px: `fibvla-64-curriculum` fine-tuned 4 k steps on pushes without DART at 2e-4, 20 k steps in all"),
             ("pi0-64-finetune", "pi0 (no history) at 64 px, the same three stages and steps as `fibvla-64-finetune`"),
             ("wo-cte-64-finetune", "w/o CTE (state history only) at 64 px, the same three stages and steps as `fibvla-64-finetune`"),
