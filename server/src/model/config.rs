@@ -840,14 +840,6 @@ impl CheckpointConfig {
             HistoryConfig::default()
         };
         history.validate()?;
-        // pi0.5 carries the state in its prompt, not as a token: state
-        // history would need prompt tokens of its own, not built yet.
-        if pi0.policy()? == Policy::Pi05 && history.state_history {
-            return Err(invalid(
-                HISTORY_FILE,
-                "state_history is not built for pi0.5 (its state rides in the prompt); a pi05 checkpoint takes the hindsight image only",
-            ));
-        }
         Ok(Self {
             pi0,
             dims,

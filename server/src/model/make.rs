@@ -295,9 +295,26 @@ impl MakeOptions {
             max_period: 4.0,
             image_resolution: vec![s, s],
             empty_cameras: 0,
-            tokenizer_max_length: self.policy.default_max_tokens(),
+            tokenizer_max_length: self.max_tokens(),
             rest,
         }
+    }
+}
+
+impl MakeOptions {
+    /// LeRobot's prompt budget, plus, for pi0.5 with state history, room
+    /// for the past states its prompt spells out (at most ", State -kkk: "
+    /// and four bytes per value with the byte-level tokenizer).
+    fn max_tokens(&self) -> usize {
+        let base = self.policy.default_max_tokens();
+        if self.policy != Policy::Pi05 || !self.history.state_history {
+            return base;
+        }
+        let past = self
+            .history
+            .sampling_set()
+            .map_or(0, |set| set.offsets().len());
+        base + past * (14 + 4 * self.state_dim)
     }
 }
 
@@ -393,11 +410,6 @@ pub fn options_manifest(opts: &MakeOptions) -> Result<Vec<ParamSpec>, ModelError
 pub fn write_metadata(opts: &MakeOptions, dir: &Path) -> Result<(), ModelError> {
     opts.dims.validate()?;
     opts.history.validate()?;
-    if opts.policy == Policy::Pi05 && opts.history.state_history {
-        return Err(ModelError::Input(
-            "a pi05 checkpoint takes the hindsight image but no state history yet (pi0.5 has no state token; use a history without state_history)".into(),
-        ));
-    }
     std::fs::create_dir_all(dir)
         .map_err(|e| ModelError::Io(dir.display().to_string(), e.to_string()))?;
     if let Some((vlm, _)) = &opts.smolvla {

@@ -291,7 +291,7 @@ impl Pi0Model {
             time_mlp_in: head(w, &format!("{time_mlp}_in"))?,
             time_mlp_out: head(w, &format!("{time_mlp}_out"))?,
             action_out_proj: head(w, "action_out_proj")?,
-            state_offset: if spec.config.history.state_history {
+            state_offset: if spec.config.history.state_history && !pi05 {
                 Some(w.get(STATE_OFFSET_EMBEDDING)?)
             } else {
                 None

@@ -30,20 +30,50 @@ pub fn clean_task(task: &str) -> String {
 
 /// The full pi0.5 prompt for a task and a normalised state.
 pub fn prompt(task: &str, normalized_state: &[f32]) -> String {
+    prompt_with_history(task, normalized_state, &[])
+}
+
+/// One state's bins, space-separated.
+fn bins(normalized_state: &[f32]) -> String {
     let bins: Vec<String> = normalized_state
         .iter()
         .map(|&x| state_bin(x).to_string())
         .collect();
-    format!(
-        "Task: {}, State: {};\nAction: ",
-        clean_task(task),
-        bins.join(" ")
-    )
+    bins.join(" ")
+}
+
+/// pi0.5's prompt with FibVLA's state history: after LeRobot's current
+/// state, each past state at offset k as `, State -k: {bins}`, in the
+/// sampling set's order. Text rather than a learned token: pi0.5 was
+/// trained to read states as discretised text, so a fine-tune starts from
+/// weights that already read this format, and no parameter is added. With
+/// no past states it is LeRobot's prompt exactly.
+pub fn prompt_with_history(task: &str, current: &[f32], past: &[(u32, &[f32])]) -> String {
+    let mut text = format!("Task: {}, State: {}", clean_task(task), bins(current));
+    for (k, state) in past {
+        text.push_str(&format!(", State -{k}: {}", bins(state)));
+    }
+    text.push_str(";\nAction: ");
+    text
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn past_states_follow_the_current_one() {
+        let p = prompt_with_history(
+            "pick_up",
+            &[0.0, -1.0],
+            &[(1, &[1.0, 0.5]), (3, &[-2.0, 0.0])],
+        );
+        assert_eq!(
+            p,
+            "Task: pick up, State: 128 0, State -1: 255 192, State -3: -1 128;\nAction: "
+        );
+        assert_eq!(prompt_with_history("a", &[0.0], &[]), prompt("a", &[0.0]));
+    }
 
     #[test]
     fn bins_at_the_edges() {

@@ -106,6 +106,37 @@ impl PromptTokenizer {
         self.ids(text)
     }
 
+    /// As [`Self::encode_pi05`], with past states (offset, normalised
+    /// state) after the current one ([`super::pi05::prompt_with_history`]).
+    /// A prompt with history longer than `tokenizer_max_length` is refused
+    /// rather than cut: cut, it would lose "Action: " and the newest past
+    /// states without a word.
+    pub fn encode_pi05_history(
+        &self,
+        task: &str,
+        current: &[f32],
+        past: &[(u32, &[f32])],
+    ) -> Result<Vec<u32>, TextError> {
+        if past.is_empty() {
+            return self.encode_pi05(task, current);
+        }
+        let text = super::pi05::prompt_with_history(task, current, past);
+        let enc = self
+            .inner
+            .encode(text, true)
+            .map_err(|e| TextError::Encode(e.to_string()))?;
+        let n = enc.get_ids().len();
+        if n > self.max_len {
+            return Err(TextError::Encode(format!(
+                "the prompt with {} past states is {n} tokens, more than tokenizer_max_length {}: \
+                 shorten the task or sample fewer offsets",
+                past.len(),
+                self.max_len
+            )));
+        }
+        Ok(enc.get_ids().to_vec())
+    }
+
     /// BOS, the text's ids, truncated to `tokenizer_max_length`.
     fn ids(&self, text: String) -> Result<Vec<u32>, TextError> {
         let enc = self

@@ -250,7 +250,8 @@ pub fn policy_manifest(
         push(&mut out, format!("{name}.weight"), &[o, i]);
         push(&mut out, format!("{name}.bias"), &[o]);
     }
-    if history.state_history {
+    // pi0.5's past states are prompt text: no learned offset embedding.
+    if history.state_history && policy.has_state_token() {
         push(
             &mut out,
             STATE_OFFSET_EMBEDDING.to_string(),

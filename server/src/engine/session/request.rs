@@ -104,12 +104,9 @@ impl Session {
             states,
             action_origin,
         } = self.request_states(t, &offsets, ctx)?;
-        // The first state is the current one, normalised (pi0.5 takes no
-        // state history).
-        let tokens = match states.first() {
-            Some(state) => super::validate::state_prompt_tokens(ctx, &self.prompt, state)?,
-            None => None,
-        };
+        // pi0.5 writes the normalised states into its prompt: the current
+        // one, then, with state history, each offset's.
+        let tokens = super::validate::state_prompt_tokens(ctx, &self.prompt, &offsets, &states)?;
         self.stats.requests += 1;
         if aligned {
             self.stats.aligned_requests += 1;

@@ -84,18 +84,30 @@ pub(super) fn tokenize(
 }
 
 /// pi0.5's tokens for one request: the prompt with the request's
-/// normalised state discretised into it, as LeRobot's pi0.5 processor
-/// writes them. None for a checkpoint whose prompt does not hold the state.
+/// normalised states discretised into it, as LeRobot's pi0.5 processor
+/// writes the current one (`states[i]` at offset `offsets[i]`, the current
+/// first; past ones only with state history). None for a checkpoint whose
+/// prompt does not hold the state.
 pub(super) fn state_prompt_tokens(
     ctx: &SessionContext,
     prompt: &str,
-    normalized_state: &[f32],
+    offsets: &[u32],
+    states: &[Vec<f32>],
 ) -> Result<Option<Vec<u32>>, EngineError> {
     let Some(tok) = ctx.tokenizer.as_ref().filter(|t| t.holds_state()) else {
         return Ok(None);
     };
+    let Some((current, past)) = states.split_first() else {
+        return Ok(None);
+    };
+    let past: Vec<(u32, &[f32])> = offsets
+        .iter()
+        .skip(1)
+        .zip(past)
+        .map(|(&k, s)| (k, s.as_slice()))
+        .collect();
     let ids = tok
-        .encode_pi05(prompt, normalized_state)
+        .encode_pi05_history(prompt, current, &past)
         .map_err(|e| EngineError::invalid("prompt", e.to_string()))?;
     in_vocabulary(ctx, ids).map(Some)
 }
