@@ -12,7 +12,7 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 
-CHECKPOINT="${CHECKPOINT:-models/shell-game/fibvla-64-curriculum}"
+CHECKPOINT="${CHECKPOINT:-models/shell-game/fibvla-64-refine}"
 ENV="${ENV:-shell-game}"
 HZ="${HZ:-30}"
 EPISODES="${EPISODES:-200}"
@@ -20,7 +20,7 @@ SEED="${SEED:-1000000}"
 LATENCIES="${LATENCIES:-0 100 200 300}"
 MODES="${MODES:-sync index weighted_average rtc}"
 JOBS="${JOBS:-3}"
-OUT="${OUT:-docs/rtc-sweep}"
+OUT="${OUT:-docs/rtc-sweep-refine}"
 
 cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
 bin="$root/target/release"

@@ -646,6 +646,39 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
     handing.wait_ready().await;
     lb.wait_state("r1", "UP").await;
     let links = open_links(&lb.url, 0..SESSIONS).await;
+    // An independent client too: grpcio follows its session's move by the
+    // MOVED status's trailers alone.
+    let ready = scratch().join("fleet").join("python-peer-open");
+    let _ = std::fs::remove_file(&ready);
+    let (addr, ready_arg) = (
+        lb.url.trim_start_matches("http://").to_string(),
+        ready.display().to_string(),
+    );
+    let python = tokio::task::spawn_blocking(move || {
+        let script = repo_root().join("tests/python/grpc_handoff_peer.py");
+        run_python(
+            &script,
+            &[
+                "--server",
+                &addr,
+                "--replica",
+                "r1h",
+                "--pace",
+                "0.15",
+                "--ready-file",
+                &ready_arg,
+            ],
+            Duration::from_secs(180),
+        )
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ready.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "the Python peer never opened its session"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let on_handing: Vec<usize> = links
         .iter()
         .filter(|(_, l)| l.replica() == Some("r1h"))
@@ -675,10 +708,17 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
         assert_eq!(ep.chunks, expected[k], "session {k} (moved: {moved})");
         link.close().await;
     }
+    let out = python.await.expect("the Python peer");
+    let peer: serde_json::Value =
+        serde_json::from_str(out.lines().last().unwrap_or_default()).expect("the peer's JSON");
+    let due: Vec<u64> = (0..STEPS).step_by(3).collect();
+    assert_eq!(peer["chunk_steps"], serde_json::json!(due), "{peer}");
+    assert_eq!(peer["moves"].as_array().map(Vec::len), Some(1), "{peer}");
+    assert_ne!(peer["moves"][0]["replica"], "r1h", "{peer}");
     let summary = handoff_summary(&handing.log_path());
     assert_eq!(
         summary["moved"].as_u64(),
-        Some(on_handing.len() as u64),
+        Some(on_handing.len() as u64 + 1),
         "{summary}"
     );
     assert_eq!(summary["stayed"].as_u64(), Some(0), "{summary}");
@@ -687,9 +727,10 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
         "handoff".into(),
         serde_json::json!({
             "built": "a drained replica hands each session through the balancer to another replica; the client follows it (MOVED status) and it continues bit-exact",
-            "sessions": on_handing.len(),
+            "sessions": on_handing.len() + 1,
+            "python_peer_followed": peer["moves"].clone(),
             "bit_exact": moved_exact,
-            "bytes_per_session": bytes as f64 / on_handing.len() as f64,
+            "bytes_per_session": bytes as f64 / (on_handing.len() + 1) as f64,
             "max_ms_per_session": summary["max_ms"],
             "max_hold_ms": summary["max_hold_ms"],
             "max_import_ms": summary["max_import_ms"],

@@ -164,6 +164,9 @@ pub(super) fn mark_holder<T>(
     }
 }
 
+/// How long a stream that ended reads on what its client still sends.
+const DRAIN_AFTER_END: std::time::Duration = std::time::Duration::from_secs(10);
+
 enum StreamItem {
     Pending(ChunkTicket, Instant),
     Fail(Status),
@@ -344,6 +347,17 @@ impl Policy for PolicyService {
             }
             drop(pending_tx);
             let _ = waiter.await;
+            // The reply ends here, with its status in the trailers. A client
+            // may still be sending: dropping its request stream now would
+            // reset the HTTP/2 stream (RST_STREAM CANCEL), and some clients
+            // (grpcio) then report CANCELLED instead of the status. So read
+            // on, discarding, until it half-closes (it does once it sees the
+            // status) or for a bounded time.
+            drop(tx);
+            let _ = tokio::time::timeout(DRAIN_AFTER_END, async {
+                while let Ok(Some(_)) = inbound.message().await {}
+            })
+            .await;
         });
         Ok(Response::new(ReceiverStream::new(rx)))
     }
