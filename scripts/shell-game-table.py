@@ -35,6 +35,7 @@ variants = [("fibvla-64-refine", "FibVLA at 64 px: `fibvla-64-finetune` fine-tun
             ("fibvla-64", "FibVLA at 64 px, DART + pushes, from scratch"),
             ("pi0-64", "pi0 (no history) at 64 px, the same data, recipe and steps as `fibvla-64`"),
             ("wo-cte-64", "w/o CTE (state history only) at 64 px, the same data, recipe and steps as `fibvla-64`"),
+            ("wo-sampling-64", "w/o sampling (CTE over a dense window of 8, state history) at 64 px, the same data, recipe and steps as `fibvla-64`"),
             ("fibvla", "FibVLA (Fibonacci K, CTE, state history)"),
             ("wo-cte", "w/o CTE (state history only)"),
             ("wo-sampling", "w/o sampling (CTE over a dense window, same N)"),
