@@ -272,12 +272,9 @@ impl PolicyClient {
         let mut moves = 0;
         loop {
             // Cheap: image data is reference-counted.
-            match self.raw.infer(for_session(obs.clone(), &session)).await {
-                Ok(r) => return Ok(r.into_inner()),
-                Err(s) => match ClientError::from(s) {
-                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
-                    e => return Err(e),
-                },
+            let r = self.raw.infer(for_session(obs.clone(), &session)).await;
+            if let Some(r) = followed(r, &mut moves)? {
+                return Ok(r.into_inner());
             }
         }
     }
@@ -289,16 +286,12 @@ impl PolicyClient {
         };
         let mut moves = 0;
         loop {
-            match self
+            let r = self
                 .raw
                 .reset_session(for_session(req.clone(), session_id))
-                .await
-            {
-                Ok(_) => return Ok(()),
-                Err(s) => match ClientError::from(s) {
-                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
-                    e => return Err(e),
-                },
+                .await;
+            if followed(r, &mut moves)?.is_some() {
+                return Ok(());
             }
         }
     }
@@ -310,16 +303,12 @@ impl PolicyClient {
         };
         let mut moves = 0;
         loop {
-            match self
+            let r = self
                 .raw
                 .close_session(for_session(req.clone(), session_id))
-                .await
-            {
-                Ok(_) => return Ok(()),
-                Err(s) => match ClientError::from(s) {
-                    ClientError::Moved { .. } if moves < MAX_MOVES => moves += 1,
-                    e => return Err(e),
-                },
+                .await;
+            if followed(r, &mut moves)?.is_some() {
+                return Ok(());
             }
         }
     }
@@ -356,6 +345,22 @@ impl PolicyClient {
                 inner: resp.into_inner(),
             },
         ))
+    }
+}
+
+/// A unary call's outcome for a session that may move: `Some` its reply,
+/// `None` to send it again (it moved: the balancer now routes it to its
+/// new replica, at most [`MAX_MOVES`] times), or the error.
+fn followed<T>(r: Result<T, Status>, moves: &mut u32) -> Result<Option<T>, ClientError> {
+    match r {
+        Ok(v) => Ok(Some(v)),
+        Err(s) => match ClientError::from(s) {
+            ClientError::Moved { .. } if *moves < MAX_MOVES => {
+                *moves += 1;
+                Ok(None)
+            }
+            e => Err(e),
+        },
     }
 }
 
