@@ -9,7 +9,7 @@
 //! plus their own. [`Stream::forward`] is one such pass.
 
 use super::config::GemmaDims;
-use super::layers::{apply, attention, linear, rms_norm, rope, Kernels};
+use super::layers::{apply, attention, gated, linear, rms_norm, rope, Gate, Kernels};
 use super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
 use candle_nn::Linear;
@@ -287,7 +287,12 @@ impl Stream {
             let Normed { y: h, gate } = layer.post_norm.forward(&x, cond, k)?;
             let mlp = apply(
                 &layer.down,
-                &(apply(&layer.gate, &h)?.gelu()? * apply(&layer.up, &h)?)?,
+                &gated(
+                    &apply(&layer.gate, &h)?,
+                    &apply(&layer.up, &h)?,
+                    Gate::GeluTanh,
+                    k,
+                )?,
             )?;
             x = residual(&x, mlp, gate.as_ref())?;
         }

@@ -6,6 +6,8 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::Linear;
 
+pub use super::fused::Gate;
+
 /// Which implementation of norms, softmax and RoPE to use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Kernels {
@@ -47,14 +49,6 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32, k: Kernels) -> R
     }
 }
 
-/// Softmax over the last dimension.
-pub fn softmax_last(x: &Tensor, k: Kernels) -> Result<Tensor> {
-    match k {
-        Kernels::Fast => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
-        Kernels::Autograd => candle_nn::ops::softmax(x, D::Minus1),
-    }
-}
-
 /// Non-interleaved ("rotate half") RoPE on `[B, H, T, D]` with per-row
 /// tables `cos`, `sin` of shape `[B, T, D/2]`.
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, k: Kernels) -> Result<Tensor> {
@@ -88,17 +82,23 @@ pub fn attention(
     let groups = h / kv;
     // Heads of one group share a K/V head: fold them into the query rows.
     let q = q.contiguous()?.reshape((b, kv, groups * tq, d))?;
-    let scores = (q.matmul(&k.contiguous()?.t()?)? * scale)?;
-    let scores = match mask {
-        Some(m) => {
-            scores
-                .reshape((b, h, tq, tk))?
-                .broadcast_add(m)?
-                .reshape((b, kv, groups * tq, tk))?
+    let scores = q.matmul(&k.contiguous()?.t()?)?;
+    let probs = match kernels {
+        Kernels::Fast => super::fused::scaled_softmax(&scores, (b, h, tq), scale as f32, mask)?,
+        Kernels::Autograd => {
+            let scores = (scores * scale)?;
+            let scores = match mask {
+                Some(m) => scores.reshape((b, h, tq, tk))?.broadcast_add(m)?.reshape((
+                    b,
+                    kv,
+                    groups * tq,
+                    tk,
+                ))?,
+                None => scores,
+            };
+            candle_nn::ops::softmax(&scores, D::Minus1)?
         }
-        None => scores,
     };
-    let probs = softmax_last(&scores, kernels)?;
     let out = probs.matmul(&v.contiguous()?)?; // [B, KV, G·Tq, D]
     out.reshape((b, h, tq, d))?
         .transpose(1, 2)?
@@ -114,6 +114,23 @@ pub fn key_padding_mask(valid: &[Vec<bool>], device: &candle_core::Device) -> Re
         .flat_map(|row| row.iter().map(|&ok| if ok { 0.0 } else { MASK_VALUE }))
         .collect();
     Tensor::from_vec(data, (b, 1, 1, s), device)
+}
+
+/// PyTorch's tanh-approximated GELU.
+pub fn gelu(x: &Tensor, k: Kernels) -> Result<Tensor> {
+    match k {
+        Kernels::Fast => super::fused::gelu_tanh(x),
+        Kernels::Autograd => x.gelu(),
+    }
+}
+
+/// `act(gate) · up`, the gated MLP's activation.
+pub fn gated(gate: &Tensor, up: &Tensor, act: Gate, k: Kernels) -> Result<Tensor> {
+    match (k, act) {
+        (Kernels::Fast, _) => super::fused::gated(gate, up, act),
+        (Kernels::Autograd, Gate::GeluTanh) => gate.gelu()? * up,
+        (Kernels::Autograd, Gate::Silu) => gate.silu()? * up,
+    }
 }
 
 /// `x · sigmoid(x)`.

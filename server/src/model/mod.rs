@@ -6,6 +6,7 @@
 pub mod batch_file;
 pub mod config;
 pub mod flow;
+pub mod fused;
 pub mod gemma;
 pub mod layers;
 pub mod lerobot;

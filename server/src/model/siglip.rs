@@ -9,7 +9,7 @@
 //! bit-identical actions), and it runs as one matmul over all patches.
 
 use super::config::{ModelDims, VisionDims};
-use super::layers::{apply, attention, layer_norm, linear, Kernels};
+use super::layers::{apply, attention, gelu, layer_norm, linear, Kernels};
 use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
 use candle_core::{Result, Tensor};
 use candle_nn::Linear;
@@ -281,7 +281,7 @@ impl VisionTower {
             let att = attention(&q, &kk, &v, None, scale, k)?;
             x = (x + apply(&layer.out, &att)?)?;
             let h = layer_norm(&x, &layer.ln2.0, &layer.ln2.1, eps, k)?;
-            let h = apply(&layer.fc2, &apply(&layer.fc1, &h)?.gelu()?)?;
+            let h = apply(&layer.fc2, &gelu(&apply(&layer.fc1, &h)?, k)?)?;
             x = (x + h)?;
         }
         let x = layer_norm(&x, &self.post_ln.0, &self.post_ln.1, eps, k)?;

@@ -4,7 +4,7 @@
 //! first layers and the expert's layers through it, one half at a time.
 
 use super::super::config::GemmaDims;
-use super::super::layers::{apply, linear, rms_norm, Kernels};
+use super::super::layers::{apply, gated, linear, rms_norm, Gate, Kernels};
 use super::super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
 use candle_nn::Linear;
@@ -101,7 +101,13 @@ impl Decoder {
         let l = &self.layers[i];
         let x = (x + apply(&l.o, att)?)?;
         let h = rms_norm(&x, &l.post_norm, self.eps, self.kernels)?;
-        let mlp = apply(&l.down, &(apply(&l.gate, &h)?.silu()? * apply(&l.up, &h)?)?)?;
+        let act = gated(
+            &apply(&l.gate, &h)?,
+            &apply(&l.up, &h)?,
+            Gate::Silu,
+            self.kernels,
+        )?;
+        let mlp = apply(&l.down, &act)?;
         x + mlp
     }
 

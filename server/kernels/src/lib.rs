@@ -1,0 +1,176 @@
+//! The element-wise loops of the server's fused CPU kernels, on plain f32
+//! slices: a polynomial `exp`, tanh-GELU, SiLU and the scaled, masked
+//! softmax row. A crate of its own so that it is compiled optimised even in
+//! the dev and test profiles (the workspace's `Cargo.toml` says so): at our
+//! crates' opt-level 1 the loop vectoriser does not run, and these loops
+//! are a tenth of a model call.
+//!
+//! Each loop is written once as `#[inline(always)]` scalar code and compiled
+//! again inside functions that enable wider instruction sets (AVX-512, or
+//! AVX2 + FMA), chosen at run time, so the compiler vectorises each copy for
+//! its target. The tensor plumbing (candle custom ops, threading) lives in
+//! the server's `model::fused`.
+
+/// `√(2/π)`.
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// ln 2 split in two so that `n·LN2_HI` is exact (Cody–Waite).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Adding and subtracting 1.5·2²³ rounds an f32 below 2²² to the
+/// nearest integer, without `roundf` (which SSE2 lacks).
+const ROUND: f32 = 12_582_912.0;
+/// Below `LO` `exp` returns 0 (the true value is under 1.7e-38), above
+/// `HI` infinity (so `x / (1 + exp(-2u))` is 0 for any huge negative x);
+/// in between `2ⁿ` stays a normal f32.
+const LO: f32 = -87.0;
+const HI: f32 = 88.0;
+
+/// `eˣ` to within 2 ulp on [LO, HI]: `x = n·ln2 + r`, `|r| ≤ ln2/2`,
+/// `eʳ` by Cephes' degree-7 polynomial, `2ⁿ` built in the exponent bits.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let c = x.clamp(LO, HI);
+    let n = (c * LOG2E + ROUND) - ROUND;
+    let r = c - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let e = p * (r * r) + r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    if x < LO {
+        0.0
+    } else if x > HI {
+        f32::INFINITY
+    } else {
+        e * scale
+    }
+}
+
+#[inline(always)]
+fn gelu_one(x: f32) -> f32 {
+    let u = SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x);
+    x / (1.0 + exp(-2.0 * u))
+}
+
+#[inline(always)]
+fn gelu_plain(src: &[f32], dst: &mut [f32]) {
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = gelu_one(x);
+    }
+}
+
+#[inline(always)]
+fn gelu_mul_plain(gate: &[f32], up: &[f32], dst: &mut [f32]) {
+    for ((d, &g), &u) in dst.iter_mut().zip(gate).zip(up) {
+        *d = gelu_one(g) * u;
+    }
+}
+
+#[inline(always)]
+fn silu_mul_plain(gate: &[f32], up: &[f32], dst: &mut [f32]) {
+    for ((d, &g), &u) in dst.iter_mut().zip(gate).zip(up) {
+        *d = g / (1.0 + exp(-g)) * u;
+    }
+}
+
+/// Eight independent lanes for the max and the sum, so the reductions
+/// vectorise (a single accumulator is a serial dependency chain).
+#[inline(always)]
+fn softmax_in_place(row: &mut [f32]) {
+    const LANES: usize = 8;
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let mut blocks = row.chunks_exact(LANES);
+    for block in &mut blocks {
+        for (m, &x) in lanes.iter_mut().zip(block) {
+            *m = m.max(x);
+        }
+    }
+    let max = blocks.remainder().iter().fold(
+        lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        |m, &x| m.max(x),
+    );
+    for x in row.iter_mut() {
+        *x = exp(*x - max);
+    }
+    let mut sums = [0f32; LANES];
+    let mut blocks = row.chunks_exact(LANES);
+    for block in &mut blocks {
+        for (s, &x) in sums.iter_mut().zip(block) {
+            *s += x;
+        }
+    }
+    let sum: f32 = sums.iter().sum::<f32>() + blocks.remainder().iter().sum::<f32>();
+    let inv = 1.0 / sum;
+    for x in row.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// `softmax(scale · src + mask)`; an empty `mask` adds nothing. The
+/// logits are formed in `dst`, the same two roundings as scaling and
+/// adding in separate passes.
+#[inline(always)]
+fn scaled_softmax_row_plain(src: &[f32], scale: f32, mask: &[f32], dst: &mut [f32]) {
+    if mask.is_empty() {
+        for (d, &x) in dst.iter_mut().zip(src) {
+            *d = x * scale;
+        }
+    } else {
+        for ((d, &x), &m) in dst.iter_mut().zip(src).zip(mask) {
+            *d = x * scale + m;
+        }
+    }
+    softmax_in_place(dst);
+}
+
+/// Defines `$name`, which runs `$plain` compiled for the widest
+/// instruction set this CPU has.
+macro_rules! dispatch {
+    ($(#[$doc:meta])* $name:ident, $plain:ident, ($($arg:ident: $ty:ty),*)) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide512($($arg: $ty),*) {
+                    $plain($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn wide256($($arg: $ty),*) {
+                    $plain($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU was just found to support AVX-512F.
+                    return unsafe { wide512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU was just found to support AVX2 and FMA.
+                    return unsafe { wide256($($arg),*) };
+                }
+            }
+            $plain($($arg),*)
+        }
+    };
+}
+
+dispatch!(
+    /// `dst[i] = gelu_tanh(src[i])`.
+    gelu, gelu_plain, (src: &[f32], dst: &mut [f32]));
+dispatch!(
+    /// `dst[i] = gelu_tanh(gate[i]) · up[i]`.
+    gelu_mul, gelu_mul_plain, (gate: &[f32], up: &[f32], dst: &mut [f32]));
+dispatch!(
+    /// `dst[i] = silu(gate[i]) · up[i]`.
+    silu_mul, silu_mul_plain, (gate: &[f32], up: &[f32], dst: &mut [f32]));
+dispatch!(
+    /// `dst = softmax(scale · src + mask)` over one row; an empty `mask` adds nothing.
+    scaled_softmax_row,
+    scaled_softmax_row_plain,
+    (src: &[f32], scale: f32, mask: &[f32], dst: &mut [f32])
+);
