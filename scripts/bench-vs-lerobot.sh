@@ -2,7 +2,9 @@
 # Candle vs LeRobot PyTorch on the same random weights (`small` unless
 # PRESET says otherwise), CPU, same
 # thread count, interleaved round by round so machine drift hits both.
-# Prints one JSON object: per-round medians of both and their ratio.
+# Prints one JSON object: per-round medians of both, their ratio per round,
+# and the ratio of the mean round medians with a 95 % bootstrap interval
+# over rounds (resampled in pairs; 2000 resamples, fixed seed).
 #
 #   [POLICY=pi0|pi05|smolvla] [PRESET=small|full] scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
 #
@@ -34,7 +36,7 @@ for r in $(seq "$rounds"); do
     --iters "$iters" --warmup 1 2>/dev/null | tail -1 | sed "s/^/lerobot $r /" >>"$out"
 done
 "$py" - "$out" "$bin" "$threads" <<'PY'
-import json, statistics, sys
+import json, random, statistics, sys
 rows = [l.split(" ", 2) for l in open(sys.argv[1]) if l.strip()]
 candle = {int(r): json.loads(j) for k, r, j in rows if k == "candle"}
 torch = {int(r): json.loads(j) for k, r, j in rows if k == "lerobot"}
@@ -43,7 +45,17 @@ for r in sorted(candle):
     c, t = candle[r]["total"]["median_ms"], torch[r]["median_ms"]
     per_round.append({"round": r, "candle_ms": c, "lerobot_ms": t, "ratio": c / t,
                       "candle_stages_ms": {s: candle[r][s]["median_ms"] for s in ("vision", "prefix", "denoise")}})
+def mean_ratio(idx):
+    return (sum(per_round[i]["candle_ms"] for i in idx)
+            / sum(per_round[i]["lerobot_ms"] for i in idx))
+rng = random.Random(0)
+n = len(per_round)
+boot = sorted(mean_ratio([rng.randrange(n) for _ in range(n)]) for _ in range(2000))
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+flags = next((l.split(":", 1)[1].split() for l in open("/proc/cpuinfo") if l.startswith("flags")), [])
 print(json.dumps({
+    "cpu": cpu,
+    "simd": [f for f in ("avx512f", "avx2", "fma") if f in flags],
     "threads": int(sys.argv[3]),
     "fibvla_build": candle[1]["environment"]["build"],
     "torch": torch[1]["torch"], "lerobot": torch[1]["lerobot"],
@@ -54,6 +66,8 @@ print(json.dumps({
     "lerobot_median_ms": statistics.median(p["lerobot_ms"] for p in per_round),
     "ratio_candle_over_lerobot": statistics.median(p["ratio"] for p in per_round),
     "ratio_range": [min(p["ratio"] for p in per_round), max(p["ratio"] for p in per_round)],
+    "ratio_of_means": mean_ratio(range(n)),
+    "ratio_of_means_ci95": [boot[50], boot[1949]],
     "rounds": per_round,
 }, indent=1))
 PY

@@ -2,7 +2,9 @@
 //! sampling scheme, caches on and off, configurations interleaved step by
 //! step so machine drift hits all alike.
 
-use super::{bench_checkpoint, environment, mean, median, moving_frame, print, stats, CAMERAS};
+use super::{
+    bench_checkpoint, environment, mean, median, moving_frame, print, ratio_ci, stats, CAMERAS,
+};
 use anyhow::Result;
 use clap::Args;
 use fibvla::engine::ChunkWhen;
@@ -31,6 +33,11 @@ pub struct HistoryArgs {
     /// Side of the JPEG frames the client sends (LIBERO renders 256).
     #[arg(long, default_value_t = 256)]
     pub frame_size: u32,
+    /// Actions executed per chunk, the same for every configuration, so
+    /// all of them infer at the same steps and each request pairs with
+    /// pi0's at that step (the ratios' intervals are paired).
+    #[arg(long, default_value_t = 3)]
+    pub execute_steps: u32,
     #[arg(long, default_value = "target/bench-checkpoints")]
     pub dir: PathBuf,
     #[arg(long)]
@@ -74,7 +81,12 @@ struct Subject {
     pairs_reused: Vec<f64>,
 }
 
-async fn subject(dir: &std::path::Path, config: &str, cache: bool) -> Result<Subject> {
+async fn subject(
+    dir: &std::path::Path,
+    config: &str,
+    cache: bool,
+    execute_steps: u32,
+) -> Result<Subject> {
     use fibvla::engine::{Engine, EngineConfig, OpenSession};
     let ckpt = LoadedCheckpoint::load(dir, &candle_core::Device::Cpu, Kernels::Fast)?;
     let engine = Engine::start(
@@ -89,6 +101,7 @@ async fn subject(dir: &std::path::Path, config: &str, cache: bool) -> Result<Sub
         .open_session(OpenSession {
             instruction: "put the bowl on the plate".into(),
             seed: Some(0),
+            execute_steps: Some(execute_steps),
             ..OpenSession::default()
         })
         .await?;
@@ -162,7 +175,7 @@ pub fn run(args: HistoryArgs) -> Result<()> {
         let history = config_history(name)?;
         let dir = bench_checkpoint(&args.dir, args.preset, &history, name, &CAMERAS)?;
         for cache in [true, false] {
-            subjects.push(rt.block_on(subject(&dir, name, cache))?);
+            subjects.push(rt.block_on(subject(&dir, name, cache, args.execute_steps))?);
         }
     }
     // Interleaved: every subject takes step t before any takes t + 1, so
@@ -179,15 +192,23 @@ pub fn run(args: HistoryArgs) -> Result<()> {
         subjects
             .iter()
             .find(|s| s.config == "pi0" && s.cache == cache)
-            .and_then(|s| median(&s.total))
     };
     let results: Vec<serde_json::Value> = subjects
         .iter()
         .map(|s| {
             let info = s.engine.info();
             let total = stats(&s.total);
-            let ratio = match (median(&s.total), pi0(s.cache)) {
+            let base = pi0(s.cache);
+            let ratio = match (median(&s.total), base.and_then(|p| median(&p.total))) {
                 (Some(m), Some(p)) if p > 0.0 => json!(m / p),
+                _ => json!(null),
+            };
+            // Same steps for every subject: request i of each is paired.
+            let mean_ratio = match base {
+                Some(p) if !p.total.is_empty() && p.total.len() == s.total.len() => {
+                    let (r, ci) = ratio_ci(&s.total, &p.total);
+                    json!({"ratio": r, "ci95": ci})
+                }
                 _ => json!(null),
             };
             json!({
@@ -196,6 +217,7 @@ pub fn run(args: HistoryArgs) -> Result<()> {
                 "median_ms": total["median_ms"],
                 "p90_ms": total["p90_ms"],
                 "ratio_to_pi0": ratio,
+                "mean_ratio_to_pi0": mean_ratio,
                 "stages": {
                     "preprocess": stats(&s.preprocess),
                     "vision": stats(&s.vision),

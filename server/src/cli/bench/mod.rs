@@ -81,6 +81,33 @@ pub fn mean(xs: &[f64]) -> f64 {
     xs.iter().sum::<f64>() / xs.len().max(1) as f64
 }
 
+/// The mean of `a` over the mean of `b` (paired samples) and its 95 %
+/// bootstrap interval (2000 resamples of the pairs, a fixed seed).
+pub fn ratio_ci(a: &[f64], b: &[f64]) -> (f64, [f64; 2]) {
+    let ratio = |idx: &mut dyn Iterator<Item = usize>| {
+        let (mut sa, mut sb) = (0.0, 0.0);
+        for i in idx {
+            sa += a[i];
+            sb += b[i];
+        }
+        sa / sb
+    };
+    let n = a.len().min(b.len());
+    let point = ratio(&mut (0..n));
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % n.max(1) as u64) as usize
+    };
+    let mut draws: Vec<f64> = (0..2000)
+        .map(|_| ratio(&mut (0..n).map(|_| next())))
+        .collect();
+    draws.sort_by(f64::total_cmp);
+    (point, [draws[50], draws[1949]])
+}
+
 /// Threads and build, recorded with every result.
 pub fn environment() -> serde_json::Value {
     json!({

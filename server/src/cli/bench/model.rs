@@ -1,7 +1,7 @@
 //! `fibvla bench model`: one inference per stage on a checkpoint
 //! (generated from a preset or given), the model alone.
 
-use super::{bench_checkpoint_for, environment, print, stats, CAMERAS};
+use super::{bench_checkpoint_for, environment, print, ratio_ci, stats, CAMERAS};
 use anyhow::Result;
 use clap::Args;
 use fibvla::imaging::PlanarImage;
@@ -58,33 +58,6 @@ fn synthetic_leftover(ckpt: &LoadedCheckpoint, delay: usize) -> Leftover {
         inference_delay: delay.min(steps),
         params: RtcParams::default(),
     }
-}
-
-/// The mean of `a` over the mean of `b` (paired samples) and its 95 %
-/// bootstrap interval (2000 resamples of the pairs, a fixed seed).
-fn ratio_ci(a: &[f64], b: &[f64]) -> (f64, [f64; 2]) {
-    let ratio = |idx: &mut dyn Iterator<Item = usize>| {
-        let (mut sa, mut sb) = (0.0, 0.0);
-        for i in idx {
-            sa += a[i];
-            sb += b[i];
-        }
-        sa / sb
-    };
-    let n = a.len().min(b.len());
-    let point = ratio(&mut (0..n));
-    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state % n.max(1) as u64) as usize
-    };
-    let mut draws: Vec<f64> = (0..2000)
-        .map(|_| ratio(&mut (0..n).map(|_| next())))
-        .collect();
-    draws.sort_by(f64::total_cmp);
-    (point, [draws[50], draws[1949]])
 }
 
 /// A request with every slot filled with a random-ish image.
