@@ -174,3 +174,18 @@ dispatch!(
     scaled_softmax_row_plain,
     (src: &[f32], scale: f32, mask: &[f32], dst: &mut [f32])
 );
+
+/// The instruction set the loops above run with on this CPU.
+pub fn isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "avx2+fma";
+        }
+    }
+    "baseline"
+}

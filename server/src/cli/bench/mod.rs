@@ -1,5 +1,6 @@
 //! `fibvla bench`: measurements, never assertions. One module per bench:
-//! `model` (the model alone), `history` (the history machinery through the
+//! `model` (the model alone), `kernels` (the fused element-wise kernels),
+//! `history` (the history machinery through the
 //! engine), `serve` (transport round trips against a server in this
 //! process), `memory` (resident memory and bytes held per session). This
 //! module holds what they share: sample statistics, generated checkpoints
@@ -7,6 +8,7 @@
 
 mod clients;
 mod history;
+mod kernels;
 mod memory;
 mod model;
 mod serve;
@@ -23,6 +25,9 @@ use std::path::{Path, PathBuf};
 pub enum BenchCommand {
     /// Per-stage latency of the model alone (vision, prefix, denoise).
     Model(model::ModelArgs),
+    /// The fused element-wise kernels against candle's, and the CPU's
+    /// gemm ceiling.
+    Kernels(kernels::KernelsArgs),
     /// The history machinery through the engine: per-request preprocessing
     /// work and time for each sampling scheme, caches on and off.
     History(history::HistoryArgs),
@@ -42,6 +47,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Model(a) => model::run(a),
         BenchCommand::History(a) => history::run(a),
+        BenchCommand::Kernels(a) => kernels::run(a),
         BenchCommand::Serve(a) => serve::run(a),
         BenchCommand::Memory(a) => memory::run(a),
         BenchCommand::Train(a) => train::run(a),

@@ -1,0 +1,93 @@
+//! `fibvla bench kernels`: the element-wise kernels against candle's on the
+//! shapes of a `small` model call, and a large matmul for the CPU's gemm
+//! ceiling (what the model's matmuls can at best reach here).
+
+use super::{environment, print, ratio_ci};
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use clap::Args;
+use fibvla::model::fused::{self, Gate};
+use serde_json::json;
+use std::time::Instant;
+
+#[derive(Debug, Args)]
+pub struct KernelsArgs {
+    /// Timed calls per kernel and implementation (interleaved).
+    #[arg(long, default_value_t = 200)]
+    pub iters: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn timed(f: &mut dyn FnMut() -> candle_core::Result<Tensor>) -> Result<f64> {
+    let start = Instant::now();
+    std::hint::black_box(f()?);
+    Ok(start.elapsed().as_secs_f64() * 1e3)
+}
+
+fn random(shape: &[usize], scale: f64) -> Result<Tensor> {
+    Ok((Tensor::randn(0f32, 1.0, shape, &Device::Cpu)? * scale)?)
+}
+
+pub fn run(args: KernelsArgs) -> Result<()> {
+    // `small`'s prefix: 560 tokens, Gemma MLP 2048 wide, 8 heads of 560 keys.
+    let gate = random(&[1, 560, 2048], 2.0)?;
+    let up = random(&[1, 560, 2048], 1.0)?;
+    let scores = random(&[1, 1, 8 * 560, 560], 8.0)?;
+    let scale = 1.0 / 16.0;
+    type Kernel<'a> = Box<dyn FnMut() -> candle_core::Result<Tensor> + 'a>;
+    let cases: Vec<(&str, Kernel, Kernel)> = vec![
+        (
+            "gelu_tanh [1, 560, 2048]",
+            Box::new(|| fused::gelu_tanh(&gate)),
+            Box::new(|| gate.gelu()),
+        ),
+        (
+            "gelu_tanh(gate) * up [1, 560, 2048]",
+            Box::new(|| fused::gated(&gate, &up, Gate::GeluTanh)),
+            Box::new(|| gate.gelu()? * &up),
+        ),
+        (
+            "softmax(scale * scores) [1, 1, 4480, 560]",
+            Box::new(|| fused::scaled_softmax(&scores, (1, 8, 560), scale as f32, None)),
+            Box::new(|| candle_nn::ops::softmax_last_dim(&(&scores * scale)?)),
+        ),
+    ];
+    let mut results = Vec::new();
+    for (name, mut ours, mut theirs) in cases {
+        ours()?;
+        theirs()?;
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for _ in 0..args.iters {
+            a.push(timed(&mut ours)?);
+            b.push(timed(&mut theirs)?);
+        }
+        let (ratio, ci) = ratio_ci(&a, &b);
+        results.push(json!({
+            "kernel": name,
+            "fused_mean_ms": super::mean(&a),
+            "candle_mean_ms": super::mean(&b),
+            "fused_over_candle": ratio,
+            "ci95": ci,
+        }));
+    }
+    // The gemm ceiling: one 2048³ f32 matmul, 2·2048³ flops.
+    let (x, y) = (random(&[2048, 2048], 1.0)?, random(&[2048, 2048], 1.0)?);
+    x.matmul(&y)?;
+    let reps = 5;
+    let mut ms = Vec::new();
+    for _ in 0..reps {
+        ms.push(timed(&mut || x.matmul(&y))?);
+    }
+    let best = ms.iter().copied().fold(f64::INFINITY, f64::min);
+    let gflops = 2.0 * 2048f64.powi(3) / (best * 1e-3) / 1e9;
+    let out = json!({
+        "environment": environment(),
+        "isa": fibvla_kernels::isa(),
+        "threads": candle_core::utils::get_num_threads(),
+        "kernels": results,
+        "matmul_2048_best_ms": best,
+        "matmul_2048_gflops": gflops,
+    });
+    print(&out, args.json)
+}
