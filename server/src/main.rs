@@ -37,10 +37,21 @@ enum Command {
 /// `RAYON_NUM_THREADS` that means parsing /proc/cpuinfo each time (a third
 /// of a tiny model's inference time). Resolve it once, before any thread
 /// exists.
+///
+/// candle also runs element-wise ops on a second pool of its own, whose
+/// workers spin at a barrier between ops and so compete with rayon's (the
+/// matmuls, our fused kernels) for the same cores. Measured on 2 cores:
+/// `bench model --preset small` vision 100 vs 140 ms with that pool at one
+/// thread, a training step 0.10 vs 0.57 s (training splits each batch over
+/// its own threads). So it stays at one thread unless the user sets
+/// `CANDLE_NUM_THREADS`.
 fn pin_thread_count() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let n = candle_core::utils::get_num_threads().max(1);
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
 }
 

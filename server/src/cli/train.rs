@@ -126,17 +126,6 @@ fn parse_oversample(s: &str) -> Result<Oversample, String> {
     })
 }
 
-/// Training parallelises over the rows of a batch (`--threads`); candle's
-/// own pool must then stay out of the way: on this model's small tensors
-/// its workers spend most of a step spinning at barriers (measured: 0.57 s
-/// vs 0.10 s per step of batch 32 on 2 cores). Called before the first
-/// candle op, unless the user chose a pool size.
-pub fn kernels_single_threaded() {
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
-}
-
 /// Set once SIGINT or SIGTERM arrives: the run then stops after the step
 /// under way and saves its state, so a stopped run loses no step to
 /// `--resume` (a kill between checkpoints would lose up to K of them).
@@ -167,7 +156,6 @@ fn stop_on_signal() -> Arc<AtomicBool> {
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
-    kernels_single_threaded();
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let quiet = a.quiet;
     let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());

@@ -44,7 +44,6 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
-    super::super::train::kernels_single_threaded();
     let history = super::super::model_tools::history_from_arg(&a.history)?;
     let warm = 3;
     let mut per_config: Vec<Vec<f64>> = vec![Vec::new(); a.threads.len()];
