@@ -34,13 +34,16 @@ pub(crate) fn engine(dir: &std::path::Path, cache: bool) -> Engine {
 }
 
 /// A 40×30 scene (non-square: resize-with-pad runs) with a square that
-/// moves every few steps, as raw RGB.
+/// moves every few steps, as raw RGB; camera 0's is 80×60, so its raw frame
+/// is larger than the tiny model's luma and the luma stands in for it, while
+/// camera 1's stays raw.
 pub(crate) fn scene(step: u64, camera: usize) -> ImageInput {
-    let (w, h) = (40u32, 30u32);
+    let scale = if camera == 0 { 2 } else { 1 };
+    let (w, h) = (40 * scale, 30 * scale);
     let mut px = vec![30u8; (w * h * 3) as usize];
-    let pos = ((step / 3) % 30) as u32 + camera as u32 * 2;
-    for y in 8..16 {
-        for x in pos..(pos + 8).min(w) {
+    let pos = (((step / 3) % 30) as u32 + camera as u32 * 2) * scale;
+    for y in 8 * scale..16 * scale {
+        for x in pos..(pos + 8 * scale).min(w) {
             let i = ((y * w + x) * 3) as usize;
             px[i] = 220;
             px[i + 1] = 180;

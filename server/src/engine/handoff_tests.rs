@@ -131,9 +131,33 @@ async fn a_bad_import_is_refused_naming_the_part_and_leaves_nothing() {
         "states[0]"
     );
     let mut snap = good.clone();
-    snap.frames[0].1.camera = "elbow".into();
+    match &mut snap.frames[0].1 {
+        StoredFrame::Raw(img) => img.camera = "elbow".into(),
+        StoredFrame::Prepared { camera, .. } => *camera = "elbow".into(),
+    }
     let e = b.import_session(snap, &a.info().model).unwrap_err();
     assert_eq!(field(e), "frames[0].camera");
+    // Camera 0's frames are larger than the model's luma: they travel as
+    // luma, the newest with its pixels.
+    let prepared = |snap: &SessionSnapshot| {
+        snap.frames
+            .iter()
+            .rposition(|(_, f)| matches!(f, StoredFrame::Prepared { .. }))
+            .unwrap()
+    };
+    let mut snap = good.clone();
+    let newest = prepared(&snap);
+    if let StoredFrame::Prepared { luma, .. } = &mut snap.frames[newest].1 {
+        luma.pop();
+    }
+    let e = b.import_session(snap, &a.info().model).unwrap_err();
+    assert_eq!(field(e), format!("frames[{newest}].prepared"));
+    let mut snap = good.clone();
+    if let StoredFrame::Prepared { pixels, .. } = &mut snap.frames[newest].1 {
+        *pixels = None;
+    }
+    let e = b.import_session(snap, &a.info().model).unwrap_err();
+    assert_eq!(field(e), "frames");
     let mut snap = good.clone();
     snap.frames.swap(0, 1);
     assert!(matches!(

@@ -29,7 +29,7 @@ mod smolvla_tests;
 pub use error::{EngineError, ErrorCode};
 pub use handoff::{Leaving, MovedTo};
 pub use metrics::{Metrics, Transport};
-pub use session::{ScheduleState, SessionSnapshot};
+pub use session::{luma_bytes, ScheduleState, SessionSnapshot, StoredFrame};
 pub use types::*;
 
 use crate::config::ConfigError;

@@ -170,9 +170,25 @@ pub fn session_state(snap: SessionSnapshot, model: &str) -> pb::SessionState {
         frames: snap
             .frames
             .into_iter()
-            .map(|(step, img)| pb::StoredFrame {
-                step,
-                image: Some(image(img)),
+            .map(|(step, frame)| match frame {
+                engine::StoredFrame::Raw(img) => pb::StoredFrame {
+                    step,
+                    image: Some(image(img)),
+                    prepared: None,
+                },
+                engine::StoredFrame::Prepared {
+                    camera,
+                    luma,
+                    pixels,
+                } => pb::StoredFrame {
+                    step,
+                    image: None,
+                    prepared: Some(pb::PreparedFrame {
+                        camera,
+                        luma,
+                        pixels: pixels.unwrap_or_default(),
+                    }),
+                },
             })
             .collect(),
         last_chunk: snap.last_chunk.map(|c| pb::SentChunk {
@@ -214,10 +230,27 @@ pub fn session_snapshot(s: pb::SessionState) -> Result<(SessionSnapshot, String)
         .enumerate()
         .map(|(i, f)| {
             let field = format!("frames[{i}]");
-            let img = f
-                .image
-                .ok_or_else(|| EngineError::invalid(format!("{field}.image"), "missing"))?;
-            Ok((f.step, image_input(img, &field)?))
+            let frame = match (f.image, f.prepared) {
+                (Some(img), None) => engine::StoredFrame::Raw(image_input(img, &field)?),
+                (None, Some(p)) => engine::StoredFrame::Prepared {
+                    camera: p.camera,
+                    luma: p.luma,
+                    pixels: (!p.pixels.is_empty()).then_some(p.pixels),
+                },
+                (Some(_), Some(_)) => {
+                    return Err(EngineError::invalid(
+                        field,
+                        "both an image and a prepared frame: one of them",
+                    ))
+                }
+                (None, None) => {
+                    return Err(EngineError::invalid(
+                        format!("{field}.image"),
+                        "missing (and no prepared frame)",
+                    ))
+                }
+            };
+            Ok((f.step, frame))
         })
         .collect::<Result<_, EngineError>>()?;
     let counters = s.counters.unwrap_or_default();

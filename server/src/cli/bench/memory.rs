@@ -12,7 +12,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use bytes::Bytes;
 use clap::{Args, ValueEnum};
 use fibvla::config::ServerConfig;
-use fibvla::engine::{ChunkWhen, Engine, ImageInput, Observation, OpenSession};
+use fibvla::engine::{luma_bytes, ChunkWhen, Engine, ImageInput, Observation, OpenSession};
 use fibvla::imaging::ImageFormat;
 use fibvla::model::make::Preset;
 use fibvla::serve::RunningServer;
@@ -54,42 +54,54 @@ pub struct MemoryArgs {
 }
 
 /// What the retention rule keeps of one camera after a frame at every step
-/// `episode_start..=last`, caches on: raw frames inside the history window,
-/// prepared (luma) frames some later aligned request samples, pixels of
-/// the current frame only, and the motion masks between kept frames that
-/// earlier aligned requests computed. Frame stacking (which keeps pixels
-/// until tokens exist) is not modelled.
+/// `episode_start..=last`, caches on: the frames inside the history window,
+/// raw unless `stands_in` says the prepared luma replaces the raw frame
+/// (then the luma stays while the window holds the frame); prepared (luma)
+/// frames some later aligned request samples; pixels of the current frame
+/// only; and the motion masks between those that earlier aligned requests
+/// computed. Frame stacking (which keeps pixels until tokens exist) is not
+/// modelled.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Retained {
+    pub window: Vec<u64>,
     pub raw: Vec<u64>,
     pub prepared: Vec<u64>,
     pub pixels: Vec<u64>,
     pub pairs: Vec<(u64, u64)>,
 }
 
-pub fn predict_retained(schedule: &Schedule, last: u64, motion_masks: bool) -> Retained {
+pub fn predict_retained(
+    schedule: &Schedule,
+    last: u64,
+    motion_masks: bool,
+    stands_in: impl Fn(u64) -> bool,
+) -> Retained {
     let start = schedule.episode_start();
     let hold = |s: u64| (s < last).then_some(s + 1);
     // After step `last` the next chunk is due at the first aligned step after it.
     let next_due = schedule.next_aligned(last + 1);
-    let raw: Vec<u64> = (start..=last)
+    let window: Vec<u64> = (start..=last)
         .filter(|&s| schedule.in_window(hold(s), last + 1))
         .collect();
-    let decoded = |s: u64| schedule.is_aligned(s) || schedule.last_needed(s, Some(s + 1)).is_some();
-    let prepared: Vec<u64> = raw
-        .iter()
-        .copied()
-        .filter(|&s| decoded(s))
-        .filter(|&s| {
-            schedule
+    let decoded = |s: u64| {
+        stands_in(s) || schedule.is_aligned(s) || schedule.last_needed(s, Some(s + 1)).is_some()
+    };
+    let needed = |s: u64| {
+        decoded(s)
+            && schedule
                 .last_needed(s, hold(s))
                 .is_some_and(|l| l >= next_due)
-        })
+    };
+    let raw = window.iter().copied().filter(|&s| !stands_in(s)).collect();
+    let prepared: Vec<u64> = window
+        .iter()
+        .copied()
+        .filter(|&s| stands_in(s) || needed(s))
         .collect();
     let pixels = prepared.iter().copied().filter(|&s| s == last).collect();
     let mut pairs = BTreeSet::new();
     if motion_masks {
-        let kept: BTreeSet<u64> = prepared.iter().copied().collect();
+        let kept: BTreeSet<u64> = window.iter().copied().filter(|&s| needed(s)).collect();
         let ks = schedule.set().with_zero();
         let mut t = schedule.origin();
         while t <= last {
@@ -103,6 +115,7 @@ pub fn predict_retained(schedule: &Schedule, last: u64, motion_masks: bool) -> R
         }
     }
     Retained {
+        window,
         raw,
         prepared,
         pixels,
@@ -303,19 +316,27 @@ fn measure(args: &MemoryArgs, ckpt: &std::path::Path, n: usize) -> Result<serde_
     let schedule = Schedule::new(set, l, 0);
     let image_size = info.image_width as usize;
     let prediction = (info.fusion != "stack").then(|| {
-        let r = predict_retained(&schedule, last, !matches!(info.fusion.as_str(), "none"));
-        let bytes: usize = (0..CAMERAS.len())
-            .map(|cam| retained_bytes(&r, |s| frames[s as usize][cam].len(), image_size))
-            .sum();
+        let per_camera: Vec<(Retained, usize)> = (0..CAMERAS.len())
+            .map(|cam| {
+                let raw_len = |s: u64| frames[s as usize][cam].len();
+                let stands_in = |s: u64| luma_bytes(image_size) < raw_len(s);
+                let masks = !matches!(info.fusion.as_str(), "none");
+                let r = predict_retained(&schedule, last, masks, stands_in);
+                let bytes = retained_bytes(&r, raw_len, image_size);
+                (r, bytes)
+            })
+            .collect();
+        let (r, _) = &per_camera[0];
         json!({
-            "bytes": bytes,
+            "bytes": per_camera.iter().map(|(_, b)| b).sum::<usize>(),
             "per_camera": {
+                "window_frames": r.window.len(),
                 "raw_frames": r.raw.len(),
                 "prepared_frames": r.prepared.len(),
                 "pixel_frames": r.pixels.len(),
                 "motion_masks": r.pairs.len(),
             },
-            "frames": r.raw.len() * CAMERAS.len(),
+            "frames": per_camera.iter().map(|(r, _)| r.window.len()).sum::<usize>(),
         })
     });
     // The last hindsight image per camera (3 f32 planes) stays with the
@@ -373,12 +394,13 @@ mod tests {
     /// requests computed only (10, 9) joins two kept frames.
     #[test]
     fn dense_every_step() {
-        let r = predict_retained(&schedule(&[1, 2], 1), 10, true);
+        let r = predict_retained(&schedule(&[1, 2], 1), 10, true, |_| false);
+        assert_eq!(r.window, vec![9, 10]);
         assert_eq!(r.raw, vec![9, 10]);
         assert_eq!(r.prepared, vec![9, 10]);
         assert_eq!(r.pixels, vec![10]);
         assert_eq!(r.pairs, vec![(10, 9)]);
-        let no_masks = predict_retained(&schedule(&[1, 2], 1), 10, false);
+        let no_masks = predict_retained(&schedule(&[1, 2], 1), 10, false, |_| false);
         assert!(no_masks.pairs.is_empty());
     }
 
@@ -388,7 +410,7 @@ mod tests {
     /// request at 6 computed (6, 5) and (5, 3); only the first survives.
     #[test]
     fn sparse_offsets_every_other_step() {
-        let r = predict_retained(&schedule(&[1, 3], 2), 6, true);
+        let r = predict_retained(&schedule(&[1, 3], 2), 6, true, |_| false);
         assert_eq!(r.raw, vec![4, 5, 6]);
         assert_eq!(r.prepared, vec![5, 6]);
         assert_eq!(r.pixels, vec![6]);
@@ -399,6 +421,24 @@ mod tests {
         assert_eq!(
             retained_bytes(&r, |_| 100, 32),
             300 + 2 * px * 4 + px * 12 + px
+        );
+    }
+
+    /// The same with raw frames larger than the luma: every window frame
+    /// is kept as luma instead (4 too, for off-schedule requests), the
+    /// masks are still only those between frames aligned requests read.
+    #[test]
+    fn luma_stands_in_for_large_raw_frames() {
+        let r = predict_retained(&schedule(&[1, 3], 2), 6, true, |_| true);
+        assert_eq!(r.window, vec![4, 5, 6]);
+        assert!(r.raw.is_empty());
+        assert_eq!(r.prepared, vec![4, 5, 6]);
+        assert_eq!(r.pixels, vec![6]);
+        assert_eq!(r.pairs, vec![(6, 5)]);
+        let px = 32 * 32;
+        assert_eq!(
+            retained_bytes(&r, |_| 10_000, 32),
+            3 * px * 4 + px * 12 + px
         );
     }
 

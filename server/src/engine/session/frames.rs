@@ -1,6 +1,7 @@
-//! The session's frame stores: raw frames as received, decoded on demand,
-//! with per-frame (pixels, luma, stacked tokens) and per-pair (motion mask)
-//! caches, and the eviction that keeps only what a later request samples.
+//! The session's frame stores: frames as received or, where it is smaller
+//! and all a later request reads, as prepared luma; per-frame (pixels, luma,
+//! stacked tokens) and per-pair (motion mask) caches; and the eviction that
+//! keeps only what a later request samples.
 
 use super::{Session, SessionContext};
 use crate::engine::error::EngineError;
@@ -48,11 +49,16 @@ impl RawFrame {
     /// A store entry of this frame with nothing cached yet.
     pub(super) fn into_entry(self) -> FrameEntry {
         FrameEntry {
-            raw: self,
+            raw: Some(self),
             prepared: None,
             tokens: None,
             used: false,
         }
+    }
+
+    /// Bytes as received.
+    pub(super) fn len(&self) -> usize {
+        self.data.len()
     }
 }
 
@@ -66,12 +72,64 @@ pub(super) struct PreparedFrame {
 }
 
 pub(super) struct FrameEntry {
-    pub(super) raw: RawFrame,
-    prepared: Option<PreparedFrame>,
+    // Invariant: `raw` or `prepared` is always present.
+    /// As received; `None` once the prepared luma stands in for it
+    /// ([`luma_stands_in`]).
+    pub(super) raw: Option<RawFrame>,
+    pub(super) prepared: Option<PreparedFrame>,
     /// Image tokens (frame stacking), computed on the model thread.
     pub(super) tokens: Option<Tensor>,
     /// Sampled by some request of this episode already.
     used: bool,
+}
+
+impl FrameEntry {
+    /// An entry of a frame known only prepared (a handoff): its luma at
+    /// model size `size` and, for a camera's newest frame, its RGB planes.
+    pub(super) fn from_prepared(
+        luma: Vec<f32>,
+        pixels: Option<Vec<f32>>,
+        size: usize,
+    ) -> Result<Self, String> {
+        let px = size * size;
+        if luma.len() != px {
+            return Err(format!(
+                "{} luma values, the model's {size}×{size} input has {px}",
+                luma.len()
+            ));
+        }
+        if let Some(p) = &pixels {
+            if p.len() != 3 * px {
+                return Err(format!(
+                    "{} pixel values, the model's {size}×{size} RGB input has {}",
+                    p.len(),
+                    3 * px
+                ));
+            }
+        }
+        let pixels = pixels.map(|data| {
+            Arc::new(PlanarImage {
+                channels: 3,
+                height: size,
+                width: size,
+                data,
+            })
+        });
+        Ok(Self {
+            raw: None,
+            prepared: Some(PreparedFrame {
+                pixels,
+                luma: Arc::new(luma),
+            }),
+            tokens: None,
+            used: false,
+        })
+    }
+
+    /// Whether the frame can still be some request's current frame.
+    pub(super) fn has_pixels(&self) -> bool {
+        self.raw.is_some() || self.prepared.as_ref().is_some_and(|p| p.pixels.is_some())
+    }
 }
 
 #[derive(Default)]
@@ -88,6 +146,20 @@ pub struct Held {
     pub frames: usize,
     /// Raw, prepared and token bytes of those frames, plus motion masks.
     pub bytes: usize,
+}
+
+/// Whether a frame of `raw_len` bytes is kept as its prepared luma instead:
+/// when caching, when history frames are read only as luma (stacking reads
+/// their pixels again), and when the luma is the smaller. The frame is then
+/// prepared at ingest and its raw bytes dropped; the luma stays as long as
+/// the window holds the frame, for off-schedule requests too.
+pub(super) fn luma_stands_in(raw_len: usize, ctx: &SessionContext) -> bool {
+    ctx.cache && ctx.fusion != Fusion::Stack && luma_bytes(ctx.image_size) < raw_len
+}
+
+/// Bytes of one frame's luma at model size `size` (f32 per pixel).
+pub fn luma_bytes(size: usize) -> usize {
+    size * size * std::mem::size_of::<f32>()
 }
 
 fn prepare_frame(
@@ -119,7 +191,8 @@ pub(super) fn entries(
             continue;
         };
         let raw = RawFrame::from_input(obs.images[i].clone());
-        let prepared = if decode_now {
+        let stands_in = luma_stands_in(raw.len(), ctx);
+        let prepared = if decode_now || stands_in {
             Some(
                 prepare_frame(&raw, ctx.image_size, ctx.padding).map_err(|e| {
                     EngineError::invalid(
@@ -133,6 +206,9 @@ pub(super) fn entries(
         };
         let mut entry = raw.into_entry();
         entry.prepared = prepared;
+        if stands_in {
+            entry.raw = None;
+        }
         entries.push(Some(entry));
     }
     Ok(entries)
@@ -153,7 +229,8 @@ impl Session {
         })?;
         let first_use = !entry.used;
         entry.used = true;
-        if ctx.cache {
+        // Without its raw bytes the prepared frame is all there is.
+        if ctx.cache || entry.raw.is_none() {
             if let Some(p) = &entry.prepared {
                 // History frames need only luma; stacked frames need pixels
                 // until their tokens are cached.
@@ -162,7 +239,12 @@ impl Session {
                 }
             }
         }
-        let p = prepare_frame(&entry.raw, ctx.image_size, ctx.padding).map_err(|e| {
+        let raw = entry.raw.as_ref().ok_or_else(|| {
+            EngineError::Internal(format!(
+                "frame at step {step} of camera {cam_name} has neither raw bytes nor pixels"
+            ))
+        })?;
+        let p = prepare_frame(raw, ctx.image_size, ctx.padding).map_err(|e| {
             EngineError::invalid(
                 format!("images (camera {cam_name:?}, step {step})"),
                 e.to_string(),
@@ -206,10 +288,11 @@ impl Session {
         m
     }
 
-    /// Drops what no future request can use: raw frames outside the
-    /// history window, prepared data no later aligned request samples
-    /// ([`crate::temporal::Schedule::last_needed`]), pixels of frames that
-    /// are nobody's current frame, and motion masks of dropped frames.
+    /// Drops what no future request can use: frames outside the history
+    /// window, prepared data no later aligned request samples
+    /// ([`crate::temporal::Schedule::last_needed`]) unless it stands in for
+    /// the raw frame, pixels of frames that are nobody's current frame, and
+    /// motion masks no later aligned request reads.
     pub(super) fn evict(&mut self, now: u64, ctx: &SessionContext) {
         let Some(schedule) = self.schedule.clone() else {
             return;
@@ -219,26 +302,26 @@ impl Session {
         for cam in &mut self.cams {
             cam.frames
                 .evict_front(|_, hold, _| schedule.in_window(hold, now + 1));
+            let mut kept: Vec<u64> = Vec::new();
             cam.frames.for_each_mut(|step, hold, e| {
                 let needed = schedule
                     .last_needed(step, hold)
                     .is_some_and(|last| last >= next_due);
                 if !needed {
-                    e.prepared = None;
                     e.tokens = None;
-                } else if let Some(p) = &mut e.prepared {
-                    let tokens_ready = e.tokens.is_some();
-                    if hold.is_some() && (!stack || tokens_ready) {
+                    if e.raw.is_some() {
+                        e.prepared = None;
+                    }
+                }
+                if let Some(p) = &mut e.prepared {
+                    if hold.is_some() && (!stack || e.tokens.is_some()) {
                         p.pixels = None;
+                    }
+                    if needed {
+                        kept.push(step);
                     }
                 }
             });
-            let mut kept: Vec<u64> = Vec::new();
-            for (step, e) in cam.frames.iter() {
-                if e.prepared.is_some() {
-                    kept.push(step);
-                }
-            }
             cam.pairs
                 .retain(|(a, b), _| kept.binary_search(a).is_ok() && kept.binary_search(b).is_ok());
         }
@@ -270,7 +353,7 @@ impl Session {
         for cam in &self.cams {
             for (_, e) in cam.frames.iter() {
                 held.frames += 1;
-                held.bytes += e.raw.data.len();
+                held.bytes += e.raw.as_ref().map_or(0, RawFrame::len);
                 if let Some(p) = &e.prepared {
                     held.bytes +=
                         p.luma.len() * 4 + p.pixels.as_ref().map_or(0, |px| px.data.len() * 4);

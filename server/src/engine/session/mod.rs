@@ -21,9 +21,9 @@ mod write_back;
 #[cfg(test)]
 mod tests;
 
-pub use frames::Held;
+pub use frames::{luma_bytes, Held};
 pub use request::{PreparedRequest, TokenSlot};
-pub use snapshot::{ScheduleState, SessionSnapshot};
+pub use snapshot::{ScheduleState, SessionSnapshot, StoredFrame};
 pub use write_back::{FrameTokens, WriteBack};
 
 use super::error::EngineError;

@@ -1,13 +1,14 @@
 //! A session taken out of one replica and put into another (handoff): what
 //! its later requests read, and nothing they can recompute.
 //!
-//! Raw frames and states are kept exactly as the retention rule left them;
-//! decoded frames, motion masks and image tokens stay behind, because a
-//! session that recomputes them gives bit-identical requests (the cache
-//! tests). The noise of a request derives from the seed and the step, so
-//! the seed is all the sampler needs.
+//! Frames and states are kept exactly as the retention rule left them: a
+//! frame as received, or its prepared luma (and the newest frame's pixels)
+//! where that stands in for it. Other decoded frames, motion masks and
+//! image tokens stay behind, because a session that recomputes them gives
+//! bit-identical requests (the cache tests). The noise of a request derives
+//! from the seed and the step, so the seed is all the sampler needs.
 
-use super::frames::{CameraHistory, RawFrame};
+use super::frames::{CameraHistory, FrameEntry, RawFrame};
 use super::validate::{step_error, tokenize};
 use super::{Session, SessionContext, SessionStats};
 use crate::engine::error::EngineError;
@@ -26,6 +27,44 @@ pub struct ScheduleState {
     pub next_due: u64,
 }
 
+/// One stored frame of a session, as the retention rule keeps it.
+#[derive(Debug, Clone)]
+pub enum StoredFrame {
+    /// As its client sent it.
+    Raw(ImageInput),
+    /// At the model's input size, standing in for the raw frame: its luma
+    /// and, for a camera's newest frame, its RGB planes.
+    Prepared {
+        /// The camera that sent it.
+        camera: String,
+        /// Luma, row-major, `image_size²` values.
+        luma: Vec<f32>,
+        /// R, G and B planes (`3 · image_size²` values), for a camera's
+        /// newest frame only.
+        pixels: Option<Vec<f32>>,
+    },
+}
+
+impl StoredFrame {
+    /// The camera that sent it.
+    pub fn camera(&self) -> &str {
+        match self {
+            Self::Raw(img) => &img.camera,
+            Self::Prepared { camera, .. } => camera,
+        }
+    }
+
+    /// Bytes of frame data it carries.
+    pub fn payload_bytes(&self) -> usize {
+        match self {
+            Self::Raw(img) => img.data.len(),
+            Self::Prepared { luma, pixels, .. } => {
+                (luma.len() + pixels.as_ref().map_or(0, Vec::len)) * std::mem::size_of::<f32>()
+            }
+        }
+    }
+}
+
 /// A session's state, independent of any replica.
 #[derive(Debug, Clone)]
 pub struct SessionSnapshot {
@@ -40,8 +79,8 @@ pub struct SessionSnapshot {
     pub schedule: Option<ScheduleState>,
     /// The states kept, ascending by step.
     pub states: Vec<(u64, Vec<f32>)>,
-    /// The raw frames kept, per camera ascending by step.
-    pub frames: Vec<(u64, ImageInput)>,
+    /// The frames kept, per camera ascending by step.
+    pub frames: Vec<(u64, StoredFrame)>,
     /// The last chunk sent (real-time chunking's next leftover).
     pub last_chunk: Option<SentChunk>,
     /// Latencies of the recent chunks, ms (real-time chunking's delay).
@@ -55,7 +94,7 @@ pub struct SessionSnapshot {
 impl SessionSnapshot {
     /// The bytes of frame and state data it carries.
     pub fn payload_bytes(&self) -> usize {
-        let frames: usize = self.frames.iter().map(|(_, f)| f.data.len()).sum();
+        let frames: usize = self.frames.iter().map(|(_, f)| f.payload_bytes()).sum();
         let states: usize = self.states.iter().map(|(_, s)| s.len() * 4).sum();
         frames + states
     }
@@ -70,8 +109,19 @@ impl Session {
         open.seed = Some(self.seed);
         let mut frames = Vec::new();
         for (slot, cam) in self.cams.iter().enumerate() {
+            let camera = &ctx.cameras[slot];
             for (step, e) in cam.frames.iter() {
-                frames.push((step, e.raw.as_input(&ctx.cameras[slot])));
+                // Every entry holds its raw bytes or its prepared form.
+                let stored = match (&e.raw, &e.prepared) {
+                    (Some(raw), _) => StoredFrame::Raw(raw.as_input(camera)),
+                    (None, Some(p)) => StoredFrame::Prepared {
+                        camera: camera.clone(),
+                        luma: p.luma.to_vec(),
+                        pixels: p.pixels.as_ref().map(|px| px.data.clone()),
+                    },
+                    (None, None) => continue,
+                };
+                frames.push((step, stored));
             }
         }
         let (last_chunk, latencies_ms) = self
@@ -129,24 +179,45 @@ impl Session {
             }
             s.states.push(step, values).map_err(step_error)?;
         }
-        for (i, (step, img)) in snap.frames.into_iter().enumerate() {
+        for (i, (step, frame)) in snap.frames.into_iter().enumerate() {
             let field = format!("frames[{i}]");
             let slot = ctx
                 .cameras
                 .iter()
-                .position(|c| *c == img.camera)
+                .position(|c| c == frame.camera())
                 .filter(|&slot| s.present[slot])
                 .ok_or_else(|| {
                     EngineError::invalid(
                         format!("{field}.camera"),
-                        format!("{:?} is not one of the session's cameras", img.camera),
+                        format!("{:?} is not one of the session's cameras", frame.camera()),
                     )
                 })?;
-            super::validate::check_header(&img, &field)?;
+            let entry = match frame {
+                StoredFrame::Raw(img) => {
+                    super::validate::check_header(&img, &field)?;
+                    RawFrame::from_input(img).into_entry()
+                }
+                StoredFrame::Prepared { luma, pixels, .. } => {
+                    FrameEntry::from_prepared(luma, pixels, ctx.image_size)
+                        .map_err(|e| EngineError::invalid(format!("{field}.prepared"), e))?
+                }
+            };
             let cam: &mut CameraHistory = &mut s.cams[slot];
-            cam.frames
-                .push(step, RawFrame::from_input(img).into_entry())
-                .map_err(step_error)?;
+            cam.frames.push(step, entry).map_err(step_error)?;
+        }
+        // A camera's newest frame is the current frame of the next request.
+        for (slot, cam) in s.cams.iter().enumerate() {
+            if let Some((step, e)) = cam.frames.iter().last() {
+                if !e.has_pixels() {
+                    return Err(EngineError::invalid(
+                        "frames",
+                        format!(
+                            "the newest frame of camera {:?} (step {step}) has no pixels",
+                            ctx.cameras[slot]
+                        ),
+                    ));
+                }
+            }
         }
         if let Some(chunk) = snap.last_chunk {
             if chunk.action_dim == 0

@@ -1,6 +1,6 @@
-//! The write-back path of stacked-frame tokens, on a session without a
-//! model: tokens a chunk leaves are cached at the next ingest, unless the
-//! episode has ended since.
+//! On a session without a model: the write-back path of stacked-frame
+//! tokens (cached at the next ingest, unless the episode has ended since),
+//! and the form frames are kept in (raw, or luma where that is smaller).
 
 use super::*;
 use crate::engine::types::ImageInput;
@@ -34,15 +34,25 @@ fn context() -> SessionContext {
 }
 
 fn observation(step: u64) -> Observation {
+    observation_of_side(step, 4)
+}
+
+/// Step `step`'s observation with a `side`×`side` raw RGB frame.
+fn observation_of_side(step: u64, side: u32) -> Observation {
+    let len = (side * side * 3) as usize;
     Observation {
         session_id: "s".into(),
         step,
         images: vec![ImageInput {
             camera: "top".into(),
             format: ImageFormat::RawRgb,
-            width: 4,
-            height: 4,
-            data: Bytes::from(vec![step as u8 * 10; 48]),
+            width: side,
+            height: side,
+            data: Bytes::from(
+                (0..len)
+                    .map(|i| (i as u64 * 7 + step * 13) as u8)
+                    .collect::<Vec<_>>(),
+            ),
         }],
         state: vec![0.5, step as f32],
         prompt: None,
@@ -98,4 +108,60 @@ fn tokens_of_an_ended_episode_are_dropped() {
     write_back(&s, &first);
     let next = s.ingest(observation(1), &ctx, true).unwrap().unwrap();
     assert_eq!(token_slots(&next), 0);
+}
+
+/// The 8 px model's luma is 256 bytes: a 4 px frame (48 bytes) is kept raw,
+/// a 16 px one (768 bytes) as luma only, decoded at ingest, with the same
+/// frames held; either way every request, on schedule or not, sees exactly
+/// what a session recomputing from raw frames sees.
+#[test]
+fn frames_larger_than_their_luma_are_kept_as_luma() {
+    for (side, raw_kept) in [(4u32, true), (16, false)] {
+        let mut ctx = context();
+        ctx.fusion = Fusion::Channels;
+        let mut fresh = context();
+        fresh.fusion = Fusion::Channels;
+        fresh.cache = false;
+        let open = OpenSession::default();
+        let mut cached = Session::new("s".into(), &open, &ctx).unwrap();
+        let mut recomputed = Session::new("s".into(), &open, &fresh).unwrap();
+        for step in 0..30 {
+            let force = step % 7 == 3;
+            let a = cached.ingest(observation_of_side(step, side), &ctx, force);
+            let b = recomputed.ingest(observation_of_side(step, side), &fresh, force);
+            let (a, b) = (a.unwrap(), b.unwrap());
+            assert_eq!(a.is_some(), b.is_some(), "step {step}");
+            if let (Some(a), Some(b)) = (a, b) {
+                assert_eq!(slot_bits(&a), slot_bits(&b), "{side} px, step {step}");
+            }
+            let raw: Vec<bool> = cached.cams[0]
+                .frames
+                .iter()
+                .map(|(_, e)| e.raw.is_some())
+                .collect();
+            assert!(raw.iter().all(|&r| r == raw_kept), "{side} px, step {step}");
+        }
+        assert_eq!(cached.held().frames, recomputed.held().frames);
+        if !raw_kept {
+            let luma_only = cached.cams[0]
+                .frames
+                .iter()
+                .all(|(_, e)| e.prepared.is_some());
+            assert!(luma_only, "every frame in the window keeps its luma");
+        }
+    }
+}
+
+/// Every image slot's values (pixels and hindsight planes), as bits.
+fn slot_bits(req: &PreparedRequest) -> Vec<u32> {
+    let mut bits = Vec::new();
+    for slot in &req.row.slots {
+        if let SlotInput::Image { pixels, hindsight } = slot {
+            bits.extend(pixels.data.iter().map(|v| v.to_bits()));
+            if let Some(h) = hindsight {
+                bits.extend(h.data.iter().map(|v| v.to_bits()));
+            }
+        }
+    }
+    bits
 }
