@@ -13,6 +13,7 @@
 #   NOISE=0 PUSH=0.05 HOLD=0.04 OUT=target/sg-ph scripts/shell-game.sh
 #                                                # the next recipe: no DART, pushes and holds
 #   MODEL_ARGS="--image-size 64" ...             # 64 px (~3x the cost per step)
+#   PROFILE=dev ...                              # the (optimised) dev build in target/debug
 #
 # Long runs save their state every CKPT_EVERY steps; running the script
 # again continues each unfinished run (`fibvla train --resume`), and a
@@ -67,8 +68,11 @@ else
   OUT="${OUT:-$root/target/shell-game-$RUNG}"
 fi
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
-bin="$root/target/release"
+# PROFILE=dev uses the development build (optimised like release, see
+# Cargo.toml) and so skips a cold release build where target/debug is warm.
+PROFILE="${PROFILE:-release}"
+cargo build --profile "$PROFILE" --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
+if [ "$PROFILE" = dev ]; then bin="$root/target/debug"; else bin="$root/target/$PROFILE"; fi
 
 if [ ! -f "$DATA/meta.json" ]; then
   "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes "$EPISODES" \

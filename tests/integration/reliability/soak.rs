@@ -162,11 +162,20 @@ async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_
     )
     .await;
 
-    // The rest of the soak, sampling memory.
+    // The rest of the soak, sampling memory (every 10 s into the series
+    // printed at the end).
+    let rss_faults = vm_rss_kib();
+    let mut series = vec![(started.elapsed().as_secs(), rss_faults)];
     while started.elapsed() < Duration::from_secs(secs) {
         tokio::time::sleep(Duration::from_millis(500)).await;
-        rss_max = rss_max.max(vm_rss_kib());
+        let rss = vm_rss_kib();
+        rss_max = rss_max.max(rss);
+        let t = started.elapsed().as_secs();
+        if t >= series.last().map_or(0, |&(s, _)| s) + 10 {
+            series.push((t, rss));
+        }
     }
+    let rss_steady_end = vm_rss_kib();
     flood.abort();
     drop((slow_rx, slow_client));
     c.close(&slow.id)
@@ -185,11 +194,19 @@ async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_
     let elapsed = started.elapsed().as_secs_f64();
     eprintln!(
         "soak: {n} sessions, {elapsed:.0} s, {episodes} episodes, {chunks} chunks, 0 errors; \
-         VmRSS after warm-up {} MiB, max {} MiB, end {} MiB",
+         VmRSS after warm-up {} MiB, with the faults in place {} MiB, before teardown {} MiB, \
+         max {} MiB, end {} MiB",
         rss_warm / 1024,
+        rss_faults / 1024,
+        rss_steady_end / 1024,
         rss_max.max(rss_end) / 1024,
         rss_end / 1024
     );
+    let series: Vec<String> = series
+        .iter()
+        .map(|(t, kib)| format!("{t}s {:.1}", *kib as f64 / 1024.0))
+        .collect();
+    eprintln!("soak: VmRSS (MiB) over time: {}", series.join(", "));
     // Flat after warm-up: a generous bound on growth, not a measurement.
     let growth = rss_end.saturating_sub(rss_warm);
     assert!(
