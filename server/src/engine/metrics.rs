@@ -13,9 +13,9 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
-use std::collections::VecDeque;
-use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+pub use super::recent::{Event, Recent};
 
 /// The `stage` label of `fibvla_stage_duration_seconds`: one per stage
 /// field of [`Timing`].
@@ -210,79 +210,10 @@ fn batch_histogram() -> Histogram {
     Histogram::new([1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0])
 }
 
-/// One completed chunk or transport round trip, for the dashboard.
-#[derive(Debug, Clone)]
-pub enum Event {
-    /// A chunk the model finished.
-    Chunk {
-        /// When it finished.
-        at: Instant,
-        /// Its stage times.
-        timing: Timing,
-        /// What the caches saved for it.
-        cache: CacheReport,
-    },
-    /// A request as a transport answered it.
-    Request {
-        /// When it was answered.
-        at: Instant,
-        /// The transport that served it.
-        transport: Transport,
-        /// Arrival to response in ms; `None` when no chunk was returned.
-        round_trip_ms: Option<f64>,
-        /// Whether it ended without an error.
-        ok: bool,
-    },
-    /// A periodic sample of the gauges.
-    Gauges {
-        /// When it was taken.
-        at: Instant,
-        /// Open sessions.
-        sessions: i64,
-        /// Requests waiting for the model thread.
-        queue_depth: i64,
-    },
-}
-
-impl Event {
-    /// When the event happened.
-    pub fn at(&self) -> Instant {
-        match self {
-            Self::Chunk { at, .. } | Self::Request { at, .. } | Self::Gauges { at, .. } => *at,
-        }
-    }
-}
-
-/// Events of the last `keep` (bounded in count too).
-pub struct Recent {
-    events: Mutex<VecDeque<Event>>,
-    cap: usize,
-    keep: Duration,
-}
-
-impl Recent {
-    fn push(&self, e: Event) {
-        let mut q = self.events.lock().unwrap_or_else(|p| p.into_inner());
-        let now = e.at();
-        while q.len() >= self.cap
-            || q.front()
-                .is_some_and(|f| now.duration_since(f.at()) > self.keep)
-        {
-            q.pop_front();
-        }
-        q.push_back(e);
-    }
-
-    /// A copy of the events held, oldest first.
-    pub fn snapshot(&self) -> Vec<Event> {
-        self.events
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .iter()
-            .cloned()
-            .collect()
-    }
-}
+/// Events the dashboard's window holds at most: every streamed observation
+/// is one, so a busy server fills it in minutes; its memory (48 bytes an
+/// event) is taken at start.
+pub const RECENT_EVENTS: usize = 100_000;
 
 /// The engine's metrics: the Prometheus registry and the handles the engine
 /// and transports update, registered by [`Metrics::new`] under the names
@@ -335,7 +266,8 @@ pub struct Metrics {
     /// `fibvla_openpi_history_offsets`: what an openpi client's frames give the
     /// history, by [`OffsetKind`].
     pub openpi_history: Family<OffsetLabel, Gauge>,
-    /// Recent events for the live dashboard (15 minutes, at most 100 000).
+    /// Recent events for the live dashboard (15 minutes, at most
+    /// [`RECENT_EVENTS`]).
     pub recent: Recent,
     /// When the metrics (and so the engine) were created.
     pub started: Instant,
@@ -380,11 +312,7 @@ impl Metrics {
             last_batch_size: Gauge::default(),
             openpi_steps_per_request: Gauge::default(),
             openpi_history: Family::default(),
-            recent: Recent {
-                events: Mutex::new(VecDeque::new()),
-                cap: 100_000,
-                keep: Duration::from_secs(900),
-            },
+            recent: Recent::new(RECENT_EVENTS, Duration::from_secs(900)),
             started: Instant::now(),
             started_unix_ms: SystemTime::now()
                 .duration_since(UNIX_EPOCH)

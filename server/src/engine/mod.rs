@@ -8,6 +8,7 @@ mod handoff;
 #[cfg(test)]
 mod handoff_tests;
 pub mod metrics;
+mod recent;
 pub mod rtc;
 pub mod session;
 pub mod types;
