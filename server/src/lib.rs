@@ -5,6 +5,7 @@
 //! `engine` (sessions, caches, scheduling, batching) → `transport` and
 //! `http` (thin adapters) → the `fibvla` binary.
 
+pub mod allocator;
 pub mod config;
 pub mod embedded;
 pub mod engine;

@@ -55,32 +55,8 @@ fn pin_thread_count() {
     }
 }
 
-/// glibc serves each allocation above its mmap threshold (128 KiB, rising
-/// to at most 32 MiB as such blocks are freed) with a fresh mapping, and
-/// returns heap tops above 128 KiB to the kernel: every activation of a
-/// model call then costs page faults and zeroing again. A `small` prefix
-/// allocates tensors of 4 to 10 MiB per op. Keeping blocks up to 256 MiB
-/// on the heap and trimming only past 1 GiB of free top lets each request
-/// reuse the last one's memory (resident memory stays at its peak, as a
-/// server's should). A user's own `GLIBC_TUNABLES` wins.
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn keep_freed_memory() {
-    if std::env::var_os("GLIBC_TUNABLES").is_some() {
-        return;
-    }
-    // SAFETY: mallopt only sets allocator parameters; it runs before any
-    // other thread exists, so no allocation races with the change.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
-}
-
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn keep_freed_memory() {}
-
 fn main() -> ExitCode {
-    keep_freed_memory();
+    fibvla::allocator::tune();
     pin_thread_count();
     let cli = Cli::parse();
     let result = match cli.command {

@@ -93,6 +93,9 @@ async fn progress_reaches(progress: &AtomicU64, target: u64, what: &str) {
 async fn reliability_soak_sessions_stream_through_a_vanishing_client_and_a_slow_consumer() {
     let secs = env_u64("FIBVLA_SOAK_SECS", 20);
     let n = env_u64("FIBVLA_SOAK_SESSIONS", 32) as usize;
+    // The allocator as `fibvla serve` sets it (the server runs in this
+    // process, the resident set measured is this process's).
+    fibvla::allocator::tune();
     let server = TestServer::tiny("fibvla").await;
     let stop = Arc::new(AtomicBool::new(false));
     let progress = Arc::new(AtomicU64::new(0));
