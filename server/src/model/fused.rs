@@ -449,14 +449,7 @@ mod tests {
         let t = x.t().unwrap();
         let a = scaled_softmax(&t.contiguous().unwrap(), (1, 1, 4), 1.0, None).unwrap();
         let b = scaled_softmax(&t, (1, 1, 4), 1.0, None).unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::model::parity_tests::max_abs_diff(&a, &b);
         assert!(diff < 1e-6);
         let h = x.to_dtype(DType::F64).unwrap();
         assert_eq!(gelu_tanh(&h).unwrap().dtype(), DType::F64);

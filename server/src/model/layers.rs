@@ -252,14 +252,7 @@ mod tests {
             .unwrap()
             .reshape((2, 3, 8))
             .unwrap();
-        let diff = (grouped - naive)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::model::parity_tests::max_abs_diff(&grouped, &naive);
         assert!(diff < 1e-6, "{diff}");
     }
 }
