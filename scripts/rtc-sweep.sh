@@ -8,6 +8,8 @@
 #
 #   scripts/rtc-sweep.sh
 #   EPISODES=50 LATENCIES="0 200" JOBS=2 scripts/rtc-sweep.sh
+#   CHECKPOINT=models/reach/pi0 ENV=reach OUT=docs/rtc-sweep-reach scripts/rtc-sweep.sh
+#   PROFILE=dev ...        # the (optimised) dev build in target/debug
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -22,8 +24,9 @@ MODES="${MODES:-sync index weighted_average rtc}"
 JOBS="${JOBS:-3}"
 OUT="${OUT:-docs/rtc-sweep-refine}"
 
-cargo build --release --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
-bin="$root/target/release"
+PROFILE="${PROFILE:-release}"
+cargo build --profile "$PROFILE" --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
+if [ "$PROFILE" = dev ]; then bin="$root/target/debug"; else bin="$root/target/$PROFILE"; fi
 mkdir -p "$OUT"
 
 cells=()

@@ -162,6 +162,16 @@ impl KvBuffer {
         })
     }
 
+    /// The same storage with its fill point `n` positions later, so that what
+    /// a first pass wrote there stays for every later pass.
+    pub(crate) fn keeping(&self, n: usize) -> Self {
+        Self {
+            k: self.k.clone(),
+            v: self.v.clone(),
+            prefix: self.prefix + n,
+        }
+    }
+
     /// Writes this step's K/V after the prefix and returns the full tensors.
     pub(crate) fn fill(&self, kv: &LayerKv) -> Result<(Tensor, Tensor)> {
         self.k.slice_set(&kv.k.contiguous()?, 2, self.prefix)?;

@@ -180,19 +180,35 @@ impl ModelSpec {
     }
 }
 
-/// Per-layer K/V of the prefix, of the state tokens (pi0; none for pi0.5),
-/// and the per-row valid prefix lengths.
-type CachedContext = (Vec<LayerKv>, Option<Vec<LayerKv>>, Vec<usize>);
-
 /// What the Euler steps of one request attend to.
 enum StepContext<'a> {
     Gemma {
         expert: &'a Stream,
+        /// Per layer, the prefix K/V with room for the suffix.
         buffers: Vec<KvBuffer>,
+        /// RoPE tables and mask of an action-only step.
         rope: (Tensor, Tensor),
         mask: Option<Tensor>,
+        /// pi0's state tokens, run with the first step's action tokens.
+        states: Option<StateJoin>,
     },
     Smol(&'a smolvla::Streams, smolvla::Context),
+}
+
+/// pi0's state tokens join the first Euler step's pass, as in LeRobot's
+/// joint suffix. They never see the action tokens, so their K/V are the
+/// same at every step: the first step writes them into the buffers, and the
+/// later steps fill only the action positions after them. One pass instead
+/// of a separate small one saves its per-op overhead on every request.
+struct StateJoin {
+    /// `[B, Ns, expert_width]`.
+    tokens: Tensor,
+    /// RoPE tables of the state and action positions.
+    rope: (Tensor, Tensor),
+    /// The joint mask (state rows do not see action keys).
+    mask: Tensor,
+    /// The buffers with their fill point after the state tokens.
+    later: Vec<KvBuffer>,
 }
 
 /// The language model and action expert: PaliGemma's Gemma with the Gemma
@@ -548,6 +564,27 @@ impl Pi0Model {
         key_padding_mask(&valid, &self.device).map(Some)
     }
 
+    /// `[B, 1, ns + h, max + ns + h]` additive mask of a joint suffix pass
+    /// (state tokens, then action tokens): padding keys masked for every
+    /// row, action keys masked for state rows.
+    fn suffix_mask(&self, lens: &[usize], ns: usize, h: usize) -> Result<Tensor> {
+        let max = lens.iter().copied().max().unwrap_or(0);
+        let total = max + ns + h;
+        let mut m = vec![0f32; lens.len() * (ns + h) * total];
+        for (r, &l) in lens.iter().enumerate() {
+            for q in 0..ns + h {
+                for key in 0..total {
+                    let pad = key >= l && key < max;
+                    let future = q < ns && key >= max + ns;
+                    if pad || future {
+                        m[(r * (ns + h) + q) * total + key] = MASK_VALUE;
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(m, (lens.len(), 1, ns + h, total), &self.device)
+    }
+
     /// The VLM pass over the prefix: per-layer K/V and per-row valid lengths.
     fn prefix_pass(
         &self,
@@ -591,43 +628,6 @@ impl Pi0Model {
         Ok((kv, lens))
     }
 
-    /// The prefix and state passes: per-layer K/V of everything the action
-    /// tokens attend to, and the per-row valid prefix lengths.
-    fn cache_context(
-        &self,
-        rows: &[PreparedRow],
-        slot_tokens: &[Vec<Option<Tensor>>],
-        trace: Option<&mut Trace>,
-    ) -> Result<CachedContext> {
-        let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
-        if self.suffix_states() == 0 {
-            return Ok((prefix_kv, None, lens));
-        }
-        let Streams::Gemma { expert, .. } = &self.streams else {
-            candle_core::bail!("SmolVLA's state tokens are in the prefix");
-        };
-        let states = self.embed_states(rows)?;
-        let ns = states.dim(1)?;
-        let (cos, sin) = self
-            .rope
-            .tables(&Self::positions(&lens, ns), &self.device)?;
-        let mask = self.prefix_mask(&lens, ns)?;
-        let segs = [prefix_kv];
-        let state_kv = expert
-            .forward(
-                &states,
-                &cos,
-                &sin,
-                Past::Segments(&segs),
-                mask.as_ref(),
-                false,
-                None,
-            )?
-            .kv;
-        let [prefix_kv] = segs;
-        Ok((prefix_kv, Some(state_kv), lens))
-    }
-
     /// What every Euler step attends to: the prefix (and pi0's state) K/V
     /// in per-layer buffers, their RoPE tables and mask.
     fn step_context<'a>(
@@ -646,20 +646,25 @@ impl Pi0Model {
                 return Ok(StepContext::Smol(streams, ctx));
             }
         };
-        let (prefix_kv, state_kv, lens) = self.cache_context(rows, slot_tokens, trace)?;
+        let (prefix_kv, lens) = self.prefix_pass(rows, slot_tokens, trace)?;
         let ns = self.suffix_states();
-        let buffers: Vec<KvBuffer> = match &state_kv {
-            Some(state_kv) => prefix_kv
-                .iter()
-                .zip(state_kv)
-                .map(|(p, s)| KvBuffer::new(&[p, s], h))
-                .collect::<Result<_>>()?,
-            None => prefix_kv
-                .iter()
-                .map(|p| KvBuffer::new(&[p], h))
-                .collect::<Result<_>>()?,
-        };
+        let buffers: Vec<KvBuffer> = prefix_kv
+            .iter()
+            .map(|p| KvBuffer::new(&[p], ns + h))
+            .collect::<Result<_>>()?;
         drop(prefix_kv);
+        let states = if ns > 0 {
+            Some(StateJoin {
+                tokens: self.embed_states(rows)?,
+                rope: self
+                    .rope
+                    .tables(&Self::positions(&lens, ns + h), &self.device)?,
+                mask: self.suffix_mask(&lens, ns, h)?,
+                later: buffers.iter().map(|buf| buf.keeping(ns)).collect(),
+            })
+        } else {
+            None
+        };
         let starts: Vec<usize> = lens.iter().map(|l| l + ns).collect();
         let rope = self
             .rope
@@ -670,6 +675,7 @@ impl Pi0Model {
             buffers,
             rope,
             mask,
+            states,
         })
     }
 
@@ -717,7 +723,7 @@ impl Pi0Model {
         let noise: Vec<f32> = rows.iter().flat_map(|r| r.noise.iter().copied()).collect();
         let mut x = Tensor::from_vec(noise, (b, h, ap), &self.device)?;
         let dt = euler_dt(self.spec.steps) as f64;
-        for grid_t in euler_grid(self.spec.steps) {
+        for (i, grid_t) in euler_grid(self.spec.steps).into_iter().enumerate() {
             let t = grid_t as f32;
             let step = Instant::now();
             let (tokens, cond) = self.embed_actions(&x, &vec![t; b])?;
@@ -725,22 +731,36 @@ impl Pi0Model {
                 StepContext::Gemma {
                     expert,
                     buffers,
-                    rope: (cos, sin),
+                    rope,
                     mask,
+                    states,
                 } => {
+                    let first = i == 0;
+                    let (input, (cos, sin), mask, past) = match states {
+                        Some(join) if first => (
+                            Tensor::cat(&[&join.tokens, &tokens], 1)?,
+                            &join.rope,
+                            Some(&join.mask),
+                            buffers,
+                        ),
+                        Some(join) => (tokens, rope, mask.as_ref(), &join.later),
+                        None => (tokens, rope, mask.as_ref(), buffers),
+                    };
                     let out = expert.forward(
-                        &tokens,
+                        &input,
                         cos,
                         sin,
-                        Past::Buffer(buffers),
-                        mask.as_ref(),
+                        Past::Buffer(past),
+                        mask,
                         true,
                         cond.as_ref(),
                     )?;
                     let Some(hidden) = out.hidden else {
                         candle_core::bail!("the expert pass returned no hidden states");
                     };
-                    hidden
+                    // The action tokens are the last `h` (after the states).
+                    let suffix = hidden.dim(1)?;
+                    hidden.narrow(1, suffix - h, h)?
                 }
                 StepContext::Smol(streams, ctx) => streams.denoise(&tokens, ctx)?,
             };
@@ -807,8 +827,6 @@ impl Pi0Model {
                 return self.velocity_loss(&hidden, &u);
             }
         };
-        let max = lens.iter().copied().max().unwrap_or(0);
-
         // pi0.5: no state tokens; each row's time conditions the expert.
         let ns = self.suffix_states();
         let (action_tokens, cond) = self.embed_actions(&x_t, times)?;
@@ -820,22 +838,7 @@ impl Pi0Model {
         let (cos, sin) = self
             .rope
             .tables(&Self::positions(&lens, ns + h), &self.device)?;
-        // [B, 1, ns + h, max + ns + h]: padding keys masked for every row,
-        // action keys masked for state-token rows.
-        let total = max + ns + h;
-        let mut m = vec![0f32; b * (ns + h) * total];
-        for (r, &l) in lens.iter().enumerate() {
-            for q in 0..ns + h {
-                for key in 0..total {
-                    let pad = key >= l && key < max;
-                    let future = q < ns && key >= max + ns;
-                    if pad || future {
-                        m[(r * (ns + h) + q) * total + key] = MASK_VALUE;
-                    }
-                }
-            }
-        }
-        let mask = Tensor::from_vec(m, (b, 1, ns + h, total), &self.device)?;
+        let mask = self.suffix_mask(&lens, ns, h)?;
         let segs = [prefix_kv];
         let out = expert.forward(
             &suffix,
