@@ -26,7 +26,7 @@ pub struct TrainArgs {
     resume: Option<PathBuf>,
     /// Fine-tune: start from this checkpoint's weights, with its history,
     /// size, chunk and normalisation (a new optimiser and schedule).
-    #[arg(long, conflicts_with_all = ["resume", "policy", "preset", "image_size", "patch_size", "depth", "chunk", "execute_steps", "relative_actions", "history"])]
+    #[arg(long, conflicts_with_all = ["resume", "policy", "preset", "image_size", "patch_size", "depth", "kv_heads", "chunk", "execute_steps", "relative_actions", "history"])]
     init: Option<PathBuf>,
     /// The policy a run from scratch trains (LeRobot's `type`).
     #[arg(long, value_enum, default_value = "pi0")]
@@ -53,6 +53,10 @@ pub struct TrainArgs {
     /// Layers of the VLM and of the action expert (default: the preset's).
     #[arg(long)]
     depth: Option<usize>,
+    /// Key/value heads of the VLM and of the action expert (default: the
+    /// preset's; must divide the 8 query heads).
+    #[arg(long)]
+    kv_heads: Option<usize>,
     /// Actions per chunk (H) [default: 10].
     #[arg(long)]
     chunk: Option<usize>,
@@ -215,6 +219,7 @@ fn options(a: TrainArgs) -> Result<TrainOptions> {
             image_size: a.image_size,
             patch_size: a.patch_size,
             depth: a.depth,
+            kv_heads: a.kv_heads,
         },
         history,
         chunk,

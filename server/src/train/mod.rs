@@ -99,6 +99,10 @@ pub struct DimsOverride {
     pub patch_size: Option<usize>,
     /// Layers of both Gemma streams (pi0 pairs them layer by layer).
     pub depth: Option<usize>,
+    /// Key/value heads of both streams (their joint attention shares the
+    /// K/V geometry); more than one gives the tiny model's 8-wide heads
+    /// more than one shared key space.
+    pub kv_heads: Option<usize>,
 }
 
 impl DimsOverride {
@@ -113,6 +117,10 @@ impl DimsOverride {
         if let Some(d) = self.depth {
             dims.vlm.depth = d;
             dims.expert.depth = d;
+        }
+        if let Some(k) = self.kv_heads {
+            dims.vlm.num_kv_heads = k;
+            dims.expert.num_kv_heads = k;
         }
     }
 }
@@ -382,7 +390,7 @@ fn start_from_random(opts: &TrainOptions, data: &Dataset) -> Result<Parameters, 
     if opts.policy == crate::model::config::Policy::SmolVla && opts.dims != DimsOverride::default()
     {
         return Err(TrainError::Option(
-            "--image-size, --patch-size and --depth size pi0 and pi0.5; SmolVLA's sizes come from its VLM's configuration (the preset)".into(),
+            "--image-size, --patch-size, --depth and --kv-heads size pi0 and pi0.5; SmolVLA's sizes come from its VLM's configuration (the preset)".into(),
         ));
     }
     make.set_policy(opts.policy, opts.preset)
@@ -1032,6 +1040,24 @@ mod tests {
             }
         });
         write_episodes(dir, episodes.collect(), len, 2);
+    }
+
+    #[test]
+    fn size_overrides_reach_both_streams() {
+        let mut dims = crate::model::make::Preset::Tiny.dims();
+        let before = dims.clone();
+        DimsOverride::default().apply(&mut dims);
+        assert_eq!(dims, before, "no override changes nothing");
+        DimsOverride {
+            depth: Some(3),
+            kv_heads: Some(8),
+            ..Default::default()
+        }
+        .apply(&mut dims);
+        for g in [&dims.vlm, &dims.expert] {
+            assert_eq!((g.depth, g.num_kv_heads), (3, 8));
+        }
+        assert_eq!(dims.vision, before.vision);
     }
 
     fn options(data: &Path, out: &Path, steps: usize) -> TrainOptions {

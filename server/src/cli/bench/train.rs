@@ -112,6 +112,7 @@ fn options(
             image_size: a.image_size,
             patch_size: None,
             depth: a.depth,
+            kv_heads: None,
         },
         history,
         chunk: 10,
