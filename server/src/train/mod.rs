@@ -1045,7 +1045,7 @@ mod tests {
     #[test]
     fn size_overrides_reach_both_streams() {
         let mut dims = crate::model::make::Preset::Tiny.dims();
-        let before = dims.clone();
+        let before = dims;
         DimsOverride::default().apply(&mut dims);
         assert_eq!(dims, before, "no override changes nothing");
         DimsOverride {
