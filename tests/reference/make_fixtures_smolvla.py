@@ -190,7 +190,26 @@ def offline_vlm(configs: dict[str, dict]):
         mod.AutoConfig, mod.AutoProcessor = orig
 
 
-def make_config(device="cpu", num_expert_layers=-1, self_attn_every_n_layers=2):
+def write_special_tokenizer(path: Path, policy):
+    """A word-level tokenizer over the tiny vocabulary whose two image special tokens have the ids
+    the policy took from its (stub) processor, `fake_image_token_id` and `global_image_token_id`:
+    SmolVLM2's own tokenizer cannot be fetched, and the server looks both ids up by name."""
+    from tokenizers import AddedToken, Tokenizer
+    from tokenizers.models import WordLevel
+
+    model = policy.model
+    fake, glob = int(model.fake_image_token), int(model.global_image_token)
+    vocab = {f"t{i}": i for i in range(TINY_VLM["text_config"]["vocab_size"]) if i not in (fake, glob)}
+    vocab["<fake_token_around_image>"], vocab["<global-img>"] = fake, glob
+    tok = Tokenizer(WordLevel(vocab, unk_token="t0"))
+    tok.add_special_tokens([AddedToken("<fake_token_around_image>", special=True),
+                            AddedToken("<global-img>", special=True)])
+    if tok.token_to_id("<fake_token_around_image>") != fake or tok.token_to_id("<global-img>") != glob:
+        raise RuntimeError("the special tokens did not keep their ids")
+    tok.save(str(path))
+
+
+def make_config(device="cpu", num_expert_layers=-1, self_attn_every_n_layers=2, image_special_tokens=False):
     from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
@@ -209,6 +228,7 @@ def make_config(device="cpu", num_expert_layers=-1, self_attn_every_n_layers=2):
         tokenizer_max_length=MAX_TOKENS,
         num_expert_layers=num_expert_layers,
         self_attn_every_n_layers=self_attn_every_n_layers,
+        add_image_special_tokens=image_special_tokens,
         device=device,
         input_features=feats,
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
@@ -402,8 +422,11 @@ def main():
                     help="num_expert_layers; with it only the checkpoint, inputs, expected actions and loss "
                          "are written, to smolvla_tiny_expert<N>/")
     ap.add_argument("--self-attn-every", type=int, default=2, help="self_attn_every_n_layers")
+    ap.add_argument("--image-special-tokens", action="store_true",
+                    help="add_image_special_tokens = true; written like --expert-layers, to "
+                         "smolvla_tiny_special/, with a tokenizer.json naming the two token ids")
     args = ap.parse_args()
-    variant = args.expert_layers > 0
+    variant = args.expert_layers > 0 or args.image_special_tokens
     t0 = time.time()
     torch.set_num_threads(args.threads)
 
@@ -415,7 +438,12 @@ def main():
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-    tiny = args.out / (f"smolvla_tiny_expert{args.expert_layers}" if variant else "smolvla_tiny")
+    if args.image_special_tokens:
+        tiny = args.out / "smolvla_tiny_special"
+    elif variant:
+        tiny = args.out / f"smolvla_tiny_expert{args.expert_layers}"
+    else:
+        tiny = args.out / "smolvla_tiny"
     ckpt = tiny / "checkpoint"
     if ckpt.exists():
         shutil.rmtree(ckpt)
@@ -424,7 +452,8 @@ def main():
     torch.manual_seed(SEED_CONSTRUCT)
     with offline_vlm({TINY_NAME: TINY_VLM}):
         policy = SmolVLAPolicy(make_config(num_expert_layers=args.expert_layers,
-                                           self_attn_every_n_layers=args.self_attn_every))
+                                           self_attn_every_n_layers=args.self_attn_every,
+                                           image_special_tokens=args.image_special_tokens))
     counts = rerandomize_(policy, SEED_WEIGHTS)
     policy.eval()
     policy.save_pretrained(ckpt)
@@ -435,6 +464,8 @@ def main():
     if set(saved) != set(sd) or any(not torch.equal(saved[k], sd[k]) for k in sd):
         raise RuntimeError("save_pretrained changed the state dict")
 
+    if args.image_special_tokens:
+        write_special_tokenizer(ckpt / "tokenizer.json", policy)
     stats = make_dataset_stats()
     with offline_tokenizer_stub():
         pre, post = make_smolvla_pre_post_processors(policy.config, dataset_stats=stats)
@@ -484,12 +515,14 @@ def main():
         keep = ["actions", "actions_padded", "train_loss"] + [f"velocity_step_{s}" for s in range(10)]
         save_file({k: exp[k] for k in keep}, str(tiny / "expected.safetensors"))
         (tiny / "meta.json").write_text(json.dumps({
-            "generator": "tests/reference/make_fixtures_smolvla.py --expert-layers "
-                         f"{args.expert_layers} --self-attn-every {args.self_attn_every}",
+            "generator": "tests/reference/make_fixtures_smolvla.py "
+                         + ("--image-special-tokens" if args.image_special_tokens else
+                            f"--expert-layers {args.expert_layers} --self-attn-every {args.self_attn_every}"),
             "versions": {"python": platform.python_version(), "lerobot": md.version("lerobot"),
                          "torch": torch.__version__, "transformers": transformers.__version__},
             "num_vlm_layers": NUM_VLM_LAYERS, "num_expert_layers": args.expert_layers,
-            "self_attn_every_n_layers": args.self_attn_every, "checks": checks,
+            "self_attn_every_n_layers": args.self_attn_every,
+            "add_image_special_tokens": args.image_special_tokens, "checks": checks,
             "stats": {"max_abs_actions": float(actions.abs().max()), "train_loss": float(exp["train_loss"])},
             "sha256": {str(p.relative_to(tiny)): sha256_file(p)
                        for p in [tiny / "inputs.safetensors", tiny / "expected.safetensors",

@@ -91,12 +91,41 @@ impl LoadedCheckpoint {
         let modes = normalization_modes(&cfg.pi0, spec.policy);
         let normalizer = normalize::Normalizer::load(dir, spec.state_dim, spec.action_dim, modes)?;
         let model = Pi0Model::new(spec, &w, kernels, device)?;
-        Ok(Self {
+        let mut loaded = Self {
             model,
             tokenizer,
             normalizer,
             dir: dir.to_path_buf(),
-        })
+        };
+        loaded.name_image_marks(&tok_path)?;
+        Ok(loaded)
+    }
+
+    /// SmolVLA with `add_image_special_tokens`: the marks' ids, looked up by
+    /// name in the tokenizer (without one, the model names what it lacks
+    /// when it is first asked for actions).
+    fn name_image_marks(&mut self, tokenizer_path: &Path) -> Result<(), ModelError> {
+        let wants = self
+            .model
+            .spec()
+            .config
+            .smol
+            .is_some_and(|s| s.image_special_tokens);
+        let Some(tok) = self.tokenizer.as_ref().filter(|_| wants) else {
+            return Ok(());
+        };
+        let id = |name: &str| {
+            tok.token_id(name).ok_or_else(|| {
+                ModelError::Input(format!(
+                    "add_image_special_tokens is set but {} has no token {name}",
+                    tokenizer_path.display()
+                ))
+            })
+        };
+        let [fake, global] = smolvla::config::IMAGE_MARK_TOKENS;
+        let (fake, global) = (id(fake)?, id(global)?);
+        self.model.set_image_mark_ids(fake, global)?;
+        Ok(())
     }
 }
 
@@ -107,6 +136,7 @@ impl LoadedCheckpoint {
         let spec = self.model.spec();
         let tok = text::PromptTokenizer::load(path, spec.max_tokens)?.for_policy(spec.policy);
         self.tokenizer = Some(tok);
+        self.name_image_marks(path)?;
         Ok(self)
     }
 }

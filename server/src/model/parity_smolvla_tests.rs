@@ -109,10 +109,25 @@ fn smolvla_training_loss_matches_lerobot() {
 /// every Euler step's velocity and the training loss match LeRobot's.
 #[test]
 fn a_shallower_smolvla_expert_matches_lerobot() {
-    let dir = named_fixture("smolvla_tiny_expert2");
+    let ckpt = check_variant("smolvla_tiny_expert2", "smolvla expert2");
+    assert_eq!(ckpt.model.spec().config.dims.expert.depth, 2);
+}
+
+/// `add_image_special_tokens`: each camera's tokens between
+/// `<fake_token_around_image><global-img>` and `<fake_token_around_image>`,
+/// their ids looked up in the checkpoint's tokenizer.json by name.
+#[test]
+fn smolvla_image_special_tokens_match_lerobot() {
+    let ckpt = check_variant("smolvla_tiny_special", "smolvla special tokens");
+    assert!(ckpt.model.spec().config.smol.unwrap().image_special_tokens);
+}
+
+/// A fixture written with one of the script's variant options: actions,
+/// every Euler step's velocity and the training loss against LeRobot's.
+fn check_variant(name: &str, label: &str) -> LoadedCheckpoint {
+    let dir = named_fixture(name);
     let ckpt =
         LoadedCheckpoint::load(&dir.join("checkpoint"), &Device::Cpu, Kernels::Fast).unwrap();
-    assert_eq!(ckpt.model.spec().config.dims.expert.depth, 2);
     let want =
         candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
     let inputs = read_batch(&dir.join("inputs.safetensors"), &Device::Cpu).unwrap();
@@ -128,10 +143,11 @@ fn a_shallower_smolvla_expert_matches_lerobot() {
         worst.push((name.clone(), max_abs_diff(v, &want[&name])));
     }
     for (name, d) in &worst {
-        eprintln!("smolvla expert2 parity: {name}: max |Δ| = {d:.3e}");
+        eprintln!("{label} parity: {name}: max |Δ| = {d:.3e}");
         assert!(*d <= TOL, "{name}: max |Δ| {d} > {TOL}");
     }
-    check_training_loss(&dir, "smolvla expert2");
+    check_training_loss(&dir, label);
+    ckpt
 }
 
 #[test]
@@ -216,16 +232,11 @@ fn smolvla_full_size_manifest_matches_lerobot() {
 /// beside it (LeRobot's denoising step fails there).
 #[test]
 fn an_expert_depth_lerobot_cannot_run_is_refused() {
-    let from = named_fixture("smolvla_tiny_expert2").join("checkpoint");
     for (key, value, says) in [
         ("num_expert_layers", 3, "must divide num_vlm_layers 4"),
         ("self_attn_every_n_layers", 3, "VLM layer 3 self-attends"),
     ] {
-        let dir = tempfile::tempdir().unwrap();
-        for entry in std::fs::read_dir(&from).unwrap() {
-            let path = entry.unwrap().path();
-            std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
-        }
+        let dir = copied_checkpoint("smolvla_tiny_expert2");
         let config = dir.path().join("config.json");
         let mut raw: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
@@ -237,4 +248,57 @@ fn an_expert_depth_lerobot_cannot_run_is_refused() {
             .to_string();
         assert!(err.contains(says), "{key} = {value}: {err}");
     }
+}
+
+/// Without the marks' ids the checkpoint still loads (a tokenizer may come
+/// with `--tokenizer`), and the first request names what is missing; a
+/// tokenizer that lacks a mark is refused at load, naming it.
+#[test]
+fn image_special_tokens_without_their_ids_are_named() {
+    let dir = copied_checkpoint("smolvla_tiny_special");
+    let tokenizer = dir.path().join("tokenizer.json");
+    let named = std::fs::read(&tokenizer).unwrap();
+    std::fs::remove_file(&tokenizer).unwrap();
+    let ckpt = LoadedCheckpoint::load(dir.path(), &Device::Cpu, Kernels::Fast).unwrap();
+    let inputs = read_batch(
+        &named_fixture("smolvla_tiny_special").join("inputs.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let rows = rows_from_batch(ckpt.model.spec(), &inputs, 0).unwrap();
+    let err = ckpt
+        .model
+        .sample_actions(&rows, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("<fake_token_around_image>") && err.contains("--tokenizer"),
+        "{err}"
+    );
+
+    let given = tempfile::tempdir().unwrap();
+    std::fs::write(given.path().join("tokenizer.json"), &named).unwrap();
+    let ckpt = ckpt
+        .with_tokenizer(&given.path().join("tokenizer.json"))
+        .unwrap();
+    ckpt.model.sample_actions(&rows, None).unwrap();
+
+    std::fs::write(&tokenizer, super::text::byte_level_tokenizer_json()).unwrap();
+    let err = LoadedCheckpoint::load(dir.path(), &Device::Cpu, Kernels::Fast)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("no token <fake_token_around_image>"), "{err}");
+}
+
+/// A fixture's checkpoint copied into a temporary directory to edit.
+fn copied_checkpoint(name: &str) -> tempfile::TempDir {
+    let from = named_fixture(name).join("checkpoint");
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(&from).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
+    }
+    dir
 }

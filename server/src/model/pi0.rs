@@ -22,6 +22,7 @@ use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
 use super::rtc::{Guidance, Leftover};
 use super::siglip::VisionTower;
 use super::smolvla;
+use super::smolvla::config::IMAGE_MARK_TOKENS;
 use super::weights::{
     Weights, WeightsError, EMBED_TOKENS, EXPERT, LANGUAGE, STATE_OFFSET_EMBEDDING,
 };
@@ -211,6 +212,15 @@ struct StateJoin {
     later: Vec<KvBuffer>,
 }
 
+/// SmolVLA's image special tokens, embedded as LeRobot embeds them (the
+/// table's rows, without the √width scale of language tokens).
+struct ImageMarks {
+    /// `<fake_token_around_image><global-img>` `[2, width]`, before an image.
+    open: Tensor,
+    /// `<fake_token_around_image>` `[1, width]`, after it.
+    close: Tensor,
+}
+
 /// The language model and action expert: PaliGemma's Gemma with the Gemma
 /// expert (pi0, pi0.5), or SmolVLM2's SmolLM2 layers with SmolVLA's expert.
 enum Streams {
@@ -227,6 +237,9 @@ pub struct Pi0Model {
     embed_scale: f64,
     /// SmolVLA scales image tokens by √width as it does language tokens.
     image_scale: Option<f64>,
+    /// SmolVLA with `add_image_special_tokens`: the embeddings that open and
+    /// close each image, once the tokenizer has named their ids.
+    image_marks: Option<ImageMarks>,
     streams: Streams,
     /// pi0 and SmolVLA.
     state_proj: Option<Linear>,
@@ -297,6 +310,7 @@ impl Pi0Model {
             embed_tokens,
             embed_scale,
             image_scale,
+            image_marks: None,
             streams,
             state_proj: if pi05 {
                 None
@@ -436,15 +450,26 @@ impl Pi0Model {
             Streams::Smol(_) => Some(self.embed_states(rows)?),
             Streams::Gemma { .. } => None,
         };
+        let marks = self.image_marks()?;
+        let cameras = self.spec.cameras.len();
         for (b, (row, slots)) in rows.iter().zip(slot_tokens).enumerate() {
-            let mut pieces: Vec<Tensor> = match self.image_scale {
-                Some(scale) => slots
-                    .iter()
-                    .flatten()
-                    .map(|t| t * scale)
-                    .collect::<Result<_>>()?,
-                None => slots.iter().flatten().cloned().collect(),
-            };
+            let mut pieces: Vec<Tensor> = Vec::with_capacity(3 * slots.len() + 2);
+            let (camera_slots, extra_slots) = slots.split_at(cameras.min(slots.len()));
+            for tokens in camera_slots.iter().flatten() {
+                self.push_image(&mut pieces, tokens, marks)?;
+            }
+            if let Some(m) = marks {
+                // LeRobot's empty cameras follow the present ones: their
+                // image tokens are padding, their marks are not.
+                let missing = camera_slots.iter().filter(|s| s.is_none()).count();
+                for _ in 0..missing.min(self.spec.config.pi0.empty_cameras) {
+                    pieces.push(m.open.clone());
+                    pieces.push(m.close.clone());
+                }
+            }
+            for tokens in extra_slots.iter().flatten() {
+                self.push_image(&mut pieces, tokens, marks)?;
+            }
             if row
                 .tokens
                 .iter()
@@ -475,6 +500,66 @@ impl Pi0Model {
             .map(|(p, &l)| p.pad_with_zeros(0, 0, max - l))
             .collect::<Result<_>>()?;
         Ok((Tensor::stack(&padded, 0)?, lens))
+    }
+
+    /// One image's tokens into the prefix: scaled as the policy scales
+    /// them, between SmolVLA's image marks when it uses them.
+    fn push_image(
+        &self,
+        pieces: &mut Vec<Tensor>,
+        tokens: &Tensor,
+        marks: Option<&ImageMarks>,
+    ) -> Result<()> {
+        if let Some(m) = marks {
+            pieces.push(m.open.clone());
+        }
+        pieces.push(match self.image_scale {
+            Some(scale) => (tokens * scale)?,
+            None => tokens.clone(),
+        });
+        if let Some(m) = marks {
+            pieces.push(m.close.clone());
+        }
+        Ok(())
+    }
+
+    /// The image marks when the checkpoint asks for them; an error naming
+    /// what is missing when their ids were never given.
+    fn image_marks(&self) -> Result<Option<&ImageMarks>> {
+        let wanted = self
+            .spec
+            .config
+            .smol
+            .is_some_and(|s| s.image_special_tokens);
+        match (&self.image_marks, wanted) {
+            (_, false) => Ok(None),
+            (Some(m), true) => Ok(Some(m)),
+            (None, true) => candle_core::bail!(
+                "add_image_special_tokens needs the ids of {} from a tokenizer: this \
+                 checkpoint has no tokenizer.json (pass --tokenizer)",
+                IMAGE_MARK_TOKENS.join(" and ")
+            ),
+        }
+    }
+
+    /// Gives SmolVLA's image marks their token ids (`<fake_token_around_image>`,
+    /// `<global-img>`), which LeRobot reads from the VLM's tokenizer.
+    pub fn set_image_mark_ids(&mut self, fake_image: u32, global_image: u32) -> Result<()> {
+        let vocab = self.spec.config.dims.vocab_size;
+        for (name, id) in IMAGE_MARK_TOKENS.iter().zip([fake_image, global_image]) {
+            if id as usize >= vocab {
+                candle_core::bail!("{name} has id {id}, outside the vocabulary of {vocab}");
+            }
+        }
+        let rows = |ids: &[u32]| -> Result<Tensor> {
+            let ids = Tensor::from_vec(ids.to_vec(), ids.len(), &self.device)?;
+            self.embed_tokens.index_select(&ids, 0)
+        };
+        self.image_marks = Some(ImageMarks {
+            open: rows(&[fake_image, global_image])?,
+            close: rows(&[fake_image])?,
+        });
+        Ok(())
     }
 
     /// `[B, Ns, 32]`-padded states → state tokens `[B, Ns, expert_width]`.

@@ -69,6 +69,11 @@ impl PromptTokenizer {
         self
     }
 
+    /// The id of a token by its text (added tokens included), if it has one.
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.inner.token_to_id(token)
+    }
+
     /// Vocabulary size, added tokens included.
     pub fn vocab_size(&self) -> usize {
         self.inner.get_vocab_size(true)

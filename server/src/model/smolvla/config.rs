@@ -195,7 +195,15 @@ pub struct SmolDims {
     /// 1 for an expert as deep as the VLM): expert layer `e` runs beside
     /// VLM layer `e · n`; beside the others the action tokens pass through.
     pub vlm_layers_per_expert: usize,
+    /// LeRobot's `add_image_special_tokens`: each image's tokens between
+    /// `<fake_token_around_image><global-img>` and `<fake_token_around_image>`
+    /// (their ids come from the tokenizer, see [`IMAGE_MARK_TOKENS`]).
+    pub image_special_tokens: bool,
 }
+
+/// The tokens that open (both) and close (the first) each image when
+/// `add_image_special_tokens` is set: SmolVLM2's tokenizer names them so.
+pub const IMAGE_MARK_TOKENS: [&str; 2] = ["<fake_token_around_image>", "<global-img>"];
 
 impl SmolDims {
     /// Whether layer `i` attends jointly (else cross-attends). LeRobot asks
@@ -305,13 +313,15 @@ pub fn dims_for(
         }
     };
     pi0.image_resolution = vec![size, size];
-    if raw
-        .get("add_image_special_tokens")
-        .and_then(|v| v.as_bool())
-        .unwrap_or(false)
-    {
-        return Err(invalid(f, "add_image_special_tokens = true is not built"));
-    }
+    let image_special_tokens = match raw.get("add_image_special_tokens") {
+        None | Some(serde_json::Value::Null) => false,
+        Some(v) => v.as_bool().ok_or_else(|| {
+            invalid(
+                f,
+                format!("add_image_special_tokens must be true or false, got {v}"),
+            )
+        })?,
+    };
     let t = &vlm.text_config;
     let v = &vlm.vision_config;
     let vf = VLM_CONFIG_FILE;
@@ -412,6 +422,7 @@ pub fn dims_for(
         rms_eps: t.rms_norm_eps as f32,
         self_attn_every: mode.contains("cross").then_some(every.max(0) as usize),
         vlm_layers_per_expert: layers / expert_layers,
+        image_special_tokens,
     };
     // An expert layer shaped for one kind of attention but run beside a VLM
     // layer of the other: its k/v projections take the wrong input (LeRobot
@@ -463,6 +474,7 @@ mod tests {
             rms_eps: 1e-5,
             self_attn_every: Some(2),
             vlm_layers_per_expert: 1,
+            image_special_tokens: false,
         };
         assert!(d.is_self_attn(0) && !d.is_self_attn(1) && d.is_self_attn(2));
         assert_eq!(d.expert_layer(3), Some(3));
