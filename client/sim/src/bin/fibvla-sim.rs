@@ -82,6 +82,14 @@ struct EpisodeArgs {
     /// latest_only, average or conservative.
     #[arg(long, default_value = "index")]
     merge: Merge,
+    /// With --merge rtc: the chunk step where the guidance ends (the
+    /// session's override of the server's `[rtc] execution_horizon`).
+    #[arg(long)]
+    rtc_execution_horizon: Option<u32>,
+    /// With --merge rtc: how the guidance fades after the delay (zeros,
+    /// ones, linear or exp; the server's `[rtc] schedule` otherwise).
+    #[arg(long)]
+    rtc_schedule: Option<String>,
     /// The virtual clock's control rate (default: the environment's).
     #[arg(long)]
     hz: Option<f64>,
@@ -288,12 +296,17 @@ impl EpisodeArgs {
             clock.map(|c| c.execution),
             Some(Execution::Async(Merge::Rtc))
         );
+        if !rtc && (self.rtc_execution_horizon.is_some() || self.rtc_schedule.is_some()) {
+            bail!("--rtc-execution-horizon and --rtc-schedule need --execution async --merge rtc");
+        }
         Ok(pb::OpenSessionRequest {
             instruction: self.first_instruction()?,
             seed: Some(0),
             control_hz: clock.map(|c| c.hz as f32),
             rtc: rtc.then(|| pb::RtcOptions {
                 enabled: Some(true),
+                execution_horizon: self.rtc_execution_horizon,
+                schedule: self.rtc_schedule.clone(),
                 ..Default::default()
             }),
             ..Default::default()
