@@ -414,6 +414,86 @@ def full_manifest(tiny_keys):
     return sorted(manifest, key=lambda m: m["name"])
 
 
+# Prompts for the tokenizer fixture: plain, capitalised with punctuation, already ending in a
+# newline, non-ASCII, a number, and one longer than MAX_TOKENS (cut by truncation).
+TOKENIZER_TASKS = [
+    "pick up the red cube",
+    "Put the bowl on the plate.",
+    "open the drawer\n",
+    "déplacer le bloc → gauche",
+    "stack 3 blocks",
+    " ".join(["move the arm slowly to the left and then to the right"] * 6),
+]
+
+
+def smollm2_like_tokenizer():
+    """A byte-level BPE tokenizer built the way SmolLM2's is (ByteLevel pre-tokenizer and decoder,
+    no BOS added, `<|endoftext|>` / `<|im_start|>` / `<|im_end|>` at ids 0-2, `<|im_end|>` the
+    pad token as SmolVLM2's pad_token_id 2 says), trained here on a few sentences: SmolVLM2's own
+    tokenizer cannot be fetched."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    special = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
+    trainer = trainers.BpeTrainer(vocab_size=400, special_tokens=special,
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet())
+    corpus = ["pick up the cube and put it in the bowl", "open the drawer and close it",
+              "move the arm to the left", "stack the blocks on the plate"] * 20
+    tok.train_from_iterator(corpus, trainer)
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<|im_end|>",
+                                   eos_token="<|endoftext|>")
+    return tok, fast
+
+
+def write_tokenizer_cases(out: Path):
+    """LeRobot's SmolVLA preprocessor (make_smolvla_pre_post_processors: its newline step and
+    tokenizer step, as configured for the tiny policy) run on TOKENIZER_TASKS with a SmolLM2-like
+    tokenizer: `tokenizer.json` and each prompt's ids and attention mask in `cases.json`."""
+    import lerobot.processor.tokenizer_processor as tp
+    from lerobot.processor import NewLineTaskProcessorStep, TokenizerProcessorStep
+    from lerobot.lerobot_types import TransitionKey
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    raw, fast = smollm2_like_tokenizer()
+    orig = tp.AutoTokenizer
+
+    class _Auto:
+        @staticmethod
+        def from_pretrained(name, *a, **k):
+            return fast
+
+    tp.AutoTokenizer = _Auto
+    try:
+        with offline_vlm({TINY_NAME: TINY_VLM}):
+            config = make_config()
+        pre, _ = make_smolvla_pre_post_processors(config, dataset_stats=make_dataset_stats())
+    finally:
+        tp.AutoTokenizer = orig
+    steps = [st for st in pre.steps if isinstance(st, (NewLineTaskProcessorStep, TokenizerProcessorStep))]
+    if [type(st).__name__ for st in steps] != ["NewLineTaskProcessorStep", "TokenizerProcessorStep"]:
+        raise RuntimeError(f"unexpected SmolVLA preprocessor steps: {steps}")
+    cases = []
+    for task in TOKENIZER_TASKS:
+        tr = {TransitionKey.OBSERVATION: {"observation.state": torch.zeros(1, STATE_DIM)},
+              TransitionKey.COMPLEMENTARY_DATA: {"task": [task]}}
+        for st in steps:
+            tr = st(tr)
+        obs = tr[TransitionKey.OBSERVATION]
+        ids = obs["observation.language.tokens"][0]
+        mask = obs["observation.language.attention_mask"][0].bool()
+        cases.append({"task": task, "tokens": ids.tolist(), "attention_mask": mask.tolist()})
+    out.mkdir(parents=True, exist_ok=True)
+    raw.save(str(out / "tokenizer.json"))
+    cfg = steps[1].get_config()
+    (out / "cases.json").write_text(json.dumps({
+        "generator": "tests/reference/make_fixtures_smolvla.py --tokenizer-cases",
+        "tokenizer_step": cfg, "cases": cases}, indent=1, ensure_ascii=False) + "\n")
+    print(json.dumps({"cases": len(cases), "tokenizer_step": cfg}))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="tests/fixtures", type=Path)
@@ -425,7 +505,13 @@ def main():
     ap.add_argument("--image-special-tokens", action="store_true",
                     help="add_image_special_tokens = true; written like --expert-layers, to "
                          "smolvla_tiny_special/, with a tokenizer.json naming the two token ids")
+    ap.add_argument("--tokenizer-cases", action="store_true",
+                    help="only write smolvla_tokenizer/: LeRobot's SmolVLA prompt tokenisation of a few "
+                         "tasks with a SmolLM2-like tokenizer")
     args = ap.parse_args()
+    if args.tokenizer_cases:
+        write_tokenizer_cases(args.out / "smolvla_tokenizer")
+        return
     variant = args.expert_layers > 0 or args.image_special_tokens
     t0 = time.time()
     torch.set_num_threads(args.threads)

@@ -292,6 +292,35 @@ fn image_special_tokens_without_their_ids_are_named() {
     assert!(err.contains("no token <fake_token_around_image>"), "{err}");
 }
 
+/// Prompt tokens as LeRobot's SmolVLA preprocessor makes them (its newline
+/// and tokenizer steps, `make_fixtures_smolvla.py --tokenizer-cases`) with
+/// a SmolLM2-like byte-level BPE tokenizer: a trailing newline added once,
+/// no BOS, right padding, truncation at `tokenizer_max_length`.
+#[test]
+fn smolvla_prompt_tokens_match_lerobot() {
+    let dir = named_fixture("smolvla_tokenizer");
+    let cases: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let max_len = cases["tokenizer_step"]["max_length"].as_u64().unwrap() as usize;
+    let tok = super::text::PromptTokenizer::load(&dir.join("tokenizer.json"), max_len)
+        .unwrap()
+        .for_policy(Policy::SmolVla);
+    let cases = cases["cases"].as_array().unwrap();
+    assert!(cases.len() >= 6);
+    for case in cases {
+        let task = case["task"].as_str().unwrap();
+        let ids: Vec<u64> = serde_json::from_value(case["tokens"].clone()).unwrap();
+        let mask: Vec<bool> = serde_json::from_value(case["attention_mask"].clone()).unwrap();
+        let want: Vec<u32> = ids
+            .iter()
+            .zip(&mask)
+            .filter(|(_, &m)| m)
+            .map(|(&t, _)| t as u32)
+            .collect();
+        assert_eq!(tok.encode(task).unwrap(), want, "{task:?}");
+    }
+}
+
 /// A fixture's checkpoint copied into a temporary directory to edit.
 fn copied_checkpoint(name: &str) -> tempfile::TempDir {
     let from = named_fixture(name).join("checkpoint");
