@@ -29,9 +29,14 @@ impl InFlight {
     }
 
     async fn wait_idle(&self) {
+        self.wait_below(1).await;
+    }
+
+    /// Returns once fewer than `n` of the session's jobs are queued or running.
+    pub async fn wait_below(&self, n: usize) {
         loop {
             let notified = self.idle.notified();
-            if self.jobs.load(Ordering::SeqCst) == 0 {
+            if self.jobs.load(Ordering::SeqCst) < n {
                 return;
             }
             notified.await;
@@ -41,9 +46,8 @@ impl InFlight {
 
 impl Drop for InFlightGuard {
     fn drop(&mut self) {
-        if self.0.jobs.fetch_sub(1, Ordering::SeqCst) == 1 {
-            self.0.idle.notify_waiters();
-        }
+        self.0.jobs.fetch_sub(1, Ordering::SeqCst);
+        self.0.idle.notify_waiters();
     }
 }
 

@@ -21,6 +21,8 @@ mod listing_tests;
 #[cfg(test)]
 mod noise_tests;
 #[cfg(test)]
+mod pacing_tests;
+#[cfg(test)]
 mod pi05_tests;
 #[cfg(test)]
 mod rtc_tests;
@@ -49,6 +51,12 @@ use tokio::sync::{oneshot, watch};
 use worker::{
     BatchPolicy, Job, JobError, JobResult, Placed, RtcHook, SubmitError, Waiting, Worker,
 };
+
+/// Jobs an `every_chunk` session may have queued or running at once before
+/// its next due observation waits: enough to keep the model busy with a
+/// pipelining client, few enough that one fast sender never fills the
+/// queue every session shares.
+pub const EVERY_CHUNK_DEPTH: usize = 4;
 
 /// Engine settings (the `[engine]` table of the server config).
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize, PartialEq)]
@@ -682,15 +690,24 @@ impl Engine {
     /// replacing a request of the session still waiting there (newest
     /// wins), so a stream is never refused for its own pace. A forced one,
     /// or any of a session opened with `every_chunk`, is a job of its own,
-    /// refused when the queue is full.
+    /// refused when the queue is full; a due one of an `every_chunk`
+    /// session first waits until fewer than [`EVERY_CHUNK_DEPTH`] of its
+    /// jobs are in the queue.
     pub async fn observe(
         &self,
         obs: Observation,
         when: ChunkWhen,
     ) -> Result<Option<ChunkTicket>, EngineError> {
         self.check_open()?;
-        let arrived = Instant::now();
         let slot = self.session_slot(&obs.session_id)?;
+        if when == ChunkWhen::Due && slot.waiting.is_none() {
+            // An `every_chunk` session queues every due request; one that
+            // sends faster than the model answers waits here (and its
+            // transport stops reading) rather than filling the queue that
+            // every session shares.
+            slot.in_flight.wait_below(EVERY_CHUNK_DEPTH).await;
+        }
+        let arrived = Instant::now();
         let rtc_delay = obs.rtc_delay;
         let guard = slot.session.clone().lock_owned().await;
         // A move held the lock; once it is done the session is elsewhere.
