@@ -132,6 +132,25 @@ pub struct SessionStats {
     pub cache_misses: u64,
 }
 
+/// A prompt and its token ids, kept as one value so that they cannot
+/// disagree (a reset that restored the text but not the tokens once sent
+/// the previous episode's tokens under the new episode's prompt).
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Prompt {
+    pub text: String,
+    pub tokens: Vec<u32>,
+}
+
+impl Prompt {
+    /// Tokenises `text`; an error names `field` (instruction or prompt).
+    pub fn new(ctx: &SessionContext, text: &str, field: &str) -> Result<Self, EngineError> {
+        Ok(Self {
+            text: text.to_string(),
+            tokens: tokenize(ctx, text, field)?,
+        })
+    }
+}
+
 /// One client's session: its prompt, schedule and the frame and state
 /// history its requests sample.
 pub struct Session {
@@ -141,9 +160,10 @@ pub struct Session {
     pub client: String,
     /// How it was opened (a handoff carries it on).
     open: OpenSession,
-    instruction: String,
-    prompt: String,
-    tokens: Vec<u32>,
+    /// The prompt it was opened with; every episode starts with it.
+    instruction: Prompt,
+    /// The prompt in force: the instruction until an observation brings another.
+    prompt: Prompt,
     /// Per model camera: whether the client sends it.
     present: Vec<bool>,
     execute_steps: u32,
@@ -169,14 +189,13 @@ impl Session {
     pub fn new(id: String, open: &OpenSession, ctx: &SessionContext) -> Result<Self, EngineError> {
         let present = validate::present_cameras(open, ctx)?;
         let execute_steps = validate::execute_steps(open, ctx)?;
-        let tokens = tokenize(ctx, &open.instruction, "instruction")?;
+        let instruction = Prompt::new(ctx, &open.instruction, "instruction")?;
         Ok(Self {
             id,
             client: open.client.clone(),
             open: open.clone(),
-            instruction: open.instruction.clone(),
-            prompt: open.instruction.clone(),
-            tokens,
+            prompt: instruction.clone(),
+            instruction,
             present,
             execute_steps,
             seed: open.seed.unwrap_or(0),
@@ -231,8 +250,10 @@ impl Session {
         let started = Instant::now();
         let by_slot = self.validate(&obs, ctx)?;
         let step = obs.step;
-        let new_tokens = match &obs.prompt {
-            Some(p) if !p.is_empty() && *p != self.prompt => Some(tokenize(ctx, p, "prompt")?),
+        let new_prompt = match &obs.prompt {
+            Some(p) if !p.is_empty() && *p != self.prompt.text => {
+                Some(Prompt::new(ctx, p, "prompt")?)
+            }
             _ => None,
         };
         let schedule = self
@@ -248,9 +269,8 @@ impl Session {
         let entries = frames::entries(&obs, &by_slot, decode_now, ctx)?;
         // Everything validated: mutate.
         self.apply_write_back();
-        if let Some(t) = new_tokens {
-            self.tokens = t;
-            self.prompt = obs.prompt.clone().unwrap_or_default();
+        if let Some(p) = new_prompt {
+            self.prompt = p;
         }
         if self.schedule.is_none() {
             self.schedule = Some(schedule);
@@ -305,7 +325,7 @@ impl Session {
         SessionSummary {
             session_id: self.id.clone(),
             client: self.client.clone(),
-            instruction: self.instruction.clone(),
+            instruction: self.instruction.text.clone(),
             cameras: ctx
                 .cameras
                 .iter()

@@ -106,7 +106,8 @@ impl Session {
         } = self.request_states(t, &offsets, ctx)?;
         // pi0.5 writes the normalised states into its prompt: the current
         // one, then, with state history, each offset's.
-        let tokens = super::validate::state_prompt_tokens(ctx, &self.prompt, &offsets, &states)?;
+        let tokens =
+            super::validate::state_prompt_tokens(ctx, &self.prompt.text, &offsets, &states)?;
         self.stats.requests += 1;
         if aligned {
             self.stats.aligned_requests += 1;
@@ -116,7 +117,7 @@ impl Session {
         Ok(PreparedRequest {
             row: PreparedRow {
                 slots: images.slots,
-                tokens: tokens.unwrap_or_else(|| self.tokens.clone()),
+                tokens: tokens.unwrap_or_else(|| self.prompt.tokens.clone()),
                 states,
                 noise: starting_noise(request_seed(self.seed, t), ctx),
             },

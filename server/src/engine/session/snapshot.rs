@@ -9,8 +9,8 @@
 //! from the seed and the step, so the seed is all the sampler needs.
 
 use super::frames::{CameraHistory, FrameEntry, RawFrame};
-use super::validate::{step_error, tokenize};
-use super::{Session, SessionContext, SessionStats};
+use super::validate::step_error;
+use super::{Prompt, Session, SessionContext, SessionStats};
 use crate::engine::error::EngineError;
 use crate::engine::rtc::SentChunk;
 use crate::engine::types::{ImageInput, OpenSession};
@@ -129,7 +129,7 @@ impl Session {
             .with_last_chunk(|c, l| (c.cloned(), l.to_vec()));
         SessionSnapshot {
             open,
-            prompt: self.prompt.clone(),
+            prompt: self.prompt.text.clone(),
             episode: self.episode,
             schedule: self.schedule.as_ref().map(|s| ScheduleState {
                 origin: s.origin(),
@@ -152,9 +152,8 @@ impl Session {
             EngineError::invalid("session_id", "a handed-off session needs its id")
         })?;
         let mut s = Session::new(id, &snap.open, ctx)?;
-        if snap.prompt != s.prompt {
-            s.tokens = tokenize(ctx, &snap.prompt, "prompt")?;
-            s.prompt = snap.prompt;
+        if snap.prompt != s.prompt.text {
+            s.prompt = Prompt::new(ctx, &snap.prompt, "prompt")?;
         }
         s.episode = snap.episode;
         if let Some(st) = snap.schedule {

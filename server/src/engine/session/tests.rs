@@ -165,3 +165,52 @@ fn slot_bits(req: &PreparedRequest) -> Vec<u32> {
     }
     bits
 }
+
+/// The context with the byte-level tokenizer of generated checkpoints.
+fn context_with_tokenizer(dir: &std::path::Path) -> SessionContext {
+    use crate::model::text::{byte_level_tokenizer_json, PromptTokenizer, TOKENIZER_FILE};
+    let path = dir.join(TOKENIZER_FILE);
+    std::fs::write(&path, byte_level_tokenizer_json()).unwrap();
+    let mut ctx = context();
+    ctx.tokenizer = Some(std::sync::Arc::new(
+        PromptTokenizer::load(&path, 48).unwrap(),
+    ));
+    ctx.vocab_size = 259;
+    ctx
+}
+
+/// Every episode starts under the instruction: after an episode prompted
+/// otherwise, a reset brings back the instruction's tokens, not only its
+/// text, so an episode whose prompt equals the instruction is told so.
+#[test]
+fn each_episode_starts_with_the_instructions_tokens() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = context_with_tokenizer(dir.path());
+    let tokens = |text: &str| ctx.tokenizer.as_ref().unwrap().encode(text).unwrap();
+    let open = OpenSession {
+        instruction: "reach the red target".into(),
+        ..Default::default()
+    };
+    let mut s = Session::new("s".into(), &open, &ctx).unwrap();
+    let prompted = |text: &str, step: u64| Observation {
+        prompt: Some(text.into()),
+        ..observation(step)
+    };
+    let green = s.ingest(prompted("reach the green target", 0), &ctx, true);
+    assert_eq!(
+        green.unwrap().unwrap().row.tokens,
+        tokens("reach the green target")
+    );
+    s.reset();
+    let red = s.ingest(prompted("reach the red target", 0), &ctx, true);
+    assert_eq!(
+        red.unwrap().unwrap().row.tokens,
+        tokens("reach the red target")
+    );
+    s.reset();
+    let unprompted = s.ingest(observation(0), &ctx, true);
+    assert_eq!(
+        unprompted.unwrap().unwrap().row.tokens,
+        tokens("reach the red target")
+    );
+}
