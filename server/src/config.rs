@@ -342,6 +342,10 @@ pub struct ZenohConfig {
     /// sessions' keys on their own, so that no other replica receives
     /// them (docs/fleet.md). Off: one server answers every session.
     pub fleet: bool,
+    /// Fleet mode: a drain first moves each Zenoh session to another live
+    /// replica, where it continues bit-exact (off: the sessions finish
+    /// their episodes here).
+    pub handoff: bool,
 }
 
 impl Default for ZenohConfig {
@@ -354,6 +358,7 @@ impl Default for ZenohConfig {
             multicast_scouting: false,
             enabled: true,
             fleet: false,
+            handoff: false,
         }
     }
 }
@@ -513,6 +518,11 @@ impl ServerConfig {
         if !handoff_ok {
             return Err(ConfigError::Bound(
                 "fleet.handoff_to must be empty or the balancer's gRPC URL, http://HOST:PORT",
+            ));
+        }
+        if self.zenoh.handoff && !self.zenoh.fleet {
+            return Err(ConfigError::Bound(
+                "zenoh.handoff moves sessions between the replicas of a fleet: it needs zenoh.fleet = true",
             ));
         }
         let addrs = Addresses {

@@ -98,6 +98,7 @@ pub fn openpi_msgpack(data: &[u8]) {
         state: parsed.state,
         prompt: parsed.prompt,
         rtc_delay: None,
+        resent: false,
     });
 }
 

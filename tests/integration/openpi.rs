@@ -115,6 +115,7 @@ impl Episode<'_> {
                     state: f32s(&read_json(&dump.join(format!("{i}_state.json")))),
                     prompt: Some(self.prompt).filter(|p| !p.is_empty()).map(Into::into),
                     rtc_delay: None,
+                    resent: false,
                 })
                 .await
                 .expect("reference inference");

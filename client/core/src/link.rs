@@ -7,7 +7,7 @@ use crate::policy::{
 };
 use fibvla_proto::v1 as pb;
 use prost::Message;
-use std::collections::VecDeque;
+use std::collections::{BTreeSet, VecDeque};
 use std::time::Duration;
 use thiserror::Error;
 
@@ -212,8 +212,28 @@ pub struct ZenohLink {
     chunks: Sub,
     errors: Sub,
     /// Behind a Zenoh fleet: the replica holding the session, and the
-    /// subscriber to its holder token (withdrawn: the session is lost).
+    /// subscriber to the session's holder tokens (the holder's withdrawn
+    /// without a MOVED notice: the session is lost).
     holder: Option<(String, Sub)>,
+    /// Replicas whose holder token for this session is alive.
+    holders: BTreeSet<String>,
+    /// Behind a fleet: the observations sent since the last chunk, which a
+    /// session moved to another replica needs again (from the step its
+    /// MOVED notice names).
+    unanswered: VecDeque<pb::Observation>,
+    /// The holder's token went without a MOVED notice: lost at this
+    /// instant unless one comes first, and why.
+    orphaned: Option<(tokio::time::Instant, String)>,
+    /// Moves followed so far.
+    moves: u64,
+}
+
+/// What a Zenoh session's subscribers bring, first come first served.
+enum Seen {
+    Chunk(pb::ActionChunk),
+    Error(pb::ErrorReply),
+    Holder(zenoh::sample::Sample),
+    Orphaned(String),
 }
 
 /// What a fleet replica's `<prefix>/@fleet/<replica>` answers.
@@ -229,6 +249,10 @@ struct ReplicaStatus {
 const FLEET_OPEN_WINDOW: Duration = Duration::from_secs(2);
 /// How long status queries and the holder token may take.
 const FLEET_WAIT: Duration = Duration::from_secs(2);
+/// How long a withdrawn holder token waits for its MOVED notice (a
+/// handoff publishes the notice before it withdraws the token; a replica
+/// that died sends none).
+const MOVED_GRACE: Duration = Duration::from_millis(300);
 
 impl Link {
     /// Connects over gRPC (`http://HOST:PORT`) and opens a session.
@@ -289,11 +313,11 @@ impl Link {
     }
 
     /// How many times the session moved to another replica and was
-    /// followed there (gRPC behind a fleet; a Zenoh session never moves).
+    /// followed there (behind a fleet).
     pub fn moves(&self) -> u64 {
         match self {
             Self::Grpc(g) => g.moves,
-            Self::Zenoh(_) => 0,
+            Self::Zenoh(z) => z.moves,
         }
     }
 
@@ -345,17 +369,11 @@ impl Link {
         match self {
             Self::Grpc(g) => g.send(obs).await,
             Self::Zenoh(z) => {
-                let key = format!("{}/{}/obs", z.prefix, z.id);
-                // `put` defaults to `Drop`: under load an observation could
-                // vanish and its aligned chunk never come.
-                let mut put = z
-                    .session
-                    .put(key, obs.encode_to_vec())
-                    .congestion_control(zenoh::qos::CongestionControl::Block);
-                if let Some(k) = &z.api_key {
-                    put = put.attachment(format!("Bearer {k}"));
+                z.put(&obs).await?;
+                if z.holder.is_some() {
+                    z.unanswered.push_back(obs);
                 }
-                put.await.map_err(|e| LinkError::Zenoh(e.to_string()))
+                Ok(())
             }
         }
     }
@@ -480,6 +498,10 @@ impl ZenohLink {
             chunks,
             errors,
             holder: None,
+            holders: BTreeSet::new(),
+            unanswered: VecDeque::new(),
+            orphaned: None,
+            moves: 0,
         };
         let payload = link.open.encode_to_vec();
         let deadline = tokio::time::Instant::now() + FLEET_OPEN_WINDOW;
@@ -523,6 +545,7 @@ impl ZenohLink {
             };
             match result {
                 Ok(info) => {
+                    link.holders.insert(replica.clone());
                     link.holder = Some((replica, holder));
                     return Ok((link, info));
                 }
@@ -597,40 +620,157 @@ impl ZenohLink {
         }
     }
 
-    async fn next_chunk(&self) -> Result<pb::ActionChunk, LinkError> {
-        let decode = |e: prost::DecodeError| LinkError::Decode(e.to_string());
-        let lost = async {
-            let Some((replica, holder)) = &self.holder else {
-                return std::future::pending().await;
-            };
-            loop {
-                match holder.recv_async().await {
-                    Ok(s) if s.kind() == zenoh::sample::SampleKind::Put => continue,
-                    Ok(s) => {
-                        return format!(
-                            "replica {replica} no longer holds it (its token {} was withdrawn: \
-                             the replica stopped, or the session closed or expired there)",
-                            s.key_expr()
-                        )
+    /// One observation on `<prefix>/<session>/obs`.
+    async fn put(&self, obs: &pb::Observation) -> Result<(), LinkError> {
+        let key = format!("{}/{}/obs", self.prefix, self.id);
+        // `put` defaults to `Drop`: under load an observation could vanish
+        // and its aligned chunk never come.
+        let mut put = self
+            .session
+            .put(key, obs.encode_to_vec())
+            .congestion_control(zenoh::qos::CongestionControl::Block);
+        if let Some(k) = &self.api_key {
+            put = put.attachment(format!("Bearer {k}"));
+        }
+        put.await.map_err(|e| LinkError::Zenoh(e.to_string()))
+    }
+
+    /// The next chunk. Behind a fleet a MOVED notice is followed (the
+    /// session goes on at the replica it names, from the step it names),
+    /// and a holder token withdrawn without one is a lost session.
+    async fn next_chunk(&mut self) -> Result<pb::ActionChunk, LinkError> {
+        let mut moves = 0;
+        loop {
+            match self.next_seen().await? {
+                Seen::Chunk(c) => {
+                    while self
+                        .unanswered
+                        .front()
+                        .is_some_and(|o| o.step <= c.start_step)
+                    {
+                        self.unanswered.pop_front();
                     }
-                    Err(e) => return format!("watching replica {replica}: {e}"),
+                    return Ok(c);
                 }
+                Seen::Error(e) => match (e.moved_step, e.moved_to) {
+                    (Some(step), Some(to)) if self.holder.is_some() && moves < MAX_MOVES => {
+                        if self.replica() != Some(to.as_str()) {
+                            moves += 1;
+                            self.follow(step, to).await?;
+                        }
+                        // Else a late copy of a move already followed.
+                    }
+                    _ => {
+                        return Err(LinkError::Server {
+                            code: e.code,
+                            message: e.message,
+                        })
+                    }
+                },
+                Seen::Holder(s) => self.saw_holder(&s),
+                Seen::Orphaned(reason) => {
+                    return Err(LinkError::SessionLost {
+                        session: self.id.clone(),
+                        reason,
+                    })
+                }
+            }
+        }
+    }
+
+    fn replica(&self) -> Option<&str> {
+        self.holder.as_ref().map(|(r, _)| r.as_str())
+    }
+
+    async fn next_seen(&self) -> Result<Seen, LinkError> {
+        let decode = |e: prost::DecodeError| LinkError::Decode(e.to_string());
+        let received = |e: zenoh::Error| LinkError::Zenoh(e.to_string());
+        let holder = async {
+            match &self.holder {
+                Some((_, sub)) => sub.recv_async().await,
+                None => std::future::pending().await,
+            }
+        };
+        let orphaned = async {
+            match &self.orphaned {
+                Some((at, why)) => {
+                    tokio::time::sleep_until(*at).await;
+                    why.clone()
+                }
+                None => std::future::pending().await,
             }
         };
         tokio::select! {
             // A chunk already here goes first, even if the replica left.
             biased;
             s = self.chunks.recv_async() => {
-                let s = s.map_err(|e| LinkError::Zenoh(e.to_string()))?;
-                pb::ActionChunk::decode(&*s.payload().to_bytes()).map_err(decode)
+                let s = s.map_err(received)?;
+                pb::ActionChunk::decode(&*s.payload().to_bytes()).map(Seen::Chunk).map_err(decode)
             }
             s = self.errors.recv_async() => {
-                let s = s.map_err(|e| LinkError::Zenoh(e.to_string()))?;
-                let e = pb::ErrorReply::decode(&*s.payload().to_bytes()).map_err(decode)?;
-                Err(LinkError::Server { code: e.code, message: e.message })
+                let s = s.map_err(received)?;
+                pb::ErrorReply::decode(&*s.payload().to_bytes()).map(Seen::Error).map_err(decode)
             }
-            reason = lost => Err(LinkError::SessionLost { session: self.id.clone(), reason }),
+            s = holder => s.map(Seen::Holder).map_err(received),
+            why = orphaned => Ok(Seen::Orphaned(why)),
         }
+    }
+
+    /// Notes a holder token's arrival or withdrawal; the current holder's
+    /// withdrawal loses the session unless a MOVED notice follows soon.
+    fn saw_holder(&mut self, s: &zenoh::sample::Sample) {
+        let key = s.key_expr().as_str();
+        let replica = key.rsplit('/').next().unwrap_or_default().to_string();
+        if s.kind() == zenoh::sample::SampleKind::Put {
+            self.holders.insert(replica);
+            return;
+        }
+        self.holders.remove(&replica);
+        if self.replica() == Some(replica.as_str()) && self.orphaned.is_none() {
+            let why = format!(
+                "replica {replica} no longer holds it (its token {key} was withdrawn: \
+                 the replica stopped, or the session closed or expired there)"
+            );
+            self.orphaned = Some((tokio::time::Instant::now() + MOVED_GRACE, why));
+        }
+    }
+
+    /// Goes on with a session that moved to `to`: once `to`'s holder token
+    /// shows its subscriber is declared, the observations from `next_step`
+    /// on are sent again, marked as resent.
+    async fn follow(&mut self, next_step: u64, to: String) -> Result<(), LinkError> {
+        tracing::info!(session = %self.id, next_step, replica = %to, "following the moved session");
+        if let Some((current, _)) = &mut self.holder {
+            *current = to.clone();
+        }
+        self.orphaned = None;
+        self.moves += 1;
+        let deadline = tokio::time::Instant::now() + FLEET_WAIT;
+        while !self.holders.contains(&to) {
+            let sample = match &self.holder {
+                Some((_, sub)) => tokio::time::timeout_at(deadline, sub.recv_async()).await,
+                None => break,
+            };
+            match sample {
+                Ok(Ok(s)) => self.saw_holder(&s),
+                _ => {
+                    return Err(LinkError::SessionLost {
+                        session: self.id.clone(),
+                        reason: format!("it moved to replica {to}, whose holder token never came"),
+                    })
+                }
+            }
+        }
+        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
+            self.unanswered.pop_front();
+        }
+        for obs in &mut self.unanswered {
+            obs.resent = true;
+        }
+        for obs in &self.unanswered {
+            self.put(obs).await?;
+        }
+        Ok(())
     }
 }
 

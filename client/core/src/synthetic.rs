@@ -86,5 +86,6 @@ pub fn observation(
             .collect(),
         prompt: None,
         rtc_delay: None,
+        resent: false,
     }
 }

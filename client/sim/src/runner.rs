@@ -205,6 +205,7 @@ pub fn frame_to_observation(frame: &Frame, step: u64, prompt: Option<String>) ->
         state: frame.state.clone(),
         prompt,
         rtc_delay: None,
+        resent: false,
     }
 }
 

@@ -44,6 +44,9 @@ pub struct ServeArgs {
     /// Zenoh fleet mode: one replica of several behind Zenoh routers.
     #[arg(long, env = "FIBVLA_ZENOH_FLEET")]
     pub zenoh_fleet: bool,
+    /// Zenoh fleet: a drain moves the Zenoh sessions to other replicas.
+    #[arg(long, env = "FIBVLA_ZENOH_HANDOFF")]
+    pub zenoh_handoff: bool,
     /// L: actions executed per chunk.
     #[arg(long, env = "FIBVLA_EXECUTE_STEPS")]
     pub execute_steps: Option<u32>,
@@ -124,6 +127,9 @@ impl ServeArgs {
         }
         if self.zenoh_fleet {
             c.zenoh.fleet = true;
+        }
+        if self.zenoh_handoff {
+            c.zenoh.handoff = true;
         }
         if let Some(v) = self.execute_steps {
             c.engine.execute_steps = Some(v);

@@ -81,6 +81,7 @@ pub(crate) fn observation(
             .collect(),
         prompt: None,
         rtc_delay: None,
+        resent: false,
     }
 }
 

@@ -5,7 +5,7 @@
 //! side restores it and serves it from the next step on.
 
 use super::session::{Session, SessionSnapshot};
-use super::{Engine, EngineError, SlotHandles};
+use super::{Door, Engine, EngineError, SlotHandles};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -117,13 +117,13 @@ impl Leaving {
 
     /// The session now lives on `replica`: it leaves this engine, and its
     /// requests here (streams still open, calls that raced the move) are
-    /// answered [`EngineError::Moved`].
-    pub fn commit(self, replica: &str) {
+    /// answered [`EngineError::Moved`]. Returns where it went.
+    pub fn commit(self, replica: &str) -> MovedTo {
         let to = MovedTo {
             next_step: self.session.next_unseen_step(),
             replica: replica.to_string(),
         };
-        self.slot.moving.set(to);
+        self.slot.moving.set(to.clone());
         let mut sessions = self.engine.sessions();
         sessions.remove(&self.id);
         self.engine
@@ -138,6 +138,7 @@ impl Leaving {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(self.id, self.slot.moving.clone());
+        to
     }
 }
 
@@ -165,9 +166,16 @@ impl Engine {
         })
     }
 
-    /// Takes over a session another replica handed off; refused while this
-    /// replica drains, for another model, a taken id or a full table.
-    pub fn import_session(&self, snap: SessionSnapshot, model: &str) -> Result<(), EngineError> {
+    /// Takes over a session another replica handed off, for `door`;
+    /// refused while this replica drains, for another model, a taken id or
+    /// a full table. Over Zenoh the session takes observations only from
+    /// the client's resend on ([`Session::await_resend`]).
+    pub fn import_session(
+        &self,
+        mut snap: SessionSnapshot,
+        model: &str,
+        door: Door,
+    ) -> Result<(), EngineError> {
         self.check_open()?;
         if self.inner.draining.load(Ordering::Relaxed) {
             return Err(EngineError::Unavailable(
@@ -183,16 +191,24 @@ impl Engine {
                 ),
             ));
         }
+        snap.open.door = door;
         let every_chunk = snap.open.every_chunk;
         let rtc = self.session_rtc(&snap.open)?;
-        let session = Session::restore(snap, &self.inner.ctx)?;
+        let mut session = Session::restore(snap, &self.inner.ctx)?;
+        if door == Door::Zenoh {
+            session.await_resend();
+        }
         let id = session.id.clone();
         self.insert_session(id, session, rtc, every_chunk)
     }
 
-    /// The ids of the open sessions.
-    pub fn session_ids(&self) -> Vec<String> {
-        self.sessions().keys().cloned().collect()
+    /// The ids of the open sessions `door` opened (or imported).
+    pub fn session_ids_of(&self, door: Door) -> Vec<String> {
+        self.sessions()
+            .iter()
+            .filter(|(_, s)| s.door == door)
+            .map(|(id, _)| id.clone())
+            .collect()
     }
 
     /// Resolves when session `id` moves away (now, if it has); `None`

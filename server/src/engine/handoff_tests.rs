@@ -71,7 +71,7 @@ async fn move_session(from: &Engine, to: &Engine, id: &str) -> usize {
     let bytes = proto::session_state(leaving.snapshot(), &from.info().model).encode_to_vec();
     let state = pb::SessionState::decode(&bytes[..]).unwrap();
     let (snap, model) = proto::session_snapshot(state).unwrap();
-    to.import_session(snap, &model).unwrap();
+    to.import_session(snap, &model, Door::Grpc).unwrap();
     leaving.commit("b");
     bytes.len()
 }
@@ -122,12 +122,17 @@ async fn a_bad_import_is_refused_naming_the_part_and_leaves_nothing() {
         EngineError::InvalidArgument { field, .. } => field,
         other => panic!("{other:?}"),
     };
-    let e = b.import_session(good.clone(), "another-model").unwrap_err();
+    let e = b
+        .import_session(good.clone(), "another-model", Door::Grpc)
+        .unwrap_err();
     assert_eq!(field(e), "model");
     let mut snap = good.clone();
     snap.states[0].1.pop();
     assert_eq!(
-        field(b.import_session(snap, &a.info().model).unwrap_err()),
+        field(
+            b.import_session(snap, &a.info().model, Door::Grpc)
+                .unwrap_err()
+        ),
         "states[0]"
     );
     let mut snap = good.clone();
@@ -135,7 +140,9 @@ async fn a_bad_import_is_refused_naming_the_part_and_leaves_nothing() {
         StoredFrame::Raw(img) => img.camera = "elbow".into(),
         StoredFrame::Prepared { camera, .. } => *camera = "elbow".into(),
     }
-    let e = b.import_session(snap, &a.info().model).unwrap_err();
+    let e = b
+        .import_session(snap, &a.info().model, Door::Grpc)
+        .unwrap_err();
     assert_eq!(field(e), "frames[0].camera");
     // Camera 0's frames are larger than the model's luma: they travel as
     // luma, the newest with its pixels.
@@ -150,18 +157,22 @@ async fn a_bad_import_is_refused_naming_the_part_and_leaves_nothing() {
     if let StoredFrame::Prepared { luma, .. } = &mut snap.frames[newest].1 {
         luma.pop();
     }
-    let e = b.import_session(snap, &a.info().model).unwrap_err();
+    let e = b
+        .import_session(snap, &a.info().model, Door::Grpc)
+        .unwrap_err();
     assert_eq!(field(e), format!("frames[{newest}].prepared"));
     let mut snap = good.clone();
     if let StoredFrame::Prepared { pixels, .. } = &mut snap.frames[newest].1 {
         *pixels = None;
     }
-    let e = b.import_session(snap, &a.info().model).unwrap_err();
+    let e = b
+        .import_session(snap, &a.info().model, Door::Grpc)
+        .unwrap_err();
     assert_eq!(field(e), "frames");
     let mut snap = good.clone();
     snap.frames.swap(0, 1);
     assert!(matches!(
-        b.import_session(snap, &a.info().model),
+        b.import_session(snap, &a.info().model, Door::Grpc),
         Err(EngineError::FailedPrecondition(_) | EngineError::InvalidArgument { .. })
     ));
     let mut snap = good.clone();
@@ -169,20 +180,24 @@ async fn a_bad_import_is_refused_naming_the_part_and_leaves_nothing() {
         c.actions.pop();
     }
     assert_eq!(
-        field(b.import_session(snap, &a.info().model).unwrap_err()),
+        field(
+            b.import_session(snap, &a.info().model, Door::Grpc)
+                .unwrap_err()
+        ),
         "last_chunk"
     );
     assert_eq!(b.session_count(), 0, "nothing half-imported");
     // A taken id, and a draining replica.
-    b.import_session(good.clone(), &a.info().model).unwrap();
+    b.import_session(good.clone(), &a.info().model, Door::Grpc)
+        .unwrap();
     assert!(matches!(
-        b.import_session(good.clone(), &a.info().model),
+        b.import_session(good.clone(), &a.info().model, Door::Grpc),
         Err(EngineError::FailedPrecondition(_))
     ));
     b.close_session("s").unwrap();
     b.begin_drain();
     assert!(matches!(
-        b.import_session(good, &a.info().model),
+        b.import_session(good, &a.info().model, Door::Grpc),
         Err(EngineError::Unavailable(_))
     ));
 }

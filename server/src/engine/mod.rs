@@ -173,6 +173,8 @@ struct Inner {
 /// and what its chunks write back.
 struct SessionSlot {
     client: String,
+    /// The door that opened it (a drain's handoff moves each door's own).
+    door: Door,
     /// A tokio lock: ingest holds it across the blocking preprocessing of
     /// one observation, which orders a session's observations.
     handle: Arc<tokio::sync::Mutex<Session>>,
@@ -637,6 +639,7 @@ impl Engine {
             id,
             SessionSlot {
                 client: session.client.clone(),
+                door: session.door(),
                 write_back: session.write_back(),
                 handle: Arc::new(tokio::sync::Mutex::new(session)),
                 rtc,

@@ -35,6 +35,8 @@ pub struct Observation {
     /// Real-time chunking: the steps this chunk will arrive late, as the
     /// client measures it (else the server estimates it).
     pub rtc_delay: Option<u32>,
+    /// Sent again after a move: dropped if the session has seen its step.
+    pub resent: bool,
 }
 
 /// When an observation is answered with a chunk.
@@ -71,6 +73,20 @@ pub struct OpenSession {
     /// Queue every due request (replays) instead of keeping only the
     /// newest waiting (robots).
     pub every_chunk: bool,
+    /// The door that opened it: a drain's handoff moves each door's own.
+    pub door: Door,
+}
+
+/// The transport a session was opened through.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Door {
+    /// gRPC (and in-process callers).
+    #[default]
+    Grpc,
+    /// Zenoh.
+    Zenoh,
+    /// openpi's websocket protocol.
+    Openpi,
 }
 
 /// What the served model expects and how chunks are scheduled.

@@ -138,6 +138,7 @@ pub fn replay(
             state: episode.states[t].clone(),
             prompt: None,
             rtc_delay: None,
+            resent: false,
         };
         let request = session
             .ingest(obs, ctx, true)

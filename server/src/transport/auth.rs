@@ -37,6 +37,12 @@ impl ApiKeys {
         !self.keys.is_empty()
     }
 
+    /// One accepted key, for a replica to present to another replica of
+    /// its fleet (they share their keys); `None` when authentication is off.
+    pub fn any(&self) -> Option<&str> {
+        self.keys.iter().next().map(String::as_str)
+    }
+
     /// Extracts the key from an `authorization` header value.
     pub fn from_authorization(value: &str) -> &str {
         let v = value.trim();

@@ -8,7 +8,7 @@ use super::auth::ApiKeys;
 use super::grpc::{authenticate, mark_holder};
 use super::proto;
 use crate::engine::metrics::Direction;
-use crate::engine::{Engine, EngineError};
+use crate::engine::{Door, Engine, EngineError};
 use fibvla_proto::v1 as pb;
 use fibvla_proto::v1::fleet_client::FleetClient;
 use fibvla_proto::v1::fleet_server::{Fleet, FleetServer};
@@ -66,7 +66,7 @@ impl Fleet for FleetService {
         let bytes = state.encoded_len();
         let (snap, model) = proto::session_snapshot(state)?;
         let id = snap.open.session_id.clone().unwrap_or_default();
-        self.engine.import_session(snap, &model)?;
+        self.engine.import_session(snap, &model, Door::Grpc)?;
         self.engine
             .metrics()
             .record_handoff(Direction::imported, bytes);
@@ -138,12 +138,13 @@ struct Moved {
     import_ms: f64,
 }
 
-/// Hands every open session of `engine` to another replica through
+/// Hands every session gRPC opened on `engine` to another replica through
 /// `target`, one after another; a session that cannot move stays and is
-/// served here until it closes.
+/// served here until it closes. (Zenoh moves its own, `zenoh/handoff.rs`;
+/// an openpi connection cannot follow a move.)
 pub async fn hand_off_all(engine: &Engine, target: &HandoffTarget) -> HandoffReport {
     let mut report = HandoffReport::default();
-    let ids = engine.session_ids();
+    let ids = engine.session_ids_of(Door::Grpc);
     if ids.is_empty() {
         return report;
     }
@@ -225,7 +226,7 @@ async fn hand_off(
         }
         match client.import_session(req).await {
             Ok(reply) => {
-                leaving.commit(&reply.into_inner().replica);
+                let _ = leaving.commit(&reply.into_inner().replica);
                 return Ok(Moved {
                     bytes,
                     hold_ms: held.duration_since(started).as_secs_f64() * 1e3,

@@ -21,6 +21,7 @@ pub fn observation(o: pb::Observation) -> Result<engine::Observation, EngineErro
         state: o.state,
         prompt: o.prompt,
         rtc_delay: o.rtc_delay,
+        resent: o.resent,
     })
 }
 
@@ -120,6 +121,8 @@ pub fn open_session(
         session_id,
         control_hz: r.control_hz,
         every_chunk: r.every_chunk.unwrap_or(false),
+        // The door sets its own (gRPC is the default).
+        door: engine::Door::default(),
         rtc: engine::rtc::RtcOverrides {
             enabled: rtc.enabled,
             schedule,
@@ -326,10 +329,18 @@ pub fn chunk(c: engine::Chunk) -> pb::ActionChunk {
 /// The wire form of `e` (its code and message), for the reply to
 /// `session_id` at `step`.
 pub fn error_reply(e: &EngineError, session_id: &str, step: u64) -> pb::ErrorReply {
+    let (moved_step, moved_to) = match e {
+        EngineError::Moved {
+            next_step, replica, ..
+        } => (Some(*next_step), Some(replica.clone())),
+        _ => (None, None),
+    };
     pb::ErrorReply {
         code: e.code().as_str().to_string(),
         message: e.to_string(),
         session_id: session_id.to_string(),
         step,
+        moved_step,
+        moved_to,
     }
 }

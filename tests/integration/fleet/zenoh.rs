@@ -53,11 +53,17 @@ async fn router(peer: Option<&str>) -> (zenoh::Session, String) {
 /// Replica `name` in Zenoh fleet mode, a client of the router at `router`
 /// (no gRPC; HTTP for readiness and metrics).
 fn spawn(name: &str, ckpt: &Path, router: &str) -> Replica {
+    spawn_with(name, ckpt, router, false)
+}
+
+/// As [`spawn`]; with `handoff`, a drain moves its sessions to the others.
+fn spawn_with(name: &str, ckpt: &Path, router: &str, handoff: bool) -> Replica {
     let http = free_port();
     let toml = format!(
         "[model]\ncheckpoint = {ckpt:?}\n[engine]\nmax_batch = 1\nqueue_capacity = 4096\n\
          [grpc]\nlisten = \"\"\n[http]\nlisten = \"127.0.0.1:{http}\"\n[openpi]\nlisten = \"\"\n\
          [zenoh]\nmode = \"client\"\nlisten = []\nconnect = [{router:?}]\nfleet = true\n\
+         handoff = {handoff}\n\
          [log]\nlevel = \"warn\"\n[fleet]\nreplica = {name:?}\ndrain_timeout_s = 30.0\n",
         ckpt = ckpt.display().to_string(),
     );
@@ -151,9 +157,9 @@ struct Episode {
     error: Option<LinkError>,
 }
 
-async fn run_episode(link: &mut Link, pace: Duration) -> Episode {
+async fn run_steps(link: &mut Link, pace: Duration, steps: u64) -> Episode {
     let (mut chunks, mut due) = (Vec::new(), 0);
-    for step in 0..STEPS {
+    for step in 0..steps {
         if let Err(e) = link.send(tiny_obs("", step)).await {
             return Episode {
                 chunks,
@@ -193,6 +199,9 @@ struct Outcome {
     replica: String,
     first: Episode,
     again: Option<(Instant, String, Episode)>,
+    /// Moves the link followed, and the replica holding it at the end.
+    moves: u64,
+    last_replica: String,
 }
 
 impl Outcome {
@@ -213,11 +222,15 @@ impl Outcome {
 /// with `Link::reopen` (what `runner::run_episodes` does) and its episode
 /// run from the start. Each link is closed at the end.
 async fn run_all(sessions: Vec<Opened>, pace: Duration) -> Vec<Outcome> {
+    run_all_steps(sessions, pace, STEPS).await
+}
+
+async fn run_all_steps(sessions: Vec<Opened>, pace: Duration, steps: u64) -> Vec<Outcome> {
     let tasks: Vec<_> = sessions
         .into_iter()
         .map(|mut o| {
             tokio::spawn(async move {
-                let first = run_episode(&mut o.link, pace).await;
+                let first = run_steps(&mut o.link, pace, steps).await;
                 let mut again = None;
                 if let Some(e) = &first.error {
                     if e.is_session_lost() {
@@ -228,16 +241,20 @@ async fn run_all(sessions: Vec<Opened>, pace: Duration) -> Vec<Outcome> {
                         o.link.reopen(lost).await.expect("reopen on a live replica");
                         let at = Instant::now();
                         let replica = o.link.replica().unwrap_or_default().to_string();
-                        let ep = run_episode(&mut o.link, pace).await;
+                        let ep = run_steps(&mut o.link, pace, steps).await;
                         again = Some((at, replica, ep));
                     }
                 }
+                let moves = o.link.moves();
+                let last_replica = o.link.replica().unwrap_or_default().to_string();
                 o.link.close().await;
                 Outcome {
                     k: o.k,
                     replica: o.replica,
                     first,
                     again,
+                    moves,
+                    last_replica,
                 }
             })
         })
@@ -467,6 +484,57 @@ async fn a_zenoh_fleet_places_each_session_on_one_replica_and_survives_a_kill_an
     );
     replicas.push(added);
     phase("added replica done");
+
+    // 5. Handoff: z5, started with `[zenoh] handoff`, gets SIGTERM in the
+    //    middle of its sessions' episodes. Each of them moves to a live
+    //    replica and goes on there from the step it had reached: no lost
+    //    session, no new episode, every chunk the single server's, and z5
+    //    exits as soon as they are gone.
+    let mover = spawn_with("z5", &ckpt, &a, true);
+    mover.wait_ready().await;
+    wait_announced(&probe, &["z3", "z4", "z5"]).await;
+    let full: Vec<Vec<Vec<f32>>> = reference(&ckpt).await.to_vec();
+    let long_steps = super::STEPS;
+    let sessions = open_all(&b, 0..SESSIONS / 2).await;
+    let on_mover = sessions.iter().filter(|o| o.replica == "z5").count();
+    assert!(on_mover > 0, "{:?}", per_replica(&sessions));
+    let pace = 2 * PACE;
+    let run = tokio::spawn(run_all_steps(sessions, pace, long_steps));
+    tokio::time::sleep(pace * (long_steps as u32) / 3).await;
+    mover.signal("-TERM");
+    let signalled = Instant::now();
+    let mut moved = 0;
+    for o in run.await.expect("the episodes") {
+        o.assert_first_ok();
+        assert!(o.again.is_none(), "session {} was reopened", o.k);
+        assert_eq!(
+            o.first.chunks, full[o.k],
+            "session {} (opened on {}, ended on {}, {} moves)",
+            o.k, o.replica, o.last_replica, o.moves
+        );
+        if o.replica == "z5" {
+            assert_eq!(o.moves, 1, "session {} followed one move", o.k);
+            assert!(
+                ["z3", "z4"].contains(&o.last_replica.as_str()),
+                "{}",
+                o.last_replica
+            );
+            moved += 1;
+        } else {
+            assert_eq!(o.moves, 0, "session {} on {} did not move", o.k, o.replica);
+        }
+    }
+    let mut mover = mover;
+    let status = mover.wait_exit(Duration::from_secs(30)).await;
+    let exit_s = signalled.elapsed().as_secs_f64();
+    assert!(
+        status.success(),
+        "the handing-off replica exits cleanly: {status}"
+    );
+    eprintln!("zenoh fleet: {moved} sessions handed off; z5 exited {exit_s:.2} s after SIGTERM");
+    report.insert("handoff_moved".into(), moved.into());
+    report.insert("handoff_exit_s".into(), exit_s.into());
+    phase("handoff done");
 
     if let Some(path) = report_path {
         report.insert("replicas".into(), 3.into());

@@ -34,6 +34,7 @@ fn python_observation(session: &str, step: u64, info: &pb::PolicyInfo) -> pb::Ob
         state: vec![(0.1 * step as f64) as f32; info.state_dim as usize],
         prompt: None,
         rtc_delay: None,
+        resent: false,
     }
 }
 

@@ -488,6 +488,7 @@ impl<B: CanBus, C: Clock + Clone, L: PolicyLink> Bridge<B, C, L> {
             state,
             prompt: None,
             rtc_delay: None,
+            resent: false,
         };
         if self.link.send(obs).map_err(BridgeError::Policy)? {
             self.n.observations_sent += 1;

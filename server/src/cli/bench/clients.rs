@@ -312,6 +312,7 @@ impl Client {
             state: p.state.clone(),
             prompt: None,
             rtc_delay: None,
+            resent: false,
         };
         match self {
             Self::Grpc {

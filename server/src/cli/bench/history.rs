@@ -145,6 +145,7 @@ async fn feed(s: &mut Subject, step: u64, frames: &[bytes::Bytes]) -> Result<()>
         state: vec![0.1; info.state_dim as usize],
         prompt: None,
         rtc_delay: None,
+        resent: false,
     };
     let Some(ticket) = s.engine.observe(obs, ChunkWhen::Due).await? else {
         return Ok(());

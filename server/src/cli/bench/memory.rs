@@ -229,6 +229,7 @@ async fn feed(
                 state: vec![0.1; info.state_dim as usize],
                 prompt: None,
                 rtc_delay: None,
+                resent: false,
             };
             async move {
                 if let Some(ticket) = engine.observe(obs, ChunkWhen::Due).await? {

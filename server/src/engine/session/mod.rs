@@ -181,6 +181,11 @@ pub struct Session {
     pub stats: SessionStats,
     /// The last open, ingest or reset, for the idle timeout.
     pub last_active: Instant,
+    /// Imported over Zenoh, where both replicas may receive observations
+    /// during a move: until the client resends (marked `resent`), an
+    /// observation sent before it heard of the move is dropped, since it
+    /// will come again in order.
+    awaiting_resend: bool,
 }
 
 impl Session {
@@ -210,7 +215,13 @@ impl Session {
             write_back: Arc::default(),
             stats: SessionStats::default(),
             last_active: Instant::now(),
+            awaiting_resend: false,
         })
+    }
+
+    /// The door that opened it.
+    pub fn door(&self) -> super::Door {
+        self.open.door
     }
 
     /// The session's L.
@@ -248,6 +259,9 @@ impl Session {
         force: bool,
     ) -> Result<Option<PreparedRequest>, EngineError> {
         let started = Instant::now();
+        if self.drops_for_move(&obs) {
+            return Ok(None);
+        }
         let by_slot = self.validate(&obs, ctx)?;
         let step = obs.step;
         let new_prompt = match &obs.prompt {
@@ -302,6 +316,28 @@ impl Session {
         };
         self.evict(step, ctx);
         Ok(request)
+    }
+
+    /// Whether `obs` is dropped because of a move: a resent step the session
+    /// has seen, or, while it waits for the client's resend, one sent
+    /// before the client heard of the move (it comes again, resent).
+    fn drops_for_move(&mut self, obs: &Observation) -> bool {
+        if obs.resent && obs.step < self.next_unseen_step() {
+            return true;
+        }
+        if self.awaiting_resend {
+            if !obs.resent {
+                return true;
+            }
+            self.awaiting_resend = false;
+        }
+        false
+    }
+
+    /// Waits for the client's resend before taking observations (a
+    /// session imported over Zenoh).
+    pub fn await_resend(&mut self) {
+        self.awaiting_resend = true;
     }
 
     /// Caches the image tokens earlier chunks computed, unless their

@@ -57,6 +57,7 @@ fn observation_of_side(step: u64, side: u32) -> Observation {
         state: vec![0.5, step as f32],
         prompt: None,
         rtc_delay: None,
+        resent: false,
     }
 }
 
@@ -213,4 +214,36 @@ fn each_episode_starts_with_the_instructions_tokens() {
         unprompted.unwrap().unwrap().row.tokens,
         tokens("reach the red target")
     );
+}
+
+/// After a Zenoh import the session waits for the client's resend: what
+/// was sent before the client heard of the move is dropped (it comes
+/// again), a resent step already seen is dropped, and anything else is
+/// judged as usual.
+#[test]
+fn an_imported_session_takes_observations_from_the_resend_on() {
+    let ctx = context();
+    let mut s = Session::new("s".into(), &OpenSession::default(), &ctx).unwrap();
+    for step in 0..3 {
+        s.ingest(observation(step), &ctx, false).unwrap();
+    }
+    s.await_resend();
+    let resent = |step: u64| Observation {
+        resent: true,
+        ..observation(step)
+    };
+    // Sent before the move was known: dropped, even at the next step.
+    assert!(s.ingest(observation(3), &ctx, true).unwrap().is_none());
+    assert!(s.ingest(observation(4), &ctx, true).unwrap().is_none());
+    assert_eq!(s.next_unseen_step(), 3, "nothing was taken");
+    // The resend: step 3 is due (L = 2 from step 0: 0, 2, 4 …; forced here).
+    assert!(s.ingest(resent(3), &ctx, true).unwrap().is_some());
+    // A resent step seen already is dropped, not refused …
+    assert!(s.ingest(resent(3), &ctx, true).unwrap().is_none());
+    // … while a plain repeat is still refused, naming the step.
+    let Err(e) = s.ingest(observation(3), &ctx, true) else {
+        panic!("a plain repeat of step 3 was taken");
+    };
+    assert!(e.to_string().contains("step 3"), "{e}");
+    assert!(s.ingest(observation(4), &ctx, true).unwrap().is_some());
 }

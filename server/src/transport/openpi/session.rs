@@ -93,6 +93,7 @@ impl ConnSession {
             state: parsed.state,
             prompt: parsed.prompt,
             rtc_delay: None,
+            resent: false,
         };
         let started = Instant::now();
         let chunk = match s.engine.infer(obs.clone()).await {
@@ -133,6 +134,7 @@ impl ConnSession {
             seed: None,
             client: self.client.clone(),
             session_id: Some(self.id.clone()),
+            door: crate::engine::Door::Openpi,
             ..OpenSession::default()
         };
         s.engine.open_session(open.clone()).await?;

@@ -87,6 +87,8 @@ impl RequestError {
             message: self.to_string(),
             session_id: session_id.to_string(),
             step,
+            moved_step: None,
+            moved_to: None,
         }
     }
 }

@@ -18,6 +18,9 @@
 //!   session's keys. All are withdrawn when the session closes or expires,
 //!   or by the router when the replica dies: the client's signal that the
 //!   session is lost.
+//! * Handoff (`[zenoh] handoff`): while announced, the replica also
+//!   answers `<prefix>/@fleet/<replica>/import`; once its drain has
+//!   withdrawn it, it moves its sessions to the others (`handoff.rs`).
 
 use super::error::ZenohError;
 use super::keys::{Layout, Op};
@@ -26,7 +29,7 @@ use super::shared::Shared;
 use super::stream::Event;
 use super::{codec, declare_error};
 use crate::engine::Engine;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, HashMap};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -44,7 +47,7 @@ use zenoh::sample::SampleKind;
 const SWEEP: Duration = Duration::from_millis(500);
 
 /// What `<prefix>/@fleet/<replica>` answers (JSON).
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Status {
     /// This replica's name.
     pub replica: String,
@@ -71,6 +74,8 @@ pub struct Fleet {
     live: Arc<Mutex<BTreeSet<String>>>,
     /// Whether this replica's own token is declared (ready, not draining).
     announced: AtomicBool,
+    /// Whether a drain first hands the sessions to other replicas.
+    handoff: bool,
     held: Mutex<HashMap<String, Held>>,
     _watch: Subscriber<()>,
 }
@@ -86,6 +91,7 @@ impl Fleet {
         layout: Layout,
         session: zenoh::Session,
         inbox: Callback<Event>,
+        handoff: bool,
     ) -> Result<Self, ZenohError> {
         let live = Arc::new(Mutex::new(BTreeSet::new()));
         let (seen, watch_layout) = (live.clone(), layout.clone());
@@ -113,9 +119,25 @@ impl Fleet {
             inbox,
             live,
             announced: AtomicBool::new(false),
+            handoff,
             held: Mutex::new(HashMap::new()),
             _watch: watch,
         })
+    }
+
+    /// This replica's name.
+    pub fn replica(&self) -> &str {
+        &self.replica
+    }
+
+    /// The key layout.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    /// The sessions whose keys this replica holds.
+    pub fn held_sessions(&self) -> Vec<String> {
+        lock(&self.held).keys().cloned().collect()
     }
 
     /// Whether this replica answers an open query (the others drop it).
@@ -276,6 +298,12 @@ async fn announced(
         .declare_token(key.clone())
         .await
         .map_err(|e| declare_error("liveliness token", key.clone(), e))?;
+    let import_key = fleet.layout.import(&fleet.replica);
+    let import = fleet
+        .session
+        .declare_queryable(import_key.clone())
+        .await
+        .map_err(|e| declare_error("queryable", import_key.clone(), e))?;
     fleet.announced.store(true, Ordering::SeqCst);
     tracing::info!(%key, "zenoh fleet: replica announced");
     loop {
@@ -284,10 +312,12 @@ async fn announced(
         let query = tokio::select! {
             _ = stop.wait_for(|s| *s) => None,
             _ = ready.wait_for(|r| !*r) => None,
-            q = status.recv_async() => q.ok(),
+            q = status.recv_async() => q.ok().map(|q| (false, q)),
+            q = import.recv_async() => q.ok().map(|q| (true, q)),
         };
         match query {
-            Some(q) => answer_status(shared, fleet, &key, q).await,
+            Some((false, q)) => answer_status(shared, fleet, &key, q).await,
+            Some((true, q)) => super::handoff::answer_import(shared, fleet, q).await,
             None => break,
         }
     }
@@ -295,10 +325,15 @@ async fn announced(
     if let Err(e) = token.undeclare().await {
         tracing::debug!(%key, error = %e, "zenoh fleet: undeclaring the token");
     }
-    if let Err(e) = status.undeclare().await {
-        tracing::debug!(%key, error = %e, "zenoh fleet: undeclaring the status queryable");
+    for q in [status, import] {
+        if let Err(e) = q.undeclare().await {
+            tracing::debug!(%key, error = %e, "zenoh fleet: undeclaring a queryable");
+        }
     }
     tracing::info!(%key, "zenoh fleet: replica withdrawn (no new sessions here)");
+    if fleet.handoff && engine.is_draining() && !*stop.borrow() {
+        super::handoff::hand_off_all(shared, fleet).await;
+    }
     Ok(())
 }
 

@@ -63,6 +63,12 @@ impl Layout {
         format!("{}/@fleet/{replica}", self.prefix)
     }
 
+    /// Replica `replica`'s import queryable (handoff):
+    /// `<prefix>/@fleet/<replica>/import`, which `@fleet/*` does not match.
+    pub fn import(&self, replica: &str) -> String {
+        format!("{}/@fleet/{replica}/import", self.prefix)
+    }
+
     /// Every replica's token: `<prefix>/@fleet/*`.
     pub fn any_replica(&self) -> String {
         self.replica("*")
@@ -155,5 +161,7 @@ mod tests {
         assert_eq!(l.replica_of("robots/fibvla/@fleet/r1/x"), None);
         assert_eq!(l.replica_of("robots/fibvla/s1/obs"), None);
         assert_eq!(l.holder("s1", "r1"), "robots/fibvla/s1/holder/r1");
+        assert_eq!(l.import("r1"), "robots/fibvla/@fleet/r1/import");
+        assert_eq!(l.replica_of(&l.import("r1")), None);
     }
 }

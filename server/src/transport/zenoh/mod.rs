@@ -19,6 +19,7 @@ mod codec;
 mod config;
 mod error;
 mod fleet;
+mod handoff;
 mod keys;
 mod queries;
 mod shared;
@@ -88,7 +89,13 @@ async fn open(
         IntoHandler::<Event>::into_handler(FifoChannel::new(stream::INBOX_CAPACITY));
     let fleet = match c.fleet {
         true => {
-            let f = fleet::Fleet::new(replica, layout.clone(), session.clone(), inbox_tx.clone());
+            let f = fleet::Fleet::new(
+                replica,
+                layout.clone(),
+                session.clone(),
+                inbox_tx.clone(),
+                c.handoff,
+            );
             Some(f.await?)
         }
         false => None,

@@ -122,8 +122,10 @@ async fn answer(shared: &Shared, kind: Kind, query: &Query) -> Result<Answer, Re
                 "fibvla.v1.OpenSessionRequest",
             )
             .map_err(|e| (e, session))?;
-            let open =
-                proto::open_session(req, client, Some(session.to_string())).map_err(failed)?;
+            let open = crate::engine::OpenSession {
+                door: crate::engine::Door::Zenoh,
+                ..proto::open_session(req, client, Some(session.to_string())).map_err(failed)?
+            };
             let opened = engine.open_session(open).await.map_err(failed)?;
             if let Some(fleet) = &shared.fleet {
                 if let Err(e) = fleet.hold(&opened.session_id).await {

@@ -320,6 +320,7 @@ async fn ingest(
             instruction: obs.prompt.clone().unwrap_or_default(),
             client: msg.client,
             session_id: Some(session.to_string()),
+            door: crate::engine::Door::Zenoh,
             ..OpenSession::default()
         };
         // Losing a race with `/open` is fine.
