@@ -52,10 +52,11 @@ fn replica_process() {
             std::process::exit(1);
         }
     });
-    // The drain's handoff summary, read back by the handoff phase.
+    // The drains' handoff summaries (gRPC's, Zenoh's), read back by the
+    // handoff phases.
     let _ = tracing_subscriber::fmt()
         .json()
-        .with_env_filter("warn,fibvla::serve=info")
+        .with_env_filter("warn,fibvla::serve=info,fibvla::transport::zenoh::handoff=info")
         .with_writer(std::io::stderr)
         .try_init();
     let rt = tokio::runtime::Runtime::new().expect("a runtime");
@@ -820,12 +821,17 @@ async fn run_links(links: Vec<(usize, Link)>, pace: Duration) -> Vec<(usize, Lin
 
 /// The draining replica's handoff summary, from its JSON log.
 fn handoff_summary(log: &Path) -> serde_json::Value {
+    log_fields(log, "handed the open sessions to other replicas")
+}
+
+/// The fields of the JSON log line of `log` whose message is `message`.
+fn log_fields(log: &Path, message: &str) -> serde_json::Value {
     let text = std::fs::read_to_string(log).expect("the replica's log");
     text.lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .map(|v| v["fields"].clone())
-        .find(|f| f["message"] == "handed the open sessions to other replicas")
-        .unwrap_or_else(|| panic!("no handoff summary in {}", log.display()))
+        .find(|f| f["message"] == message)
+        .unwrap_or_else(|| panic!("no {message:?} in {}", log.display()))
 }
 
 /// Sets `key` in the JSON object in `path` (both fleet tests write there).

@@ -8,7 +8,7 @@
 //! With `FIBVLA_FLEET_REPORT=FILE` it also measures chunks/s with 1, 2
 //! and 3 replicas and adds its figures to FILE under `"zenoh"`.
 
-use super::{open_request, reference, Replica, PACE, SESSIONS};
+use super::{log_fields, open_request, reference, Replica, PACE, SESSIONS};
 use fibvla::transport::zenoh::api as zenoh;
 use fibvla_client::link::{Link, LinkError};
 use fibvla_proto::v1 as pb;
@@ -503,7 +503,7 @@ async fn a_zenoh_fleet_places_each_session_on_one_replica_and_survives_a_kill_an
     tokio::time::sleep(pace * (long_steps as u32) / 3).await;
     mover.signal("-TERM");
     let signalled = Instant::now();
-    let mut moved = 0;
+    let mut moved = 0u64;
     for o in run.await.expect("the episodes") {
         o.assert_first_ok();
         assert!(o.again.is_none(), "session {} was reopened", o.k);
@@ -531,9 +531,28 @@ async fn a_zenoh_fleet_places_each_session_on_one_replica_and_survives_a_kill_an
         status.success(),
         "the handing-off replica exits cleanly: {status}"
     );
-    eprintln!("zenoh fleet: {moved} sessions handed off; z5 exited {exit_s:.2} s after SIGTERM");
-    report.insert("handoff_moved".into(), moved.into());
-    report.insert("handoff_exit_s".into(), exit_s.into());
+    let summary = log_fields(
+        &mover.log_path(),
+        "zenoh: handed the open sessions to other replicas",
+    );
+    assert_eq!(summary["moved"].as_u64(), Some(moved), "{summary}");
+    assert_eq!(summary["stayed"].as_u64(), Some(0), "{summary}");
+    let bytes = summary["bytes"].as_u64().unwrap_or(0) as f64 / moved.max(1) as f64;
+    eprintln!(
+        "zenoh fleet: {moved} sessions handed off, {bytes:.0} B each, at most {} ms each; \
+         z5 exited {exit_s:.2} s after SIGTERM",
+        summary["max_ms"]
+    );
+    report.insert(
+        "handoff".into(),
+        serde_json::json!({
+            "sessions": moved,
+            "bit_exact": true,
+            "bytes_per_session": bytes,
+            "max_ms_per_session": summary["max_ms"],
+            "exit_s": exit_s,
+        }),
+    );
     phase("handoff done");
 
     if let Some(path) = report_path {

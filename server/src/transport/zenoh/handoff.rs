@@ -41,12 +41,14 @@ pub async fn hand_off_all(shared: &Shared, fleet: &Fleet) {
         return;
     }
     let started = Instant::now();
-    let (mut moved, mut stayed, mut bytes) = (0usize, 0usize, 0usize);
+    let (mut moved, mut stayed, mut bytes, mut max_ms) = (0usize, 0usize, 0usize, 0f64);
     for id in &ids {
+        let one = Instant::now();
         match hand_off(shared, fleet, id).await {
             Ok(n) => {
                 moved += 1;
                 bytes += n;
+                max_ms = max_ms.max(one.elapsed().as_secs_f64() * 1e3);
             }
             // Closed meanwhile: nothing to move.
             Err(RequestError::Engine(EngineError::NotFound(_))) => {}
@@ -60,7 +62,8 @@ pub async fn hand_off_all(shared: &Shared, fleet: &Fleet) {
         moved,
         stayed,
         bytes,
-        ms = started.elapsed().as_secs_f64() * 1e3,
+        max_ms,
+        total_ms = started.elapsed().as_secs_f64() * 1e3,
         "zenoh: handed the open sessions to other replicas"
     );
 }
