@@ -25,6 +25,8 @@ x-replica: &replica
     FIBVLA_ZENOH_MODE: client
     FIBVLA_ZENOH_CONNECT: tcp/zenohd:7447
     FIBVLA_ZENOH_FLEET: "true"
+    # ... and its Zenoh sessions to the other live replicas.
+    FIBVLA_ZENOH_HANDOFF: "true"
     # A Zenoh client does not listen; the router does.
     FIBVLA_ZENOH_LISTEN: ""
   # Above FIBVLA_DRAIN_TIMEOUT_S: `docker compose stop` (SIGTERM) lets a

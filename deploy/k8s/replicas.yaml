@@ -144,6 +144,9 @@ spec:
             # One replica of the Zenoh fleet (docs/fleet.md).
             - name: FIBVLA_ZENOH_FLEET
               value: "true"
+            # On SIGTERM its Zenoh sessions move to the other live replicas.
+            - name: FIBVLA_ZENOH_HANDOFF
+              value: "true"
             # A Zenoh client does not listen; the router does.
             - name: FIBVLA_ZENOH_LISTEN
               value: ""
