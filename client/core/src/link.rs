@@ -48,6 +48,13 @@ pub enum LinkError {
     /// A Zenoh query that no server answered.
     #[error("no reply from {0} (is a FibVLA server on this Zenoh network?)")]
     NoReply(String),
+    /// A Zenoh fleet's query was answered by the replica the session left
+    /// (followed by [`Link::reset`] and [`Link::close`] themselves).
+    #[error("the session moved to replica {replica}")]
+    Moved {
+        /// The replica that holds it now.
+        replica: String,
+    },
     /// The server holding the session is gone or no longer knows it (a
     /// replica that crashed or restarted, a session that expired): open a
     /// new one.
@@ -406,9 +413,11 @@ impl Link {
                 g.client.reset(&id).await.map_err(|e| grpc_error(&id, e))
             }
             Self::Zenoh(z) => {
-                z.query("reset", None, Vec::new()).await?;
-                // Drop chunks of the previous episode still queued.
+                z.session_query("reset").await?;
+                // Drop chunks of the previous episode still queued; its
+                // observations are never sent again.
                 while z.chunks.try_recv().ok().flatten().is_some() {}
+                z.unanswered.clear();
                 Ok(())
             }
         }
@@ -424,7 +433,7 @@ impl Link {
                 let _ = g.client.close(&id).await;
             }
             Self::Zenoh(z) => {
-                let _ = z.query("close", None, Vec::new()).await;
+                let _ = z.session_query("close").await;
             }
         }
     }
@@ -588,6 +597,30 @@ impl ZenohLink {
         }
     }
 
+    /// `/reset` or `/close` of the open session. Behind a fleet, an answer
+    /// that the session moved (a query racing a handoff) is followed: the
+    /// query goes again once the new holder's token is seen.
+    async fn session_query(&mut self, verb: &str) -> Result<Vec<u8>, LinkError> {
+        let mut moves = 0;
+        loop {
+            match self.query(verb, None, Vec::new()).await {
+                Err(LinkError::Moved { replica }) if moves < MAX_MOVES => {
+                    moves += 1;
+                    if self.replica() != Some(replica.as_str()) {
+                        self.adopt(replica).await?;
+                    }
+                }
+                Err(LinkError::Moved { replica }) => {
+                    return Err(LinkError::SessionLost {
+                        session: self.id.clone(),
+                        reason: format!("it kept moving (last to replica {replica})"),
+                    })
+                }
+                other => return other,
+            }
+        }
+    }
+
     /// One query on `<prefix>/<session>/<verb>` (for `replica` only, in a
     /// fleet); the first reply's payload.
     async fn query(
@@ -616,7 +649,16 @@ impl ZenohLink {
             .map_err(|_| LinkError::NoReply(key))?;
         match reply.result() {
             Ok(s) => Ok(s.payload().to_bytes().to_vec()),
-            Err(e) => Err(server_error(&e.payload().to_bytes())),
+            Err(e) => {
+                let bytes = e.payload().to_bytes();
+                match pb::ErrorReply::decode(&*bytes)
+                    .ok()
+                    .and_then(|r| r.moved_to)
+                {
+                    Some(replica) if self.holder.is_some() => Err(LinkError::Moved { replica }),
+                    _ => Err(server_error(&bytes)),
+                }
+            }
         }
     }
 
@@ -740,6 +782,22 @@ impl ZenohLink {
     /// on are sent again, marked as resent.
     async fn follow(&mut self, next_step: u64, to: String) -> Result<(), LinkError> {
         tracing::info!(session = %self.id, next_step, replica = %to, "following the moved session");
+        self.adopt(to).await?;
+        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
+            self.unanswered.pop_front();
+        }
+        for obs in &mut self.unanswered {
+            obs.resent = true;
+        }
+        for obs in &self.unanswered {
+            self.put(obs).await?;
+        }
+        Ok(())
+    }
+
+    /// Takes `to` as the session's holder once its token is seen (its
+    /// subscriber and queryables are declared by then).
+    async fn adopt(&mut self, to: String) -> Result<(), LinkError> {
         if let Some((current, _)) = &mut self.holder {
             *current = to.clone();
         }
@@ -760,15 +818,6 @@ impl ZenohLink {
                     })
                 }
             }
-        }
-        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
-            self.unanswered.pop_front();
-        }
-        for obs in &mut self.unanswered {
-            obs.resent = true;
-        }
-        for obs in &self.unanswered {
-            self.put(obs).await?;
         }
         Ok(())
     }
