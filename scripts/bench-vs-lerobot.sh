@@ -7,6 +7,8 @@
 # over rounds (resampled in pairs; 2000 resamples, fixed seed).
 #
 #   [POLICY=pi0|pi05|smolvla] [PRESET=small|full] scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
+#   DIMS=FILE scripts/bench-vs-lerobot.sh …   # sizes from a dims.json (pi0, pi0.5),
+#       e.g. docs/bench/dims-full-width-1.json: pi0's real widths and vision tower, 1 layer per stream
 #
 # Needs the reference virtualenv (tests/reference/setup.sh) and a built
 # `fibvla` (FIBVLA_BIN, default target/release/fibvla if present, else
@@ -24,16 +26,22 @@ py=.venv-ref/bin/python
 [ -x "$py" ] || { echo "bench-vs-lerobot: run tests/reference/setup.sh first" >&2; exit 1; }
 # Plain pi0 or pi0.5 (POLICY=pi05; LeRobot has no FibVLA history), LeRobot
 # layout + dims.json.
-policy="${POLICY:-pi0}" preset="${PRESET:-small}"
+policy="${POLICY:-pi0}" preset="${PRESET:-small}" dims="${DIMS:-}"
 ckpt=target/bench-checkpoints/vs-lerobot-$preset-$policy
+extra=() stages=()
+if [ -n "$dims" ]; then
+  ckpt=target/bench-checkpoints/vs-lerobot-$(basename "$dims" .json)-$policy
+  extra=(--dims "$dims")
+  stages=(--stages)
+fi
 [ -f "$ckpt/model.safetensors" ] || "$bin" make-checkpoint --preset "$preset" --policy "$policy" \
-  --cameras image,wrist_image --out "$ckpt" >/dev/null
+  --cameras image,wrist_image "${extra[@]}" --out "$ckpt" >/dev/null
 out="$(mktemp)"
 for r in $(seq "$rounds"); do
   RAYON_NUM_THREADS="$threads" "$bin" bench model --checkpoint "$ckpt" \
     --iters "$iters" --warmup 1 --json | sed "s/^/candle $r /" >>"$out"
   "$py" tests/reference/bench_lerobot.py "$ckpt" --threads "$threads" \
-    --iters "$iters" --warmup 1 2>/dev/null | tail -1 | sed "s/^/lerobot $r /" >>"$out"
+    --iters "$iters" --warmup 1 "${stages[@]}" 2>/dev/null | tail -1 | sed "s/^/lerobot $r /" >>"$out"
 done
 "$py" - "$out" "$bin" "$threads" <<'PY'
 import json, random, statistics, sys
@@ -43,8 +51,13 @@ torch = {int(r): json.loads(j) for k, r, j in rows if k == "lerobot"}
 per_round = []
 for r in sorted(candle):
     c, t = candle[r]["total"]["median_ms"], torch[r]["median_ms"]
-    per_round.append({"round": r, "candle_ms": c, "lerobot_ms": t, "ratio": c / t,
-                      "candle_stages_ms": {s: candle[r][s]["median_ms"] for s in ("vision", "prefix", "denoise")}})
+    row = {"round": r, "candle_ms": c, "lerobot_ms": t, "ratio": c / t,
+           "candle_stages_ms": {s: candle[r][s]["median_ms"] for s in ("vision", "prefix", "denoise")}}
+    if "stages_median_ms" in torch[r]:
+        row["lerobot_stages_ms"] = torch[r]["stages_median_ms"]
+        row["stage_ratios"] = {s: row["candle_stages_ms"][s] / torch[r]["stages_median_ms"][s]
+                               for s in ("vision", "prefix", "denoise")}
+    per_round.append(row)
 def mean_ratio(idx):
     return (sum(per_round[i]["candle_ms"] for i in idx)
             / sum(per_round[i]["lerobot_ms"] for i in idx))
@@ -68,6 +81,10 @@ print(json.dumps({
     "ratio_range": [min(p["ratio"] for p in per_round), max(p["ratio"] for p in per_round)],
     "ratio_of_means": mean_ratio(range(n)),
     "ratio_of_means_ci95": [boot[50], boot[1949]],
+    **({"stage_ratio_of_means": {
+        s: sum(p["candle_stages_ms"][s] for p in per_round)
+           / sum(p["lerobot_stages_ms"][s] for p in per_round)
+        for s in ("vision", "prefix", "denoise")}} if "lerobot_stages_ms" in per_round[0] else {}),
     "rounds": per_round,
 }, indent=1))
 PY

@@ -76,6 +76,8 @@ def main():
     ap.add_argument("--valid-tokens", type=int, default=20)
     ap.add_argument("--dtype", choices=["float32", "bfloat16"], default=None, help="override config.dtype")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stages", action="store_true",
+                    help="also time pi0's stages (embed_prefix, the prefix pass, the denoise steps)")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -115,16 +117,48 @@ def main():
         vocab = vocab_smol
     batch, noise = build_batch(policy.config, args.batch, args.valid_tokens, args.seed, vocab)
 
+    stage_ms = {"vision": 0.0, "prefix": 0.0, "denoise": 0.0}
+    if args.stages:
+        # pi0 / pi0.5's sample_actions: embed_prefix (the vision tower and
+        # the language embedding), one paligemma_with_expert.forward over
+        # the prefix, then denoise_step per Euler step (which calls the
+        # same forward for the suffix: counted as denoise only).
+        model = policy.model
+        inside = {"denoise": False}
+
+        def timed(fn, stage):
+            def wrapper(*a, **kw):
+                if stage == "prefix" and inside["denoise"]:
+                    return fn(*a, **kw)
+                t = time.perf_counter()
+                if stage == "denoise":
+                    inside["denoise"] = True
+                try:
+                    return fn(*a, **kw)
+                finally:
+                    if stage == "denoise":
+                        inside["denoise"] = False
+                    stage_ms[stage] += (time.perf_counter() - t) * 1000.0
+            return wrapper
+
+        model.embed_prefix = timed(model.embed_prefix, "vision")
+        model.paligemma_with_expert.forward = timed(model.paligemma_with_expert.forward, "prefix")
+        model.denoise_step = timed(model.denoise_step, "denoise")
+
     def once():
         return policy.predict_action_chunk({k: v for k, v in batch.items()}, noise=noise.clone())
 
     for _ in range(args.warmup):
         once()
-    times = []
+    times, stages = [], {k: [] for k in stage_ms}
     for _ in range(args.iters):
+        for k in stage_ms:
+            stage_ms[k] = 0.0
         t = time.perf_counter()
         out = once()
         times.append((time.perf_counter() - t) * 1000.0)
+        for k, v in stage_ms.items():
+            stages[k].append(v)
     arr = np.array(times)
     n_cams = sum(1 for k in batch if k.startswith("observation.images."))
     result = {
@@ -147,6 +181,8 @@ def main():
         "policy": config.type,
         "tokens": int(policy.config.tokenizer_max_length),
     }
+    if args.stages:
+        result["stages_median_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
     print(json.dumps(result))
 
 

@@ -25,6 +25,11 @@ pub struct MakeArgs {
     /// Output directory (LeRobot layout).
     #[arg(long)]
     pub out: PathBuf,
+    /// Sizes from a dims.json instead of the preset's (pi0 and pi0.5),
+    /// e.g. the real widths with few layers, to time each full-size
+    /// component (tests/reference/README.md has the schema).
+    #[arg(long)]
+    pub dims: Option<PathBuf>,
     #[arg(long, default_value_t = 8)]
     pub state_dim: usize,
     #[arg(long, default_value_t = 7)]
@@ -73,10 +78,23 @@ pub fn make(args: MakeArgs) -> Result<()> {
     opts.chunk = args.chunk;
     opts.history = history_from_arg(&args.history)?;
     opts.set_policy(args.policy, args.preset)?;
+    if let Some(path) = &args.dims {
+        if args.policy == Policy::SmolVla {
+            bail!("--dims sizes pi0 and pi0.5; SmolVLA's sizes come from its VLM's configuration");
+        }
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("--dims {}: cannot read it", path.display()))?;
+        opts.dims = serde_json::from_str(&text)
+            .with_context(|| format!("--dims {}: not a dims.json", path.display()))?;
+        opts.standard_dims = false;
+    }
     make_checkpoint(&opts, &args.out)?;
+    let sizes = match &args.dims {
+        Some(path) => format!("the sizes of {}", path.display()),
+        None => format!("{:?}", args.preset),
+    };
     println!(
-        "wrote {:?} {} checkpoint to {}",
-        args.preset,
+        "wrote a {} checkpoint ({sizes}) to {}",
         args.policy.name(),
         args.out.display()
     );
