@@ -425,6 +425,9 @@ impl Episode<'_> {
         let mut due = 0u64;
         let mut success = false;
         let mut world = 0usize;
+        // The newest chunk received, and the last step the arm moved at.
+        let mut newest: Option<pb::ActionChunk> = None;
+        let mut last_moved: Option<u64> = None;
         while world < self.max_steps {
             let w = world as u64;
             self.send(w, &frame).await?;
@@ -458,12 +461,29 @@ impl Episode<'_> {
                 self.tally.chunk(&c, sent.elapsed());
                 let fresh = c.rtc.map_or(c.start_step, |r| r.first_fresh_step);
                 queue.push_fresh_from(&c, fresh)?;
+                newest = Some(c);
             }
             queue.prune(w);
+            if queue.action_at(w).is_none() {
+                if let Some(c) = newest.take() {
+                    // A chunk later than its own horizon (d ≥ H) has no
+                    // action left for now. If the arm has held still since
+                    // its observation, its plan still starts from where the
+                    // arm is: it runs from its first action, as a
+                    // synchronous client would run it.
+                    let held_since = last_moved.is_none_or(|m| m < c.start_step);
+                    if held_since && c.start_step + u64::from(c.horizon) <= w {
+                        queue.push(&pb::ActionChunk { start_step: w, ..c })?;
+                    }
+                }
+            }
             let (action, source) = match queue.action_at(w) {
                 Some(a) => (a.to_vec(), queue.source_at(w)),
                 None => (self.env.hold_action(), None),
             };
+            if source.is_some() {
+                last_moved = Some(w);
+            }
             let (done, ok, f) = self.act(&action, source)?;
             world += 1;
             (frame, success) = (f, ok);
@@ -587,5 +607,50 @@ mod tests {
             steps.len()
         );
         assert!(r.boundary.boundaries >= 1);
+    }
+
+    /// A model slower than its chunk is long (d ≥ H): every chunk arrives
+    /// with no action left for its steps. The arm, holding since the
+    /// chunk's observation, runs it from its first action instead of
+    /// waiting for ever; each such run starts only after a hold.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_chunk_later_than_its_horizon_runs_from_its_first_action_after_a_hold() {
+        let delay = Duration::from_millis(80);
+        let server =
+            fake::FakeServer::start_with_delay(fake::info(4, 4), step_stamped(4), delay).await;
+        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
+        let mut link = server.link("reach").await;
+        let clock = ClockOptions {
+            hz: 100.0,
+            execution: Execution::Async(Merge::Index),
+        };
+        let mut opts = options(1, 60);
+        opts.trace = true;
+        let r = run_clocked(&mut link, env.as_mut(), &opts, &clock, 3, |_| {})
+            .await
+            .unwrap();
+        link.close().await;
+        let trace = r.per_episode[0].trace.as_ref().unwrap();
+        let ran: Vec<usize> = (0..trace.len())
+            .filter(|&w| trace[w].source.is_some())
+            .collect();
+        assert!(ran.len() >= 8, "the arm moved at {ran:?}");
+        for &w in &ran {
+            let s = &trace[w];
+            let start = s.source.unwrap();
+            // A re-based run: the chunk's own actions, from its first, and
+            // the step before its start held (or was its previous action).
+            assert!(start <= w as u64, "step {w} ran a chunk from the future");
+            let i = w as u64 - start;
+            assert!(i < 4, "step {w}: index {i} beyond the horizon");
+            if i == 0 {
+                assert!(
+                    w == 0 || trace[w - 1].source.is_none(),
+                    "step {w} did not follow a hold"
+                );
+            }
+            let stamp = trace[w - i as usize].action[0];
+            assert_eq!(s.action[0], stamp + i as f32, "step {w} ran {s:?}");
+        }
     }
 }
