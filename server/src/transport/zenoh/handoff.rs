@@ -2,8 +2,9 @@
 //! replica moves each of its Zenoh sessions to another live replica, which
 //! continues it bit-exact (docs/fleet.md).
 //!
-//! Per session: hold it still (`Engine::begin_move`), send its
-//! `SessionState` to the least loaded live replica's
+//! The fleet's statuses are asked once per drain. Per session: hold it
+//! still (`Engine::begin_move`), send its `SessionState` to the least
+//! loaded live replica's
 //! `<prefix>/@fleet/<replica>/import` queryable, which restores it and
 //! declares its keys and holder token; then commit here (later requests
 //! are answered "moved"), publish the MOVED notice (next step, new
@@ -41,10 +42,12 @@ pub async fn hand_off_all(shared: &Shared, fleet: &Fleet) {
         return;
     }
     let started = Instant::now();
+    // Asked once per drain; each move then counts against its replica.
+    let mut offers = statuses(shared, fleet).await;
     let (mut moved, mut stayed, mut bytes, mut max_ms) = (0usize, 0usize, 0usize, 0f64);
     for id in &ids {
         let one = Instant::now();
-        match hand_off(shared, fleet, id).await {
+        match hand_off(shared, fleet, id, &mut offers).await {
             Ok(n) => {
                 moved += 1;
                 bytes += n;
@@ -68,16 +71,26 @@ pub async fn hand_off_all(shared: &Shared, fleet: &Fleet) {
     );
 }
 
-/// Moves one session; the encoded state's size once another replica holds it.
-async fn hand_off(shared: &Shared, fleet: &Fleet, id: &str) -> Result<usize, RequestError> {
+/// Moves one session to the least loaded of `offers` that takes it; the
+/// encoded state's size once another replica holds it.
+async fn hand_off(
+    shared: &Shared,
+    fleet: &Fleet,
+    id: &str,
+    offers: &mut [Status],
+) -> Result<usize, RequestError> {
     let started = Instant::now();
     let engine = &shared.engine;
     let leaving = engine.begin_move(id, IN_FLIGHT_WAIT).await?;
     let state = proto::session_state(leaving.snapshot(), &engine.info().model).encode_to_vec();
     let mut refusals = Vec::new();
-    for target in candidates(shared, fleet).await {
+    let load = |s: &Status| s.sessions as f64 / s.capacity.max(1) as f64;
+    offers.sort_by(|a, b| load(a).total_cmp(&load(b)).then(a.replica.cmp(&b.replica)));
+    for offer in offers.iter_mut().filter(|s| s.sessions < s.capacity) {
+        let target = offer.replica.clone();
         match import_on(shared, fleet, &target, state.clone()).await {
             Ok(replica) => {
+                offer.sessions += 1;
                 let to = leaving.commit(&replica);
                 notify_moved(shared, id, to.next_step, &to.replica).await;
                 fleet.release(id);
@@ -99,8 +112,8 @@ async fn hand_off(shared: &Shared, fleet: &Fleet, id: &str) -> Result<usize, Req
     }))
 }
 
-/// The other live replicas with room, least loaded first.
-async fn candidates(shared: &Shared, fleet: &Fleet) -> Vec<String> {
+/// The other live replicas' statuses.
+async fn statuses(shared: &Shared, fleet: &Fleet) -> Vec<Status> {
     let mut get = shared
         .session
         .get(shared.layout.any_replica())
@@ -115,14 +128,12 @@ async fn candidates(shared: &Shared, fleet: &Fleet) -> Vec<String> {
     while let Ok(reply) = replies.recv_async().await {
         let Ok(sample) = reply.result() else { continue };
         if let Ok(s) = serde_json::from_slice::<Status>(&sample.payload().to_bytes()) {
-            if s.replica != fleet.replica() && s.sessions < s.capacity {
+            if s.replica != fleet.replica() {
                 offers.push(s);
             }
         }
     }
-    let load = |s: &Status| s.sessions as f64 / s.capacity.max(1) as f64;
-    offers.sort_by(|a, b| load(a).total_cmp(&load(b)).then(a.replica.cmp(&b.replica)));
-    offers.into_iter().map(|s| s.replica).collect()
+    offers
 }
 
 /// Asks `target` to take the session; its name once it holds it.
