@@ -649,37 +649,8 @@ async fn a_fleet_behind_haproxy_is_bit_exact_spreads_sessions_and_survives_a_kil
     let links = open_links(&lb.url, 0..SESSIONS).await;
     // An independent client too: grpcio follows its session's move by the
     // MOVED status's trailers alone.
-    let ready = scratch().join("fleet").join("python-peer-open");
-    let _ = std::fs::remove_file(&ready);
-    let (addr, ready_arg) = (
-        lb.url.trim_start_matches("http://").to_string(),
-        ready.display().to_string(),
-    );
-    let python = tokio::task::spawn_blocking(move || {
-        let script = repo_root().join("tests/python/grpc_handoff_peer.py");
-        run_python(
-            &script,
-            &[
-                "--server",
-                &addr,
-                "--replica",
-                "r1h",
-                "--pace",
-                "0.15",
-                "--ready-file",
-                &ready_arg,
-            ],
-            Duration::from_secs(180),
-        )
-    });
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !ready.exists() {
-        assert!(
-            Instant::now() < deadline,
-            "the Python peer never opened its session"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let addr = lb.url.trim_start_matches("http://").to_string();
+    let python = handoff_peer("grpc_handoff_peer.py", &addr, "r1h").await;
     let on_handing: Vec<usize> = links
         .iter()
         .filter(|(_, l)| l.replica() == Some("r1h"))
@@ -817,6 +788,44 @@ async fn run_links(links: Vec<(usize, Link)>, pace: Duration) -> Vec<(usize, Lin
         out.push(t.await.expect("an episode task"));
     }
     out
+}
+
+/// Starts a Python handoff peer (`tests/python/SCRIPT`) against `server`,
+/// its session opened on `replica`, paced at 0.15 s a step; returns once
+/// the peer says its session is open, with the task that yields its output.
+async fn handoff_peer(
+    script: &str,
+    server: &str,
+    replica: &str,
+) -> tokio::task::JoinHandle<String> {
+    let ready = scratch().join("fleet").join(format!("{script}-open"));
+    let _ = std::fs::remove_file(&ready);
+    let script = repo_root().join("tests/python").join(script);
+    let args: Vec<String> = [
+        "--server",
+        server,
+        "--replica",
+        replica,
+        "--pace",
+        "0.15",
+        "--ready-file",
+        &ready.display().to_string(),
+    ]
+    .map(String::from)
+    .to_vec();
+    let python = tokio::task::spawn_blocking(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        run_python(&script, &args, Duration::from_secs(180))
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ready.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "the Python peer never opened its session"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    python
 }
 
 /// The draining replica's handoff summary, from its JSON log.

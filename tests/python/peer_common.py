@@ -1,8 +1,10 @@
 """What the Python gRPC and Zenoh peers share: the protobuf modules compiled
-from proto/ with grpcio-tools, and the synthetic observation both send (the
-same frames as `python_observation` in tests/integration/zenoh.rs).
+from proto/ with grpcio-tools, the synthetic observation both send (the
+same frames as `python_observation` in tests/integration/zenoh.rs), and the
+Zenoh peers' session.
 """
 
+import json
 import pathlib
 import sys
 import tempfile
@@ -43,3 +45,18 @@ def observation(pb, session, info, step):
             pixels[i : i + 3] = b"\xe0\xc0\x30"
     images = [pb.Image(camera=c, width=w, height=h, raw_rgb=bytes(pixels)) for c in info.cameras]
     return pb.Observation(session_id=session, step=step, images=images, state=[0.1 * step] * info.state_dim)
+
+
+def open_zenoh(endpoint, mode):
+    """An eclipse-zenoh session connected to `endpoint` only (no scouting):
+    `mode` "peer" (listening nowhere) or "client"."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if mode == "peer":
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("listen/endpoints", "[]")
+    return zenoh.open(conf)

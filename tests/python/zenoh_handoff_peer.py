@@ -14,7 +14,7 @@ import threading
 import time
 
 import zenoh
-from peer_common import compile_proto, observation
+from peer_common import compile_proto, observation, open_zenoh
 
 
 def main():
@@ -30,11 +30,7 @@ def main():
     args = ap.parse_args()
     pb = compile_proto(grpc=False)
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([args.server]))
-    z = zenoh.open(conf)
+    z = open_zenoh(args.server, "client")
     base = f"{args.prefix}/{args.session}"
     chunks, errors = queue.Queue(), queue.Queue()
     holders, changed = set(), threading.Condition()

@@ -12,7 +12,7 @@ import sys
 import time
 
 import zenoh
-from peer_common import compile_proto, observation
+from peer_common import compile_proto, observation, open_zenoh
 
 
 def main():
@@ -25,13 +25,7 @@ def main():
     args = ap.parse_args()
     pb = compile_proto(grpc=False)
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([args.server]))
-    z = zenoh.open(conf)
+    z = open_zenoh(args.server, "peer")
     base = f"{args.prefix}/{args.session}"
     chunks, errors = queue.Queue(), queue.Queue()
     subs = [

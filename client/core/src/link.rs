@@ -157,13 +157,7 @@ impl GrpcLink {
             let (_, rx) = self.stream.as_mut().ok_or(LinkError::Closed)?;
             match rx.next().await {
                 Ok(Some(c)) => {
-                    while self
-                        .unanswered
-                        .front()
-                        .is_some_and(|o| o.step <= c.start_step)
-                    {
-                        self.unanswered.pop_front();
-                    }
+                    forget_before(&mut self.unanswered, c.start_step + 1);
                     return Ok(c);
                 }
                 Ok(None) => return Err(LinkError::Closed),
@@ -190,9 +184,7 @@ impl GrpcLink {
     async fn resume(&mut self, next_step: u64) -> Result<(), LinkError> {
         self.stream = None;
         self.moves += 1;
-        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
-            self.unanswered.pop_front();
-        }
+        forget_before(&mut self.unanswered, next_step);
         let stream = self.client.stream_session(&self.session).await;
         let (tx, rx) = stream.map_err(|e| grpc_error(&self.session, e))?;
         for obs in &self.unanswered {
@@ -333,7 +325,7 @@ impl Link {
     pub fn replica(&self) -> Option<&str> {
         match self {
             Self::Grpc(g) => g.replica.as_deref(),
-            Self::Zenoh(z) => z.holder.as_ref().map(|(r, _)| r.as_str()),
+            Self::Zenoh(z) => z.replica(),
         }
     }
 
@@ -685,13 +677,7 @@ impl ZenohLink {
         loop {
             match self.next_seen().await? {
                 Seen::Chunk(c) => {
-                    while self
-                        .unanswered
-                        .front()
-                        .is_some_and(|o| o.step <= c.start_step)
-                    {
-                        self.unanswered.pop_front();
-                    }
+                    forget_before(&mut self.unanswered, c.start_step + 1);
                     return Ok(c);
                 }
                 Seen::Error(e) => match (e.moved_step, e.moved_to) {
@@ -783,9 +769,7 @@ impl ZenohLink {
     async fn follow(&mut self, next_step: u64, to: String) -> Result<(), LinkError> {
         tracing::info!(session = %self.id, next_step, replica = %to, "following the moved session");
         self.adopt(to).await?;
-        while self.unanswered.front().is_some_and(|o| o.step < next_step) {
-            self.unanswered.pop_front();
-        }
+        forget_before(&mut self.unanswered, next_step);
         for obs in &mut self.unanswered {
             obs.resent = true;
         }
@@ -820,6 +804,14 @@ impl ZenohLink {
             }
         }
         Ok(())
+    }
+}
+
+/// Drops the kept observations before `step` (answered, or not needed by
+/// the replica a session moved to).
+fn forget_before(unanswered: &mut VecDeque<pb::Observation>, step: u64) {
+    while unanswered.front().is_some_and(|o| o.step < step) {
+        unanswered.pop_front();
     }
 }
 

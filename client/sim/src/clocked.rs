@@ -524,9 +524,21 @@ mod tests {
     /// A scripted server `delay_ms` late with step-stamped chunks of 20,
     /// a reach env and a link to it.
     async fn rig(delay_ms: u64) -> (fake::FakeServer, Box<dyn Environment>, Link) {
+        rig_with_horizon(delay_ms, 20).await
+    }
+
+    /// As [`rig`], with chunks of `horizon` actions.
+    async fn rig_with_horizon(
+        delay_ms: u64,
+        horizon: u32,
+    ) -> (fake::FakeServer, Box<dyn Environment>, Link) {
         let delay = Duration::from_millis(delay_ms);
-        let server =
-            fake::FakeServer::start_with_delay(fake::info(4, 20), step_stamped(20), delay).await;
+        let server = fake::FakeServer::start_with_delay(
+            fake::info(4, horizon),
+            step_stamped(horizon),
+            delay,
+        )
+        .await;
         let env = make_env("reach", &EnvOptions::default()).unwrap();
         let link = server.link("reach").await;
         (server, env, link)
@@ -615,11 +627,7 @@ mod tests {
     /// waiting for ever; each such run starts only after a hold.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_chunk_later_than_its_horizon_runs_from_its_first_action_after_a_hold() {
-        let delay = Duration::from_millis(80);
-        let server =
-            fake::FakeServer::start_with_delay(fake::info(4, 4), step_stamped(4), delay).await;
-        let mut env = make_env("reach", &EnvOptions::default()).unwrap();
-        let mut link = server.link("reach").await;
+        let (_server, mut env, mut link) = rig_with_horizon(80, 4).await;
         let clock = ClockOptions {
             hz: 100.0,
             execution: Execution::Async(Merge::Index),

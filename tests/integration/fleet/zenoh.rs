@@ -13,7 +13,7 @@ use fibvla::transport::zenoh::api as zenoh;
 use fibvla_client::link::{Link, LinkError};
 use fibvla_proto::v1 as pb;
 use fibvla_tests::observation::tiny_obs;
-use fibvla_tests::{checkpoint, free_port, repo_root, run_python, scratch, CkptSpec};
+use fibvla_tests::{checkpoint, free_port, CkptSpec};
 use prost::Message;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -497,34 +497,7 @@ async fn a_zenoh_fleet_places_each_session_on_one_replica_and_survives_a_kill_an
     let long_steps = super::STEPS;
     // An independent client too: eclipse-zenoh follows its session's move
     // by the MOVED notice's two fields alone.
-    let ready = scratch().join("fleet").join("python-zenoh-peer-open");
-    let _ = std::fs::remove_file(&ready);
-    let (router_b, ready_arg) = (b.clone(), ready.display().to_string());
-    let python = tokio::task::spawn_blocking(move || {
-        let script = repo_root().join("tests/python/zenoh_handoff_peer.py");
-        run_python(
-            &script,
-            &[
-                "--server",
-                &router_b,
-                "--replica",
-                "z5",
-                "--pace",
-                "0.15",
-                "--ready-file",
-                &ready_arg,
-            ],
-            Duration::from_secs(180),
-        )
-    });
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while !ready.exists() {
-        assert!(
-            Instant::now() < deadline,
-            "the Python peer never opened its session"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let python = super::handoff_peer("zenoh_handoff_peer.py", &b, "z5").await;
     let sessions = open_all(&b, 0..SESSIONS / 2).await;
     let on_mover = sessions.iter().filter(|o| o.replica == "z5").count();
     assert!(on_mover > 0, "{:?}", per_replica(&sessions));

@@ -26,7 +26,6 @@ use crate::transport::proto;
 use fibvla_proto::v1 as pb;
 use prost::Message;
 use std::time::{Duration, Instant};
-use zenoh::qos::CongestionControl;
 use zenoh::query::Query;
 
 /// How long a session's chunks in flight may take before it stays here.
@@ -167,24 +166,16 @@ async fn import_on(
 }
 
 /// Tells the session's client where it went: an `unavailable` error reply
-/// carrying the next step and the replica. `Block`: it must not be lost.
+/// carrying the next step and the replica.
 async fn notify_moved(shared: &Shared, id: &str, next_step: u64, replica: &str) {
     let moved = EngineError::Moved {
         session: id.to_string(),
         next_step,
         replica: replica.to_string(),
     };
-    let reply = proto::error_reply(&moved, id, next_step);
-    let key = shared.layout.key(id, Op::Error);
-    let put = shared
-        .session
-        .put(key.as_str(), codec::encode(&reply))
-        .encoding(codec::encoding("fibvla.v1.ErrorReply"))
-        .congestion_control(CongestionControl::Block)
+    shared
+        .publish_error_reliably(id, next_step, &RequestError::Engine(moved))
         .await;
-    if let Err(e) = put {
-        tracing::warn!(%key, error = %e, "zenoh: cannot publish the MOVED notice");
-    }
 }
 
 /// Answers `<prefix>/@fleet/<replica>/import`: takes over the session,

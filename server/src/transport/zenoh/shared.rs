@@ -63,6 +63,24 @@ impl Shared {
     /// routes every session's observations, which must never wait for one
     /// peer's link (a flood of refused observations loses some errors).
     pub async fn publish_error(&self, session: &str, step: u64, e: &RequestError) {
+        self.put_error(session, step, e, CongestionControl::Drop)
+            .await;
+    }
+
+    /// As [`Self::publish_error`], but `Block`: for a notice the client
+    /// must not miss (a moved session's), sent from a task of its own.
+    pub async fn publish_error_reliably(&self, session: &str, step: u64, e: &RequestError) {
+        self.put_error(session, step, e, CongestionControl::Block)
+            .await;
+    }
+
+    async fn put_error(
+        &self,
+        session: &str,
+        step: u64,
+        e: &RequestError,
+        congestion: CongestionControl,
+    ) {
         let key = self.layout.key(session, Op::Error);
         if session.is_empty() || session.contains(['*', '$']) {
             tracing::debug!(%key, error = %e, "zenoh: observation refused; no error key to answer on");
@@ -73,7 +91,7 @@ impl Shared {
             .session
             .put(key.as_str(), codec::encode(&reply))
             .encoding(codec::encoding("fibvla.v1.ErrorReply"))
-            .congestion_control(CongestionControl::Drop)
+            .congestion_control(congestion)
             .await
         {
             tracing::warn!(%key, error = %err, "zenoh: cannot publish an error");
