@@ -14,6 +14,7 @@
 #                                                # the next recipe: no DART, pushes and holds
 #   MODEL_ARGS="--image-size 64" ...             # 64 px (~3x the cost per step)
 #   PROFILE=dev ...                              # the (optimised) dev build in target/debug
+#   BIN=/path/to/bin ...                         # prebuilt fibvla and fibvla-sim
 #
 # Long runs save their state every CKPT_EVERY steps; running the script
 # again continues each unfinished run (`fibvla train --resume`), and a
@@ -70,9 +71,15 @@ fi
 
 # PROFILE=dev uses the development build (optimised like release, see
 # Cargo.toml) and so skips a cold release build where target/debug is warm.
+# BIN=DIR runs prebuilt binaries instead (a long run that later builds
+# of the tree must not swap under it).
 PROFILE="${PROFILE:-release}"
-cargo build --profile "$PROFILE" --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
-if [ "$PROFILE" = dev ]; then bin="$root/target/debug"; else bin="$root/target/$PROFILE"; fi
+if [ -n "${BIN:-}" ]; then
+  bin="$BIN"
+else
+  cargo build --profile "$PROFILE" --locked -p fibvla --bin fibvla -p fibvla-sim --bin fibvla-sim
+  if [ "$PROFILE" = dev ]; then bin="$root/target/debug"; else bin="$root/target/$PROFILE"; fi
+fi
 
 if [ ! -f "$DATA/meta.json" ]; then
   "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes "$EPISODES" \

@@ -9,10 +9,9 @@
 //! plus their own. [`Stream::forward`] is one such pass.
 
 use super::config::GemmaDims;
-use super::layers::{apply, attention, gated, linear, rms_norm, rope, Gate, Kernels};
+use super::layers::{apply, attention, gated, rms_norm, rope, Dense, Gate, Kernels};
 use super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
-use candle_nn::Linear;
 
 const RMS_EPS: f32 = 1e-6;
 
@@ -24,7 +23,7 @@ enum Norm {
     Scale(Tensor),
     /// `dense: cond [B, w] → [B, 3w]` = (scale, shift, gate); `ones` is the
     /// unit scale the plain RMS kernel is given.
-    Ada { dense: Linear, ones: Tensor },
+    Ada { dense: Dense, ones: Tensor },
 }
 
 /// A norm's output and the gate its residual is multiplied by (adaRMS).
@@ -34,7 +33,12 @@ struct Normed {
 }
 
 impl Norm {
-    fn load(w: &Weights, name: &str, adaptive: bool) -> std::result::Result<Self, WeightsError> {
+    fn load(
+        w: &Weights,
+        name: &str,
+        adaptive: bool,
+        kernels: Kernels,
+    ) -> std::result::Result<Self, WeightsError> {
         if !adaptive {
             let t = w.get(&format!("{name}.weight"))?;
             let scale = (t + 1.0).map_err(|source| WeightsError::Candle {
@@ -43,21 +47,16 @@ impl Norm {
             })?;
             return Ok(Self::Scale(scale));
         }
+        let dense = Dense::load(w, &format!("{name}.dense"), true, kernels)?;
         let weight = w.get(&format!("{name}.dense.weight"))?;
-        let width = weight.dim(1).map_err(|source| WeightsError::Candle {
-            name: name.to_string(),
-            source,
-        })?;
-        let ones = Tensor::ones(width, weight.dtype(), weight.device()).map_err(|source| {
-            WeightsError::Candle {
+        let ones = dense
+            .dims()
+            .and_then(|(_, width)| Tensor::ones(width, weight.dtype(), weight.device()))
+            .map_err(|source| WeightsError::Candle {
                 name: name.to_string(),
                 source,
-            }
-        })?;
-        Ok(Self::Ada {
-            dense: linear(weight, Some(w.get(&format!("{name}.dense.bias"))?)),
-            ones,
-        })
+            })?;
+        Ok(Self::Ada { dense, ones })
     }
 
     /// `x [B, T, w]`; `cond [B, w]` is required by an adaptive norm.
@@ -98,14 +97,14 @@ fn residual(x: &Tensor, y: Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
 
 struct Layer {
     input_norm: Norm,
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    o: Dense,
     post_norm: Norm,
-    gate: Linear,
-    up: Linear,
-    down: Linear,
+    gate: Dense,
+    up: Dense,
+    down: Dense,
 }
 
 /// One weight set (VLM or expert) over all layers.
@@ -209,23 +208,21 @@ impl Stream {
         kernels: Kernels,
         adaptive: bool,
     ) -> std::result::Result<Self, WeightsError> {
-        let lin = |name: String| -> std::result::Result<Linear, WeightsError> {
-            Ok(linear(w.get(&name)?, None))
-        };
-        let norm = |name: String| Norm::load(w, &name, adaptive);
+        let lin = |name: String| Dense::load(w, &name, false, kernels);
+        let norm = |name: String| Norm::load(w, &name, adaptive, kernels);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let l = format!("{prefix}.layers.{i}");
             layers.push(Layer {
                 input_norm: norm(format!("{l}.input_layernorm"))?,
-                q: lin(format!("{l}.self_attn.q_proj.weight"))?,
-                k: lin(format!("{l}.self_attn.k_proj.weight"))?,
-                v: lin(format!("{l}.self_attn.v_proj.weight"))?,
-                o: lin(format!("{l}.self_attn.o_proj.weight"))?,
+                q: lin(format!("{l}.self_attn.q_proj"))?,
+                k: lin(format!("{l}.self_attn.k_proj"))?,
+                v: lin(format!("{l}.self_attn.v_proj"))?,
+                o: lin(format!("{l}.self_attn.o_proj"))?,
                 post_norm: norm(format!("{l}.post_attention_layernorm"))?,
-                gate: lin(format!("{l}.mlp.gate_proj.weight"))?,
-                up: lin(format!("{l}.mlp.up_proj.weight"))?,
-                down: lin(format!("{l}.mlp.down_proj.weight"))?,
+                gate: lin(format!("{l}.mlp.gate_proj"))?,
+                up: lin(format!("{l}.mlp.up_proj"))?,
+                down: lin(format!("{l}.mlp.down_proj"))?,
             });
         }
         Ok(Self {
@@ -267,7 +264,7 @@ impl Stream {
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
             let Normed { y: h, gate } = layer.input_norm.forward(&x, cond, k)?;
-            let heads = |lin: &Linear, n: usize| -> Result<Tensor> {
+            let heads = |lin: &Dense, n: usize| -> Result<Tensor> {
                 apply(lin, &h)?
                     .reshape((b, t, n, d.head_dim))?
                     .transpose(1, 2)

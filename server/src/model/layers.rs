@@ -3,8 +3,8 @@
 //! compositions of differentiable primitives for training (candle's fused
 //! kernels have no backward pass).
 
-use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::Linear;
+use super::weights::{Weights, WeightsError};
+use candle_core::{DType, Result, Tensor, D};
 
 pub use super::fused::Gate;
 
@@ -22,13 +22,70 @@ pub enum Kernels {
 /// purpose: a fully masked row must not produce NaN.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
 
-/// A linear layer, weight `[out, in]`.
-pub fn linear(w: Tensor, b: Option<Tensor>) -> Linear {
-    Linear::new(w, b)
+/// A linear layer, `x · Wᵀ + b` over the last dimension, from a weight
+/// `[out, in]` as checkpoints store it.
+///
+/// For inference `Wᵀ` is laid out once, contiguous `[in, out]`. Multiplied
+/// through a transposed view, gemm repacks the whole weight on every call;
+/// with the action expert's 51 rows that packing took 3–4× the product
+/// itself (`fibvla bench kernels` measures both layouts). The sums are the
+/// same but for rounding in the last bit. Training keeps the view: its
+/// weights are new every step, and its gradients stay those of the stored
+/// layout.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    /// `Wᵀ` `[in, out]`: contiguous (inference) or a view of `W` (training).
+    wt: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Dense {
+    /// The layer of weight `w [out, in]` and optional bias `b [out]`.
+    pub fn new(w: &Tensor, b: Option<Tensor>, kernels: Kernels) -> Result<Self> {
+        let wt = match kernels {
+            Kernels::Fast => w.t()?.contiguous()?,
+            Kernels::Autograd => w.t()?,
+        };
+        Ok(Self { wt, bias: b })
+    }
+
+    /// The layer `{name}.weight` (and `{name}.bias` when `bias`) of `w`.
+    pub fn load(
+        w: &Weights,
+        name: &str,
+        bias: bool,
+        kernels: Kernels,
+    ) -> std::result::Result<Self, WeightsError> {
+        let weight = w.get(&format!("{name}.weight"))?;
+        let b = if bias {
+            Some(w.get(&format!("{name}.bias"))?)
+        } else {
+            None
+        };
+        Self::new(&weight, b, kernels).map_err(|source| WeightsError::Candle {
+            name: name.to_string(),
+            source,
+        })
+    }
+
+    /// `x [.., in]` → `[.., out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.broadcast_matmul(&self.wt)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+
+    /// The weight's shape as stored, `(out, in)`.
+    pub fn dims(&self) -> Result<(usize, usize)> {
+        let (i, o) = self.wt.dims2()?;
+        Ok((o, i))
+    }
 }
 
 /// `x · Wᵀ + b` over the last dimension.
-pub fn apply(layer: &Linear, x: &Tensor) -> Result<Tensor> {
+pub fn apply(layer: &Dense, x: &Tensor) -> Result<Tensor> {
     layer.forward(x)
 }
 

@@ -18,7 +18,7 @@
 use super::config::{CheckpointConfig, Fusion, Policy};
 use super::flow::{euler_dt, euler_grid, time_embedding};
 use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
-use super::layers::{apply, key_padding_mask, linear, silu, Kernels, MASK_VALUE};
+use super::layers::{apply, key_padding_mask, silu, Dense, Kernels, MASK_VALUE};
 use super::rtc::{Guidance, Leftover};
 use super::siglip::VisionTower;
 use super::smolvla;
@@ -28,7 +28,6 @@ use super::weights::{
 };
 use crate::imaging::PlanarImage;
 use candle_core::{DType, Device, Result, Tensor, D};
-use candle_nn::Linear;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -242,23 +241,20 @@ pub struct Pi0Model {
     image_marks: Option<ImageMarks>,
     streams: Streams,
     /// pi0 and SmolVLA.
-    state_proj: Option<Linear>,
-    action_in_proj: Linear,
+    state_proj: Option<Dense>,
+    action_in_proj: Dense,
     /// pi0: `action_time_mlp_{in,out}` over [action, time] (2w → w → w);
     /// pi0.5: `time_mlp_{in,out}` over the time embedding (w → w → w).
-    time_mlp_in: Linear,
-    time_mlp_out: Linear,
-    action_out_proj: Linear,
+    time_mlp_in: Dense,
+    time_mlp_out: Dense,
+    action_out_proj: Dense,
     state_offset: Option<Tensor>,
     rope: Rope,
     device: Device,
 }
 
-fn head(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
-    Ok(linear(
-        w.get(&format!("{name}.weight"))?,
-        Some(w.get(&format!("{name}.bias"))?),
-    ))
+fn head(w: &Weights, name: &str, kernels: Kernels) -> std::result::Result<Dense, WeightsError> {
+    Dense::load(w, name, true, kernels)
 }
 
 impl Pi0Model {
@@ -315,12 +311,12 @@ impl Pi0Model {
             state_proj: if pi05 {
                 None
             } else {
-                Some(head(w, "state_proj")?)
+                Some(head(w, "state_proj", kernels)?)
             },
-            action_in_proj: head(w, "action_in_proj")?,
-            time_mlp_in: head(w, &format!("{time_mlp}_in"))?,
-            time_mlp_out: head(w, &format!("{time_mlp}_out"))?,
-            action_out_proj: head(w, "action_out_proj")?,
+            action_in_proj: head(w, "action_in_proj", kernels)?,
+            time_mlp_in: head(w, &format!("{time_mlp}_in"), kernels)?,
+            time_mlp_out: head(w, &format!("{time_mlp}_out"), kernels)?,
+            action_out_proj: head(w, "action_out_proj", kernels)?,
             state_offset: if spec.config.history.state_history && !pi05 {
                 Some(w.get(STATE_OFFSET_EMBEDDING)?)
             } else {

@@ -9,42 +9,42 @@
 //! bit-identical actions), and it runs as one matmul over all patches.
 
 use super::config::{ModelDims, VisionDims};
-use super::layers::{apply, attention, gelu, layer_norm, linear, Kernels};
+use super::layers::{apply, attention, gelu, layer_norm, Dense, Kernels};
 use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
 use candle_core::{Result, Tensor};
-use candle_nn::Linear;
 
 const LN_EPS: f32 = 1e-6;
 
 struct EncoderLayer {
     ln1: (Tensor, Tensor),
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    out: Linear,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    out: Dense,
     ln2: (Tensor, Tensor),
-    fc1: Linear,
-    fc2: Linear,
+    fc1: Dense,
+    fc2: Dense,
 }
 
 /// What maps the tower's output to the language model's width.
 enum Head {
     /// PaliGemma: one linear layer per token.
-    Projector(Linear),
+    Projector(Dense),
     /// SmolVLM: `scale × scale` neighbouring tokens folded into one, then
     /// a linear layer.
-    Connector { scale: usize, proj: Linear },
+    Connector { scale: usize, proj: Dense },
 }
 
 /// The vision encoder and its head to the language model's width: PaliGemma's
 /// SigLIP with its projector, or SmolVLM's tower with its pixel-shuffle connector.
 pub struct VisionTower {
-    /// `[hidden, 3·p·p]`: the RGB part of the patch embedding as a matrix.
-    patch_rgb: Tensor,
-    /// `[hidden, 3·p·p]` for the hindsight channels; `None` when absent or
-    /// all zero.
-    patch_hindsight: Option<Tensor>,
-    patch_bias: Tensor,
+    /// The RGB part of the patch embedding, `[hidden, 3·p·p]` as a matrix,
+    /// with its bias.
+    patch_rgb: Dense,
+    /// The whole 6-channel patch embedding, `[hidden, 6·p·p]` (RGB, then the
+    /// hindsight channels): one product over both instead of one each and
+    /// a sum. `None` when the hindsight weights are absent or all zero.
+    patch_fused: Option<Dense>,
     position: Tensor,
     layers: Vec<EncoderLayer>,
     post_ln: (Tensor, Tensor),
@@ -56,11 +56,8 @@ pub struct VisionTower {
     kernels: Kernels,
 }
 
-fn lin(w: &Weights, name: &str) -> std::result::Result<Linear, WeightsError> {
-    Ok(linear(
-        w.get(&format!("{name}.weight"))?,
-        Some(w.get(&format!("{name}.bias"))?),
-    ))
+fn lin(w: &Weights, name: &str, kernels: Kernels) -> std::result::Result<Dense, WeightsError> {
+    Dense::load(w, name, true, kernels)
 }
 
 fn norm(w: &Weights, name: &str) -> std::result::Result<(Tensor, Tensor), WeightsError> {
@@ -109,7 +106,7 @@ impl VisionTower {
         dims: &ModelDims,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
-        let head = Head::Projector(lin(w, PROJECTOR)?);
+        let head = Head::Projector(lin(w, PROJECTOR, kernels)?);
         Self::build(
             w,
             VISION,
@@ -136,7 +133,7 @@ impl VisionTower {
         eps: f32,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
-        let proj = linear(w.get(&format!("{connector}.weight"))?, None);
+        let proj = Dense::load(w, connector, false, kernels)?;
         let p = vision.patch_size;
         let ids = bucketed_positions(image_size / p, grid_size / p);
         Self::build(
@@ -171,12 +168,9 @@ impl VisionTower {
             .and_then(|t| t.contiguous())
             .and_then(|t| t.reshape((v.hidden_size, 3 * p * p)))
             .map_err(candle_err(&name))?;
-        let hindsight = if channels == 6 {
-            let h = conv
-                .narrow(1, 3, 3)
-                .and_then(|t| t.contiguous())
-                .and_then(|t| t.reshape((v.hidden_size, 3 * p * p)))
-                .map_err(candle_err(&name))?;
+        let bias = w.get(&format!("{prefix}.embeddings.patch_embedding.bias"))?;
+        let fused = if channels == 6 {
+            let h = conv.narrow(1, 3, 3).map_err(candle_err(&name))?;
             // All-zero hindsight weights (a pi0 checkpoint loaded for
             // channel fusion) contribute exactly nothing: skip them. Kept
             // while training, where they are parameters that will move.
@@ -186,22 +180,30 @@ impl VisionTower {
                     .and_then(|m| m.to_scalar::<f32>())
                     .map_err(candle_err(&name))?
                     == 0.0;
-            (!zero).then_some(h)
+            if zero {
+                None
+            } else {
+                let whole = conv
+                    .reshape((v.hidden_size, 6 * p * p))
+                    .map_err(candle_err(&name))?;
+                Some(Dense::new(&whole, Some(bias.clone()), kernels).map_err(candle_err(&name))?)
+            }
         } else {
             None
         };
+        let rgb = Dense::new(&rgb, Some(bias), kernels).map_err(candle_err(&name))?;
         let mut layers = Vec::with_capacity(v.num_hidden_layers);
         for i in 0..v.num_hidden_layers {
             let l = format!("{prefix}.encoder.layers.{i}");
             layers.push(EncoderLayer {
                 ln1: norm(w, &format!("{l}.layer_norm1"))?,
-                q: lin(w, &format!("{l}.self_attn.q_proj"))?,
-                k: lin(w, &format!("{l}.self_attn.k_proj"))?,
-                v: lin(w, &format!("{l}.self_attn.v_proj"))?,
-                out: lin(w, &format!("{l}.self_attn.out_proj"))?,
+                q: lin(w, &format!("{l}.self_attn.q_proj"), kernels)?,
+                k: lin(w, &format!("{l}.self_attn.k_proj"), kernels)?,
+                v: lin(w, &format!("{l}.self_attn.v_proj"), kernels)?,
+                out: lin(w, &format!("{l}.self_attn.out_proj"), kernels)?,
                 ln2: norm(w, &format!("{l}.layer_norm2"))?,
-                fc1: lin(w, &format!("{l}.mlp.fc1"))?,
-                fc2: lin(w, &format!("{l}.mlp.fc2"))?,
+                fc1: lin(w, &format!("{l}.mlp.fc1"), kernels)?,
+                fc2: lin(w, &format!("{l}.mlp.fc2"), kernels)?,
             });
         }
         let pos_name = format!("{prefix}.embeddings.position_embedding.weight");
@@ -214,8 +216,7 @@ impl VisionTower {
         }
         Ok(Self {
             patch_rgb: rgb,
-            patch_hindsight: hindsight,
-            patch_bias: w.get(&format!("{prefix}.embeddings.patch_embedding.bias"))?,
+            patch_fused: fused,
             position,
             layers,
             post_ln: norm(w, &format!("{prefix}.post_layernorm"))?,
@@ -230,10 +231,10 @@ impl VisionTower {
 
     /// Whether the hindsight channels carry weights (else CTE input is moot).
     pub fn uses_hindsight(&self) -> bool {
-        self.patch_hindsight.is_some()
+        self.patch_fused.is_some()
     }
 
-    /// `[N, 3, S, S]` → `[N, P, 3·p·p]`, each patch vector ordered
+    /// `[N, C, S, S]` → `[N, P, C·p·p]`, each patch vector ordered
     /// (channel, row, column) like the conv weight.
     fn patches(&self, images: &Tensor) -> Result<Tensor> {
         let (n, c, s, _) = images.dims4()?;
@@ -243,6 +244,15 @@ impl VisionTower {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((n, side * side, c * p * p))
+    }
+
+    /// The patch embedding (SigLIP's conv, stride p) of images `[N, 3, S, S]`
+    /// and their hindsight images: `[N, P, hidden]`, before positions.
+    fn patch_embedding(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
+        match (&self.patch_fused, hindsight) {
+            (Some(fused), Some(h)) => fused.forward(&self.patches(&Tensor::cat(&[images, h], 1)?)?),
+            _ => self.patch_rgb.forward(&self.patches(images)?),
+        }
     }
 
     /// Image tokens `[N, P, vlm_width]` for images `[N, 3, S, S]` in [−1, 1],
@@ -256,13 +266,7 @@ impl VisionTower {
             );
         }
         let mut x = self
-            .patches(images)?
-            .broadcast_matmul(&self.patch_rgb.t()?)?;
-        if let (Some(w), Some(h)) = (&self.patch_hindsight, hindsight) {
-            x = (x + self.patches(h)?.broadcast_matmul(&w.t()?)?)?;
-        }
-        let mut x = x
-            .broadcast_add(&self.patch_bias)?
+            .patch_embedding(images, hindsight)?
             .broadcast_add(&self.position)?;
         let k = self.kernels;
         let (_, tokens, hidden) = x.dims3()?;
@@ -307,4 +311,55 @@ fn pixel_shuffle(x: &Tensor, s: usize) -> Result<Tensor> {
         .permute((0, 1, 3, 2, 4, 5))?
         .contiguous()?
         .reshape((n, b * b, s * s * d))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::make::{options_manifest, random_weights, MakeOptions, Preset};
+    use crate::model::weights::PATCH_EMBEDDING;
+    use crate::model::HistoryConfig;
+    use candle_core::Device;
+
+    /// With channel fusion, an image and its hindsight image embed as
+    /// PyTorch's 6-channel conv over both (RGB first) would: the one
+    /// product over the whole weight is that conv, not a reordering of it.
+    #[test]
+    fn hindsight_channels_embed_as_the_six_channel_conv() {
+        let dev = Device::Cpu;
+        let mut opts = MakeOptions::new(Preset::Tiny, 3);
+        opts.history = HistoryConfig::preset("fibvla").unwrap();
+        let manifest = options_manifest(&opts).unwrap();
+        let w = Weights::from_map(random_weights(&manifest, &opts.dims, 3, &dev).unwrap());
+        let tower = VisionTower::new(&w, &opts.dims, Kernels::Fast).unwrap();
+        assert!(tower.uses_hindsight());
+        let (s, p) = (opts.dims.image_size, opts.dims.vision.patch_size);
+        let images = Tensor::randn(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
+        let hindsight = Tensor::rand(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
+        let got = tower.patch_embedding(&images, Some(&hindsight)).unwrap();
+
+        let conv = w.get(PATCH_EMBEDDING).unwrap();
+        let bias = w
+            .get(&format!("{VISION}.embeddings.patch_embedding.bias"))
+            .unwrap();
+        let want = Tensor::cat(&[&images, &hindsight], 1)
+            .unwrap()
+            .conv2d(&conv, 0, p, 1, 1)
+            .unwrap()
+            .flatten_from(2)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .broadcast_add(&bias)
+            .unwrap();
+        let err = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(err < 1e-5, "max |Δ| = {err}");
+    }
 }

@@ -1,12 +1,16 @@
 //! `fibvla bench kernels`: the element-wise kernels against candle's on the
-//! shapes of a `small` model call, and a large matmul for the CPU's gemm
-//! ceiling (what the model's matmuls can at best reach here).
+//! shapes of a `small` model call, linear layers with the weight laid out
+//! for inference against a transposed view of it (full-size expert and
+//! prefix shapes), and a large matmul for the CPU's gemm ceiling (what the
+//! model's matmuls can at best reach here).
 
 use super::{environment, print, ratio_ci};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use fibvla::model::fused::{self, Gate};
+use fibvla::model::layers::Dense;
+use fibvla::model::Kernels;
 use serde_json::json;
 use std::time::Instant;
 
@@ -53,6 +57,41 @@ pub fn run(args: KernelsArgs) -> Result<()> {
             Box::new(|| candle_nn::ops::softmax_last_dim(&(&scores * scale)?)),
         ),
     ];
+    // Linear layers of full pi0: the expert's MLP at one Euler step (50
+    // actions and the state, 1024 → 4096 and back) and the VLM's query
+    // projection at a two-camera prefix (560 tokens, 2048 → 8 heads of 256).
+    let dense = |rows: usize, inp: usize, out: usize| -> Result<(Tensor, Dense, Dense)> {
+        let w = random(&[out, inp], 0.02)?;
+        Ok((
+            random(&[1, rows, inp], 1.0)?,
+            Dense::new(&w, None, Kernels::Fast)?,
+            Dense::new(&w, None, Kernels::Autograd)?,
+        ))
+    };
+    let expert_up = dense(51, 1024, 4096)?;
+    let expert_down = dense(51, 4096, 1024)?;
+    let prefix_q = dense(560, 2048, 2048)?;
+    let mut cases = cases;
+    for (name, (x, laid_out, view)) in [
+        (
+            "linear [1, 51, 1024] -> 4096 (Wt laid out vs candle_nn's view)",
+            &expert_up,
+        ),
+        (
+            "linear [1, 51, 4096] -> 1024 (Wt laid out vs candle_nn's view)",
+            &expert_down,
+        ),
+        (
+            "linear [1, 560, 2048] -> 2048 (Wt laid out vs candle_nn's view)",
+            &prefix_q,
+        ),
+    ] {
+        cases.push((
+            name,
+            Box::new(move || laid_out.forward(x)),
+            Box::new(move || view.forward(x)),
+        ));
+    }
     let mut results = Vec::new();
     for (name, mut ours, mut theirs) in cases {
         ours()?;

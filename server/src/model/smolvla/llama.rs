@@ -4,21 +4,20 @@
 //! first layers and the expert's layers through it, one half at a time.
 
 use super::super::config::GemmaDims;
-use super::super::layers::{apply, gated, linear, rms_norm, Gate, Kernels};
+use super::super::layers::{apply, gated, rms_norm, Dense, Gate, Kernels};
 use super::super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
-use candle_nn::Linear;
 
 pub struct Layer {
     input_norm: Tensor,
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    o: Dense,
     post_norm: Tensor,
-    gate: Linear,
-    up: Linear,
-    down: Linear,
+    gate: Dense,
+    up: Dense,
+    down: Dense,
 }
 
 /// One weight set (the VLM's kept layers, or the expert) and its final norm.
@@ -38,22 +37,20 @@ impl Decoder {
         eps: f32,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
-        let lin = |name: String| -> std::result::Result<Linear, WeightsError> {
-            Ok(linear(w.get(&name)?, None))
-        };
+        let lin = |name: String| Dense::load(w, &name, false, kernels);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let l = format!("{prefix}.layers.{i}");
             layers.push(Layer {
                 input_norm: w.get(&format!("{l}.input_layernorm.weight"))?,
-                q: lin(format!("{l}.self_attn.q_proj.weight"))?,
-                k: lin(format!("{l}.self_attn.k_proj.weight"))?,
-                v: lin(format!("{l}.self_attn.v_proj.weight"))?,
-                o: lin(format!("{l}.self_attn.o_proj.weight"))?,
+                q: lin(format!("{l}.self_attn.q_proj"))?,
+                k: lin(format!("{l}.self_attn.k_proj"))?,
+                v: lin(format!("{l}.self_attn.v_proj"))?,
+                o: lin(format!("{l}.self_attn.o_proj"))?,
                 post_norm: w.get(&format!("{l}.post_attention_layernorm.weight"))?,
-                gate: lin(format!("{l}.mlp.gate_proj.weight"))?,
-                up: lin(format!("{l}.mlp.up_proj.weight"))?,
-                down: lin(format!("{l}.mlp.down_proj.weight"))?,
+                gate: lin(format!("{l}.mlp.gate_proj"))?,
+                up: lin(format!("{l}.mlp.up_proj"))?,
+                down: lin(format!("{l}.mlp.down_proj"))?,
             });
         }
         Ok(Self {
@@ -72,7 +69,7 @@ impl Decoder {
 
     /// `[B, T, in] → [B, n, T, head_dim]` through one of layer `i`'s
     /// projections.
-    fn heads(&self, lin: &Linear, h: &Tensor, n: usize) -> Result<Tensor> {
+    fn heads(&self, lin: &Dense, h: &Tensor, n: usize) -> Result<Tensor> {
         let (b, t, _) = h.dims3()?;
         apply(lin, h)?
             .reshape((b, t, n, self.dims.head_dim))?
