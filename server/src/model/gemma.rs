@@ -314,12 +314,24 @@ impl Stream {
 /// RoPE frequencies computed as transformers' Gemma rotary embedding does,
 /// in float32: `inv_freq_i = 1 / base^(2i / D)`, `θ = pos · inv_freq_i`;
 /// or as SmolVLA's own `apply_rope` does: `θ = pos / base^((2/D)·i)`.
+///
+/// Every request asks for the same positions again (the prefix from 0, the
+/// suffix after it), so inference keeps the tables of the first positions
+/// ([`Rope::with_cache`]). Computed per request, a `small` call's 611
+/// positions × 128 frequencies took ≈ 1.9 ms of cos and sin.
 #[derive(Debug, Clone)]
 pub struct Rope {
     inv_freq: Vec<f32>,
     /// `inv_freq` holds timescales to divide by (SmolVLA).
     divide: bool,
+    /// `cos`, `sin` of the cached positions, `[position, D/2]`.
+    cos: Vec<f32>,
+    sin: Vec<f32>,
 }
+
+/// Positions whose tables inference keeps: pi0's prefix with seven 224 px
+/// cameras and 48 prompt tokens, plus its suffix. Later ones are computed.
+pub const CACHED_POSITIONS: usize = 2048;
 
 impl Rope {
     /// Gemma's (transformers') frequencies for `head_dim`-wide heads and base `base`.
@@ -327,10 +339,7 @@ impl Rope {
         let inv_freq = (0..head_dim / 2)
             .map(|i| 1.0f32 / base.powf((2 * i) as f32 / head_dim as f32))
             .collect();
-        Self {
-            inv_freq,
-            divide: false,
-        }
+        Self::uncached(inv_freq, false)
     }
 
     /// SmolVLA's RoPE (its own `apply_rope`, not SmolLM2's rotary embedding).
@@ -339,9 +348,42 @@ impl Rope {
         let timescales = (0..head_dim / 2)
             .map(|i| max_wavelength.powf(exponent * i as f32))
             .collect();
+        Self::uncached(timescales, true)
+    }
+
+    fn uncached(inv_freq: Vec<f32>, divide: bool) -> Self {
         Self {
-            inv_freq: timescales,
-            divide: true,
+            inv_freq,
+            divide,
+            cos: Vec::new(),
+            sin: Vec::new(),
+        }
+    }
+
+    /// The same frequencies with the tables of positions `0..positions`
+    /// computed now (the values [`Self::tables`] would compute).
+    pub fn with_cache(mut self, positions: usize) -> Self {
+        let n = positions * self.inv_freq.len();
+        let (mut cos, mut sin) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for p in 0..positions as u32 {
+            self.push_angles(p, &mut cos, &mut sin);
+        }
+        (self.cos, self.sin) = (cos, sin);
+        self
+    }
+
+    /// Appends `cos` and `sin` of position `p`'s angles.
+    fn push_angles(&self, p: u32, cos: &mut Vec<f32>, sin: &mut Vec<f32>) {
+        for &f in &self.inv_freq {
+            // The product rounds to f32 as torch's does; cos/sin of
+            // that f32 angle are then correctly rounded via f64.
+            let theta = if self.divide {
+                (p as f32 / f) as f64
+            } else {
+                (p as f32 * f) as f64
+            };
+            cos.push(theta.cos() as f32);
+            sin.push(theta.sin() as f32);
         }
     }
 
@@ -358,16 +400,13 @@ impl Rope {
         let mut sin = Vec::with_capacity(b * t * half);
         for row in positions {
             for &p in row {
-                for &f in &self.inv_freq {
-                    // The product rounds to f32 as torch's does; cos/sin of
-                    // that f32 angle are then correctly rounded via f64.
-                    let theta = if self.divide {
-                        (p as f32 / f) as f64
-                    } else {
-                        (p as f32 * f) as f64
-                    };
-                    cos.push(theta.cos() as f32);
-                    sin.push(theta.sin() as f32);
+                let at = p as usize * half;
+                match (self.cos.get(at..at + half), self.sin.get(at..at + half)) {
+                    (Some(c), Some(s)) => {
+                        cos.extend_from_slice(c);
+                        sin.extend_from_slice(s);
+                    }
+                    _ => self.push_angles(p, &mut cos, &mut sin),
                 }
             }
         }
@@ -375,5 +414,34 @@ impl Rope {
             Tensor::from_vec(cos, (b, t, half), device)?,
             Tensor::from_vec(sin, (b, t, half), device)?,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// Tables read from the cache are bit for bit the computed ones, on
+    /// both sides of its end and for both kinds of frequencies.
+    #[test]
+    fn cached_rope_tables_are_the_computed_ones() {
+        let positions = vec![vec![0, 3, 7, 8, 12], vec![5, 5, 5, 9, 1]];
+        for rope in [Rope::new(32, 10_000.0), Rope::smolvla(32, 10_000.0)] {
+            let cached = rope.clone().with_cache(8);
+            let (cos, sin) = rope.tables(&positions, &Device::Cpu).unwrap();
+            let (cached_cos, cached_sin) = cached.tables(&positions, &Device::Cpu).unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .into_iter()
+                    .map(f32::to_bits)
+                    .collect()
+            };
+            assert_eq!(bits(&cos), bits(&cached_cos));
+            assert_eq!(bits(&sin), bits(&cached_sin));
+        }
     }
 }
