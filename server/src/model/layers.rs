@@ -22,19 +22,40 @@ pub enum Kernels {
 /// purpose: a fully masked row must not produce NaN.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
 
+/// How a [`Dense`] layer holds its weight. The sums are the same in both but
+/// for rounding in the last bit; which is faster depends on gemm's kernels
+/// (`fibvla bench kernels` measures both on the CPU at hand).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightLayout {
+    /// `[out, in]` as checkpoints store it, multiplied through a transposed
+    /// view (candle_nn's `Linear`). gemm repacks the weight on every call.
+    Stored,
+    /// `Wᵀ` laid out once, contiguous `[in, out]`: gemm reads it in place.
+    Transposed,
+}
+
+impl WeightLayout {
+    /// The faster layout for inference on this CPU. gemm's AVX-512 kernels
+    /// repack a stored weight slowly: at the action expert's 51 rows the
+    /// packing took 3–4× the product, and the transposed layout runs 3.2×
+    /// faster. Its AVX2 kernels pack fast and read a transposed weight
+    /// slowly: there the transposed layout is 1.7× slower at 51 rows.
+    pub fn for_inference() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Self::Transposed;
+        }
+        Self::Stored
+    }
+}
+
 /// A linear layer, `x · Wᵀ + b` over the last dimension, from a weight
-/// `[out, in]` as checkpoints store it.
-///
-/// For inference `Wᵀ` is laid out once, contiguous `[in, out]`. Multiplied
-/// through a transposed view, gemm repacks the whole weight on every call;
-/// with the action expert's 51 rows that packing took 3–4× the product
-/// itself (`fibvla bench kernels` measures both layouts). The sums are the
-/// same but for rounding in the last bit. Training keeps the view: its
-/// weights are new every step, and its gradients stay those of the stored
-/// layout.
+/// `[out, in]` as checkpoints store it. Inference holds the weight in
+/// [`WeightLayout::for_inference`]. Training keeps it as stored: its weights
+/// are new every step, and its gradients stay those of the stored layout.
 #[derive(Debug, Clone)]
 pub struct Dense {
-    /// `Wᵀ` `[in, out]`: contiguous (inference) or a view of `W` (training).
+    /// `Wᵀ` `[in, out]`: contiguous, or a view of the stored `W`.
     wt: Tensor,
     bias: Option<Tensor>,
 }
@@ -42,9 +63,18 @@ pub struct Dense {
 impl Dense {
     /// The layer of weight `w [out, in]` and optional bias `b [out]`.
     pub fn new(w: &Tensor, b: Option<Tensor>, kernels: Kernels) -> Result<Self> {
-        let wt = match kernels {
-            Kernels::Fast => w.t()?.contiguous()?,
-            Kernels::Autograd => w.t()?,
+        let layout = match kernels {
+            Kernels::Fast => WeightLayout::for_inference(),
+            Kernels::Autograd => WeightLayout::Stored,
+        };
+        Self::with_layout(w, b, layout)
+    }
+
+    /// The layer holding its weight in `layout`.
+    pub fn with_layout(w: &Tensor, b: Option<Tensor>, layout: WeightLayout) -> Result<Self> {
+        let wt = match layout {
+            WeightLayout::Transposed => w.t()?.contiguous()?,
+            WeightLayout::Stored => w.t()?,
         };
         Ok(Self { wt, bias: b })
     }

@@ -9,8 +9,7 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use fibvla::model::fused::{self, Gate};
-use fibvla::model::layers::Dense;
-use fibvla::model::Kernels;
+use fibvla::model::layers::{Dense, WeightLayout};
 use serde_json::json;
 use std::time::Instant;
 
@@ -64,8 +63,8 @@ pub fn run(args: KernelsArgs) -> Result<()> {
         let w = random(&[out, inp], 0.02)?;
         Ok((
             random(&[1, rows, inp], 1.0)?,
-            Dense::new(&w, None, Kernels::Fast)?,
-            Dense::new(&w, None, Kernels::Autograd)?,
+            Dense::with_layout(&w, None, WeightLayout::Transposed)?,
+            Dense::with_layout(&w, None, WeightLayout::Stored)?,
         ))
     };
     let expert_up = dense(51, 1024, 4096)?;
@@ -74,15 +73,15 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     let mut cases = cases;
     for (name, (x, laid_out, view)) in [
         (
-            "linear [1, 51, 1024] -> 4096 (Wt laid out vs candle_nn's view)",
+            "linear [1, 51, 1024] -> 4096 (Wt laid out vs stored [out, in])",
             &expert_up,
         ),
         (
-            "linear [1, 51, 4096] -> 1024 (Wt laid out vs candle_nn's view)",
+            "linear [1, 51, 4096] -> 1024 (Wt laid out vs stored [out, in])",
             &expert_down,
         ),
         (
-            "linear [1, 560, 2048] -> 2048 (Wt laid out vs candle_nn's view)",
+            "linear [1, 560, 2048] -> 2048 (Wt laid out vs stored [out, in])",
             &prefix_q,
         ),
     ] {
@@ -125,6 +124,7 @@ pub fn run(args: KernelsArgs) -> Result<()> {
         "isa": fibvla_kernels::isa(),
         "threads": candle_core::utils::get_num_threads(),
         "kernels": results,
+        "inference_layout": format!("{:?}", WeightLayout::for_inference()),
         "matmul_2048_best_ms": best,
         "matmul_2048_gflops": gflops,
     });
