@@ -48,10 +48,9 @@ impl Norm {
             return Ok(Self::Scale(scale));
         }
         let dense = Dense::load(w, &format!("{name}.dense"), true, kernels)?;
-        let weight = w.get(&format!("{name}.dense.weight"))?;
         let ones = dense
             .dims()
-            .and_then(|(_, width)| Tensor::ones(width, weight.dtype(), weight.device()))
+            .and_then(|(_, width)| Tensor::ones(width, dense.dtype(), dense.device()))
             .map_err(|source| WeightsError::Candle {
                 name: name.to_string(),
                 source,
@@ -317,7 +316,7 @@ impl Stream {
 ///
 /// Every request asks for the same positions again (the prefix from 0, the
 /// suffix after it), so inference keeps the tables of the first positions
-/// ([`Rope::with_cache`]). Computed per request, a `small` call's 611
+/// ([`Rope::for_kernels`]). Computed per request, a `small` call's 611
 /// positions × 128 frequencies took ≈ 1.9 ms of cos and sin.
 #[derive(Debug, Clone)]
 pub struct Rope {
@@ -331,7 +330,7 @@ pub struct Rope {
 
 /// Positions whose tables inference keeps: pi0's prefix with seven 224 px
 /// cameras and 48 prompt tokens, plus its suffix. Later ones are computed.
-pub const CACHED_POSITIONS: usize = 2048;
+const CACHED_POSITIONS: usize = 2048;
 
 impl Rope {
     /// Gemma's (transformers') frequencies for `head_dim`-wide heads and base `base`.
@@ -360,9 +359,19 @@ impl Rope {
         }
     }
 
+    /// The same frequencies, for a model run with `kernels`: inference asks
+    /// for the same positions on every request and keeps their tables;
+    /// training builds its model anew every step and keeps none.
+    pub fn for_kernels(self, kernels: Kernels) -> Self {
+        match kernels {
+            Kernels::Fast => self.with_cache(CACHED_POSITIONS),
+            Kernels::Autograd => self,
+        }
+    }
+
     /// The same frequencies with the tables of positions `0..positions`
     /// computed now (the values [`Self::tables`] would compute).
-    pub fn with_cache(mut self, positions: usize) -> Self {
+    fn with_cache(mut self, positions: usize) -> Self {
         let n = positions * self.inv_freq.len();
         let (mut cos, mut sin) = (Vec::with_capacity(n), Vec::with_capacity(n));
         for p in 0..positions as u32 {

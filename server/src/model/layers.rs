@@ -107,6 +107,16 @@ impl Dense {
         }
     }
 
+    /// The weight's element type.
+    pub fn dtype(&self) -> DType {
+        self.wt.dtype()
+    }
+
+    /// The device the weight lives on.
+    pub fn device(&self) -> &candle_core::Device {
+        self.wt.device()
+    }
+
     /// The weight's shape as stored, `(out, in)`.
     pub fn dims(&self) -> Result<(usize, usize)> {
         let (i, o) = self.wt.dims2()?;

@@ -17,7 +17,7 @@
 
 use super::config::{CheckpointConfig, Fusion, Policy};
 use super::flow::{euler_dt, euler_grid, time_embedding};
-use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream, CACHED_POSITIONS};
+use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
 use super::layers::{apply, key_padding_mask, silu, Dense, Kernels, MASK_VALUE};
 use super::rtc::{Guidance, Leftover};
 use super::siglip::VisionTower;
@@ -253,15 +253,6 @@ pub struct Pi0Model {
     device: Device,
 }
 
-/// Positions whose RoPE tables a model keeps: inference asks for the same
-/// ones on every request; training builds its model anew every step.
-pub(crate) fn rope_cache(kernels: Kernels) -> usize {
-    match kernels {
-        Kernels::Fast => CACHED_POSITIONS,
-        Kernels::Autograd => 0,
-    }
-}
-
 fn head(w: &Weights, name: &str, kernels: Kernels) -> std::result::Result<Dense, WeightsError> {
     Dense::load(w, name, true, kernels)
 }
@@ -307,7 +298,7 @@ impl Pi0Model {
                     vlm: Stream::new(w, LANGUAGE, dims.vlm, kernels)?,
                     expert: Stream::with_norms(w, EXPERT, dims.expert, kernels, pi05)?,
                 },
-                Rope::new(dims.vlm.head_dim, ROPE_BASE).with_cache(rope_cache(kernels)),
+                Rope::new(dims.vlm.head_dim, ROPE_BASE).for_kernels(kernels),
             ),
         };
         Ok(Self {

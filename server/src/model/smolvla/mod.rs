@@ -183,8 +183,7 @@ impl Streams {
         Ok(Self {
             vlm: Decoder::new(w, TEXT, dims.vlm, smol.rms_eps, kernels)?,
             expert: Decoder::new(w, EXPERT, dims.expert, smol.rms_eps, kernels)?,
-            rope: Rope::smolvla(dims.vlm.head_dim, ROPE_WAVELENGTH)
-                .with_cache(super::pi0::rope_cache(kernels)),
+            rope: Rope::smolvla(dims.vlm.head_dim, ROPE_WAVELENGTH).for_kernels(kernels),
             smol,
             kernels,
         })
