@@ -181,6 +181,32 @@ async fn work_per_request_matches_the_schedule() {
     }
 }
 
+/// With a frame at every step, an aligned request computes one motion mask
+/// per camera, its newest pair: the session folded the others into the
+/// hindsight image while it waited for the request's frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn aligned_requests_fold_only_the_newest_pair() {
+    for history in ["fibvla", "fibvla-slot"] {
+        let cams = ["image", "wrist"];
+        let dir = tiny_checkpoint(history, &cams);
+        let e = engine(dir.path(), true);
+        let id = open(&e).await;
+        let mut chunks = 0;
+        for step in 0..60u64 {
+            let obs = observation(&id, step, &cams, e.info().state_dim as usize);
+            if let Some(t) = e.observe(obs, ChunkWhen::Due).await.unwrap() {
+                let c = t.wait().await.unwrap();
+                if step > 0 {
+                    assert_eq!(c.cache.pairs_computed, 2, "{history}: step {step}");
+                    chunks += 1;
+                }
+            }
+        }
+        assert!(chunks >= 19, "{history}: {chunks} chunks");
+        e.shutdown();
+    }
+}
+
 /// Streams 150 steps to the checkpoint in `dir` (history read from it) and
 /// checks each chunk's computed and reused frames against the schedule.
 pub(crate) async fn check_work_in(dir: &std::path::Path, cams: &[&str], label: &str) {

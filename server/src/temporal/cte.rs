@@ -188,37 +188,102 @@ pub fn hindsight_from_masks(
     width: usize,
     cfg: &CteConfig,
 ) -> Result<PlanarImage, CteError> {
-    let pixels = height * width;
-    for (index, m) in masks.iter().enumerate() {
-        if m.0.len() != pixels {
-            return Err(CteError::FrameSize {
-                index,
-                expected: pixels,
-                got: m.0.len(),
-            });
+    match masks.split_first() {
+        Some((newest, older)) => PendingHindsight::new(older, height, width, cfg)?.finish(newest),
+        None => {
+            cfg.ranges(0)?;
+            Ok(PlanarImage::zeros(3, height, width))
         }
     }
-    let ranges = cfg.ranges(masks.len())?;
-    let mut out = PlanarImage::zeros(3, height, width);
-    for c in 0..3 {
-        let range = ranges.channel(c);
-        if range.is_empty() {
-            continue;
-        }
-        let plane = out.plane_mut(c);
-        // Oldest pair first, toward the newest: H(hi) = 0, H(i) from H(i+1).
-        for i in range.rev() {
-            let mask = &masks[i].0;
-            for (h, &moving) in plane.iter_mut().zip(mask) {
-                *h = if moving != 0 {
-                    cfg.tau
-                } else {
-                    (*h - cfg.delta).max(0.0)
-                };
+}
+
+/// A hindsight image folded over every pair but the newest. The fold runs
+/// from the oldest pair toward the newest, so Ψ(0), the only pair that needs
+/// the request's own frame, is its last pass: everything else can be done
+/// while the session waits for that frame, and [`PendingHindsight::finish`]
+/// gives bit for bit what [`hindsight_from_masks`] gives from all the masks.
+#[derive(Debug, Clone)]
+pub struct PendingHindsight {
+    image: PlanarImage,
+    /// The channel whose range holds Ψ(0) (None: no channel has pairs).
+    newest_channel: Option<usize>,
+    tau: f32,
+    delta: f32,
+}
+
+impl PendingHindsight {
+    /// Folds Ψ(1)…Ψ(N − 1) of a step with N pairs (`older[i]` = Ψ(i + 1)).
+    pub fn new(
+        older: &[&MotionMask],
+        height: usize,
+        width: usize,
+        cfg: &CteConfig,
+    ) -> Result<Self, CteError> {
+        let pixels = height * width;
+        for (i, m) in older.iter().enumerate() {
+            if m.0.len() != pixels {
+                return Err(CteError::FrameSize {
+                    index: i + 1,
+                    expected: pixels,
+                    got: m.0.len(),
+                });
             }
         }
+        let ranges = cfg.ranges(older.len() + 1)?;
+        let mut image = PlanarImage::zeros(3, height, width);
+        let mut newest_channel = None;
+        for c in 0..3 {
+            let range = ranges.channel(c);
+            if range.contains(&0) {
+                newest_channel = Some(c);
+            }
+            let plane = image.plane_mut(c);
+            // H(hi) = 0, H(i) from H(i + 1), down to the range's start (or
+            // to pair 1, leaving Ψ(0) for `finish`).
+            for i in (range.start.max(1)..range.end).rev() {
+                fold(plane, &older[i - 1].0, cfg.tau, cfg.delta);
+            }
+        }
+        Ok(Self {
+            image,
+            newest_channel,
+            tau: cfg.tau,
+            delta: cfg.delta,
+        })
     }
-    Ok(out)
+
+    /// The hindsight image, with Ψ(0) folded in last.
+    pub fn finish(mut self, newest: &MotionMask) -> Result<PlanarImage, CteError> {
+        let pixels = self.image.height * self.image.width;
+        if newest.0.len() != pixels {
+            return Err(CteError::FrameSize {
+                index: 0,
+                expected: pixels,
+                got: newest.0.len(),
+            });
+        }
+        if let Some(c) = self.newest_channel {
+            fold(self.image.plane_mut(c), &newest.0, self.tau, self.delta);
+        }
+        Ok(self.image)
+    }
+
+    /// Bytes the folded planes hold.
+    pub fn bytes(&self) -> usize {
+        self.image.data.len() * std::mem::size_of::<f32>()
+    }
+}
+
+/// One step of a range's recursion: τ where the pair moved, else the older
+/// value dimmed by δ (never below 0).
+fn fold(plane: &mut [f32], mask: &[u8], tau: f32, delta: f32) {
+    for (h, &moving) in plane.iter_mut().zip(mask) {
+        *h = if moving != 0 {
+            tau
+        } else {
+            (*h - delta).max(0.0)
+        };
+    }
 }
 
 /// The hindsight image straight from luma frames in K' order (`frames[i]` is
@@ -364,6 +429,55 @@ mod tests {
         assert_eq!(out.plane(0)[9 * W + 9], 1.0);
         // Only pair 2 moved at (3,3): it's two pairs older than the newest.
         assert!((out.plane(0)[3 * W + 3] - 0.5).abs() < 1e-6);
+    }
+
+    /// The module's formula written out per pixel: for each channel's
+    /// range, H = 0, then i from hi − 1 down to lo.
+    fn by_the_formula(masks: &[MotionMask], pixels: usize, cfg: &CteConfig) -> Vec<f32> {
+        let ranges = cfg.ranges(masks.len()).unwrap();
+        let mut out = vec![0.0f32; 3 * pixels];
+        for c in 0..3 {
+            for p in 0..pixels {
+                let mut h = 0.0f32;
+                for i in ranges.channel(c).rev() {
+                    h = if masks[i].0[p] != 0 {
+                        cfg.tau
+                    } else {
+                        (h - cfg.delta).max(0.0)
+                    };
+                }
+                out[c * pixels + p] = h;
+            }
+        }
+        out
+    }
+
+    proptest::proptest! {
+        /// Folding the older pairs ahead and the newest one last is the
+        /// formula, bit for bit, for any pair count and split.
+        #[test]
+        fn pending_then_newest_is_the_formula(
+            bits in proptest::collection::vec(proptest::collection::vec(0u8..2, 12), 0..11),
+            split in proptest::option::of((0usize..11, 0usize..11)),
+            delta in 0.05f32..0.6,
+        ) {
+            let masks: Vec<MotionMask> = bits.into_iter().map(MotionMask).collect();
+            let pairs = masks.len();
+            let split = match split {
+                Some((a, b)) if a.min(b) <= pairs && a.max(b) <= pairs => vec![a.min(b), a.max(b)],
+                _ => Vec::new(),
+            };
+            let cfg = CteConfig { split, delta, ..CteConfig::default() };
+            let refs: Vec<&MotionMask> = masks.iter().collect();
+            let got = hindsight_from_masks(&refs, 3, 4, &cfg).unwrap();
+            let want = by_the_formula(&masks, 12, &cfg);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            proptest::prop_assert_eq!(bits(&got.data), bits(&want));
+            if let Some((newest, older)) = refs.split_first() {
+                let pending = PendingHindsight::new(older, 3, 4, &cfg).unwrap();
+                proptest::prop_assert_eq!(bits(&pending.finish(newest).unwrap().data), bits(&want));
+            }
+        }
     }
 
     #[test]

@@ -8,7 +8,7 @@ pub mod schedule;
 pub mod sparse;
 pub mod store;
 
-pub use cte::{CteConfig, MotionMask};
+pub use cte::{CteConfig, MotionMask, PendingHindsight};
 pub use sampling::{SamplingError, SamplingScheme, SamplingSet};
 pub use schedule::{RequestPlan, Schedule};
 pub use sparse::SparseMapping;

@@ -68,6 +68,9 @@ pub struct Retained {
     pub prepared: Vec<u64>,
     pub pixels: Vec<u64>,
     pub pairs: Vec<(u64, u64)>,
+    /// The next request's hindsight image, folded ahead at `last` (the
+    /// step before a due one).
+    pub ahead: bool,
 }
 
 pub fn predict_retained(
@@ -100,18 +103,27 @@ pub fn predict_retained(
         .collect();
     let pixels = prepared.iter().copied().filter(|&s| s == last).collect();
     let mut pairs = BTreeSet::new();
+    // At the step before a due one the session folds that request's
+    // hindsight image over its older pairs (all but the newest).
+    let ahead = motion_masks && next_due == last + 1 && !schedule.is_aligned(last);
     if motion_masks {
         let kept: BTreeSet<u64> = window.iter().copied().filter(|&s| needed(s)).collect();
         let ks = schedule.set().with_zero();
-        let mut t = schedule.origin();
-        while t <= last {
+        let mut keep_pairs = |t: u64, ks: &[u32]| {
             for w in ks.windows(2) {
                 let (newer, older) = (schedule.clamp(t, w[0]), schedule.clamp(t, w[1]));
                 if newer != older && kept.contains(&newer) && kept.contains(&older) {
                     pairs.insert((newer, older));
                 }
             }
+        };
+        let mut t = schedule.origin();
+        while t <= last {
+            keep_pairs(t, ks);
             t += schedule.execute_steps() as u64;
+        }
+        if ahead {
+            keep_pairs(last + 1, &ks[1..]);
         }
     }
     Retained {
@@ -120,6 +132,7 @@ pub fn predict_retained(
         prepared,
         pixels,
         pairs: pairs.into_iter().collect(),
+        ahead,
     }
 }
 
@@ -131,6 +144,7 @@ pub fn retained_bytes(r: &Retained, raw_len: impl Fn(u64) -> usize, image_size: 
         + r.prepared.len() * px * 4
         + r.pixels.len() * px * 3 * 4
         + r.pairs.len() * px
+        + usize::from(r.ahead) * px * 3 * 4
 }
 
 /// This process's resident set, in KiB (`VmRSS` of /proc/self/status).
@@ -441,6 +455,27 @@ mod tests {
             retained_bytes(&r, |_| 10_000, 32),
             3 * px * 4 + px * 12 + px
         );
+    }
+
+    /// K' = {0, 1, 3}, L = 2, steps 0..=7: 7 is the step before the due 8,
+    /// so the session has folded 8's hindsight image over (7, 5), its only
+    /// pair without 8's frame, and holds that mask and the folded image.
+    #[test]
+    fn the_step_before_a_due_one_holds_the_image_folded_ahead() {
+        let r = predict_retained(&schedule(&[1, 3], 2), 7, true, |_| false);
+        assert!(r.ahead);
+        assert_eq!(r.pairs, vec![(7, 5)]);
+        let px = 32 * 32;
+        let without = Retained {
+            ahead: false,
+            ..r.clone()
+        };
+        assert_eq!(
+            retained_bytes(&r, |_| 100, 32),
+            retained_bytes(&without, |_| 100, 32) + px * 12
+        );
+        assert!(!predict_retained(&schedule(&[1, 3], 2), 6, true, |_| false).ahead);
+        assert!(!predict_retained(&schedule(&[1, 3], 2), 7, false, |_| false).ahead);
     }
 
     #[test]

@@ -8,7 +8,7 @@ use crate::engine::error::EngineError;
 use crate::engine::types::{CacheReport, ImageInput, Observation};
 use crate::imaging::{self, ImageFormat, PlanarImage};
 use crate::model::Fusion;
-use crate::temporal::cte::MotionMask;
+use crate::temporal::cte::{MotionMask, PendingHindsight};
 use crate::temporal::StepStore;
 use bytes::Bytes;
 use candle_core::Tensor;
@@ -137,6 +137,17 @@ pub(super) struct CameraHistory {
     pub(super) frames: StepStore<FrameEntry>,
     /// Motion masks by (newer step, older step).
     pairs: HashMap<(u64, u64), Arc<MotionMask>>,
+    /// The next aligned request's hindsight image, folded ahead but for
+    /// its newest pair; taken by the next request that builds one.
+    pub(super) ahead: Option<AheadHindsight>,
+}
+
+/// A hindsight image folded before its request arrived.
+pub(super) struct AheadHindsight {
+    /// Steps of the frames it was folded from, offsets 1…N in order: the
+    /// request uses it only if it samples these same frames.
+    pub(super) older_steps: Vec<u64>,
+    pub(super) pending: PendingHindsight,
 }
 
 /// What a session holds of frame data.
@@ -363,6 +374,7 @@ impl Session {
                 }
             }
             held.bytes += cam.pairs.values().map(|m| m.0.len()).sum::<usize>();
+            held.bytes += cam.ahead.as_ref().map_or(0, |a| a.pending.bytes());
         }
         held
     }

@@ -314,6 +314,11 @@ impl Session {
         } else {
             None
         };
+        // The step before a due one: what of its request does not need the
+        // frame it will bring is done now, off that request's path.
+        if !due && !force && ctx.cache && ctx.fusion.uses_cte() && step + 1 == self.next_due {
+            self.fold_hindsight_ahead(step + 1, ctx);
+        }
         self.evict(step, ctx);
         Ok(request)
     }

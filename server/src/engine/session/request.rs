@@ -1,14 +1,14 @@
 //! A model request for one step, built from the session's stores: the
 //! image slots (one builder per fusion mode), the states, and the noise.
 
-use super::frames::PreparedFrame;
+use super::frames::{AheadHindsight, PreparedFrame};
 use super::{Session, SessionContext};
 use crate::engine::error::EngineError;
 use crate::engine::types::CacheReport;
 use crate::imaging::PlanarImage;
 use crate::model::flow::{gaussian, request_seed};
 use crate::model::{Fusion, PreparedRow, SlotInput};
-use crate::temporal::cte::{hindsight_from_masks, MotionMask};
+use crate::temporal::cte::{hindsight_from_masks, MotionMask, PendingHindsight};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -301,7 +301,9 @@ impl Session {
     }
 
     /// The hindsight image of camera `slot` from the motion masks between
-    /// consecutive sampled frames; kept as the camera's last one.
+    /// consecutive sampled frames; kept as the camera's last one. Only the
+    /// newest pair is left to fold where the image was folded ahead for
+    /// these frames ([`Session::fold_hindsight_ahead`]).
     fn hindsight_of(
         &mut self,
         slot: usize,
@@ -309,19 +311,82 @@ impl Session {
         ctx: &SessionContext,
         report: &mut CacheReport,
     ) -> Result<Arc<PlanarImage>, EngineError> {
-        let mut masks = Vec::with_capacity(sampled.indices.len().saturating_sub(1));
-        for w in sampled.indices.windows(2) {
+        let step_of = |i: &usize| sampled.frames[i].0;
+        let ahead = self.cams[slot].ahead.take().filter(|a| {
+            sampled.indices.len() > 1
+                && a.older_steps
+                    .iter()
+                    .copied()
+                    .eq(sampled.indices[1..].iter().map(step_of))
+        });
+        let mut mask = |this: &mut Self, w: &[usize]| {
             let (sa, fa) = &sampled.frames[&w[0]];
             let (sb, fb) = &sampled.frames[&w[1]];
-            masks.push(self.motion_mask(slot, (*sa, fa), (*sb, fb), ctx, report));
-        }
-        let refs: Vec<&MotionMask> = masks.iter().map(|m| m.as_ref()).collect();
-        let h = Arc::new(
-            hindsight_from_masks(&refs, ctx.image_size, ctx.image_size, &ctx.cte)
-                .map_err(|e| EngineError::Internal(e.to_string()))?,
-        );
+            this.motion_mask(slot, (*sa, fa), (*sb, fb), ctx, report)
+        };
+        let image = match ahead {
+            Some(AheadHindsight {
+                older_steps,
+                pending,
+            }) => {
+                let newest = mask(self, &sampled.indices[..2]);
+                let folded = older_steps.windows(2).filter(|w| w[0] != w[1]).count();
+                report.pairs_reused += folded as u32;
+                pending.finish(&newest)
+            }
+            None => {
+                let masks: Vec<Arc<MotionMask>> =
+                    sampled.indices.windows(2).map(|w| mask(self, w)).collect();
+                let refs: Vec<&MotionMask> = masks.iter().map(|m| m.as_ref()).collect();
+                hindsight_from_masks(&refs, ctx.image_size, ctx.image_size, &ctx.cte)
+            }
+        };
+        let h = Arc::new(image.map_err(|e| EngineError::Internal(e.to_string()))?);
         self.last_hindsight[slot] = Some(h.clone());
         Ok(h)
+    }
+
+    /// While the session waits for step `t`: folds each camera's hindsight
+    /// image for `t` over every pair that does not need `t`'s own frame,
+    /// so that request is left one mask and one pass per camera. A camera
+    /// whose older frames are not all prepared is left to its request.
+    pub(super) fn fold_hindsight_ahead(&mut self, t: u64, ctx: &SessionContext) {
+        let offsets = ctx.set.with_zero();
+        for slot in 0..ctx.cameras.len() {
+            self.cams[slot].ahead = None;
+            if offsets.len() < 2 || !self.present[slot] {
+                continue;
+            }
+            let older: Option<Vec<(u64, PreparedFrame)>> = offsets[1..]
+                .iter()
+                .map(|&k| {
+                    let frames = &self.cams[slot].frames;
+                    let (step, entry) =
+                        frames.get(frames.resolve_index(t.saturating_sub(k as u64))?)?;
+                    Some((step, entry.prepared.clone()?))
+                })
+                .collect();
+            let Some(older) = older else {
+                continue;
+            };
+            let mut scratch = CacheReport::default();
+            let masks: Vec<Arc<MotionMask>> = older
+                .windows(2)
+                .map(|w| {
+                    let (a, b) = (&w[0], &w[1]);
+                    self.motion_mask(slot, (a.0, &a.1), (b.0, &b.1), ctx, &mut scratch)
+                })
+                .collect();
+            let refs: Vec<&MotionMask> = masks.iter().map(|m| m.as_ref()).collect();
+            if let Ok(pending) =
+                PendingHindsight::new(&refs, ctx.image_size, ctx.image_size, &ctx.cte)
+            {
+                self.cams[slot].ahead = Some(AheadHindsight {
+                    older_steps: older.iter().map(|(s, _)| *s).collect(),
+                    pending,
+                });
+            }
+        }
     }
 
     /// The normalised states at the offsets (or the current one only), and
