@@ -15,6 +15,10 @@
 #   MODEL_ARGS="--image-size 64" ...             # 64 px (~3x the cost per step)
 #   PROFILE=dev ...                              # the (optimised) dev build in target/debug
 #   BIN=/path/to/bin ...                         # prebuilt fibvla and fibvla-sim
+#   RUNG=L3 INIT='models/shell-game/{v}-64-refine' STEPS=1500 DECAY=1000 WARMUP=100 \
+#     LR=2e-4 SEED=3 RECIPE_ARGS="--oversample 4:26:3" OUT=target/ladder64-L3 scripts/shell-game.sh
+#                                                # each variant's L5 winner fine-tuned on a rung
+#                                                # ({v}: the variant; model and history from INIT)
 #
 # Long runs save their state every CKPT_EVERY steps; running the script
 # again continues each unfinished run (`fibvla train --resume`), and a
@@ -51,6 +55,10 @@ VARIANTS="${VARIANTS:-fibvla pi0 wo-cte wo-sampling}"
 # drawn 3x as often.
 MODEL_ARGS="${MODEL_ARGS:-}"
 RECIPE_ARGS="${RECIPE_ARGS:---relative-actions --oversample 4:15:3}"
+# A checkpoint per variant to start from (`fibvla train --init`: its
+# weights, geometry, history and normalisation; a new optimiser and
+# schedule), `{v}` standing for the variant. Empty: from scratch.
+INIT="${INIT:-}"
 
 # The ladder (docs/environments.md): how long the cue stays visible.
 case "$RUNG" in
@@ -102,11 +110,17 @@ for v in $VARIANTS; do
     "$bin/fibvla" train --resume "$dir" --steps "$STEPS" --decay-steps "$DECAY"
   else
     rm -rf "$dir"
+    if [ -n "$INIT" ]; then
+      model=(--init "${INIT//\{v\}/$v}")
+    else
+      # shellcheck disable=SC2086
+      model=(--history "$(preset "$v")" --execute-steps 3 --chunk 10 $MODEL_ARGS)
+    fi
     # shellcheck disable=SC2086
-    "$bin/fibvla" train --data "$DATA" --out "$dir" --history "$(preset "$v")" \
-      --execute-steps 3 --chunk 10 --steps "$STEPS" --decay-steps "$DECAY" --warmup "$WARMUP" \
+    "$bin/fibvla" train --data "$DATA" --out "$dir" "${model[@]}" \
+      --steps "$STEPS" --decay-steps "$DECAY" --warmup "$WARMUP" \
       --batch "$BATCH" --lr "$LR" --ema "$EMA" --threads "$THREADS" --seed "$SEED" \
-      --checkpoint-every "$CKPT_EVERY" $MODEL_ARGS $RECIPE_ARGS
+      --checkpoint-every "$CKPT_EVERY" $RECIPE_ARGS
   fi
   "$bin/fibvla-sim" probe --checkpoint "$dir" --fibvla "$bin/fibvla" --noise-scale "$SERVE_NOISE" --env-config "$ENV_CONFIG" \
     --episodes "$PROBE" --seed "$EVAL_SEED" --json > "$dir/probe.json"
