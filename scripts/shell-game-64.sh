@@ -28,6 +28,8 @@
 #   VARIANTS="pi0 wo-cte wo-sampling" OUT=target/sg64 scripts/shell-game-64.sh
 #   FROM=models/shell-game/fibvla-64-curriculum scripts/shell-game-64.sh
 #                                                 # only steps 3–4, from a committed checkpoint
+#   RUNG=L3 OUT=target/sg64-L3 scripts/shell-game-64.sh
+#                                                 # a rung of the ladder (L1–L4; L5 the task)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -38,6 +40,19 @@ SERVE_NOISE="${SERVE_NOISE:-0}"  # the served starting-noise scale (0: determini
 EVAL="${EVAL:-200}"
 PROBE="${PROBE:-120}"
 EVAL_SEED="${EVAL_SEED:-1000000}"
+# The ladder's rungs, as in scripts/shell-game.sh: how long the cue stays
+# visible. Each rung records data of its own.
+RUNG="${RUNG:-L5}"
+case "$RUNG" in
+  L1) ENV_CONFIG='{"cue_steps": 36}' ;;
+  L2) ENV_CONFIG='{"cue_steps": 13}' ;;
+  L3) ENV_CONFIG='{"cue_steps": 10}' ;;
+  L4) ENV_CONFIG='{"cue_steps": 6}' ;;
+  L5) ENV_CONFIG='{}' ;;
+  *) echo "RUNG must be one of L1..L5" >&2; exit 2 ;;
+esac
+tag=""
+[ "$RUNG" = L5 ] || tag="-$RUNG"
 VARIANTS="${VARIANTS:-fibvla}"
 OUT="${OUT:-$root/target/shell-game-64}"
 DATA_ROOT="${DATA_ROOT:-$root/target}"
@@ -49,9 +64,9 @@ bin="$root/target/release"
 # record NAME NOISE PUSH HOLD: one stage's demonstrations (the same seeds
 # for every stage, so only the perturbations differ).
 record() {
-  local data="$DATA_ROOT/shell-game-curriculum-$1-e$EPISODES"
+  local data="$DATA_ROOT/shell-game-curriculum$tag-$1-e$EPISODES"
   if [ ! -f "$data/meta.json" ]; then
-    "$bin/fibvla-sim" record --env shell-game --episodes "$EPISODES" --seed "$SEED" \
+    "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes "$EPISODES" --seed "$SEED" \
       --noise-std "$2" --push-prob "$3" --push-std 0.25 --push-steps 2 \
       --hold-prob "$4" --hold-steps 4 --out "$data" --overwrite >&2
   fi
@@ -61,9 +76,9 @@ push=$(record push 0.03 0.05 0)
 pushclean=$(record pushclean 0 0.05 0)
 # Step 4's episodes: 4× as many, from seeds no other stage, the validation
 # (2 000 000 on) nor the evaluation (EVAL_SEED) uses.
-wide="$DATA_ROOT/shell-game-curriculum-pushclean-s100000-e4000"
+wide="$DATA_ROOT/shell-game-curriculum$tag-pushclean-s100000-e4000"
 if [ ! -f "$wide/meta.json" ]; then
-  "$bin/fibvla-sim" record --env shell-game --episodes 4000 --seed 100000 --noise-std 0 \
+  "$bin/fibvla-sim" record --env shell-game --env-config "$ENV_CONFIG" --episodes 4000 --seed 100000 --noise-std 0 \
     --push-prob 0.05 --push-std 0.25 --push-steps 2 --out "$wide" --overwrite >&2
 fi
 
@@ -80,9 +95,9 @@ step_of() {
 
 judge() {
   "$bin/fibvla-sim" probe --checkpoint "$1" --fibvla "$bin/fibvla" --noise-scale "$SERVE_NOISE" \
-    --episodes "$PROBE" --seed "$EVAL_SEED" --json > "$1/probe.json"
+    --env-config "$ENV_CONFIG" --episodes "$PROBE" --seed "$EVAL_SEED" --json > "$1/probe.json"
   "$bin/fibvla-sim" eval --checkpoint "$1" --fibvla "$bin/fibvla" --noise-scale "$SERVE_NOISE" --env shell-game \
-    --episodes "$EVAL" --seed "$EVAL_SEED" --json > "$1/eval.json"
+    --env-config "$ENV_CONFIG" --episodes "$EVAL" --seed "$EVAL_SEED" --json > "$1/eval.json"
   python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[1], 'success', r['success_rate'], r['success_ci95'])" "$1/eval.json"
 }
 
