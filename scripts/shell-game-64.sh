@@ -40,17 +40,14 @@ SERVE_NOISE="${SERVE_NOISE:-0}"  # the served starting-noise scale (0: determini
 EVAL="${EVAL:-200}"
 PROBE="${PROBE:-120}"
 EVAL_SEED="${EVAL_SEED:-1000000}"
-# The ladder's rungs, as in scripts/shell-game.sh: how long the cue stays
-# visible. Each rung records data of its own.
+# The ladder's rungs L1–L4 (L5: the task), each with data of its own.
 RUNG="${RUNG:-L5}"
-case "$RUNG" in
-  L1) ENV_CONFIG='{"cue_steps": 36}' ;;
-  L2) ENV_CONFIG='{"cue_steps": 13}' ;;
-  L3) ENV_CONFIG='{"cue_steps": 10}' ;;
-  L4) ENV_CONFIG='{"cue_steps": 6}' ;;
-  L5) ENV_CONFIG='{}' ;;
-  *) echo "RUNG must be one of L1..L5" >&2; exit 2 ;;
-esac
+if [ "$RUNG" = L0 ]; then
+  echo "L0 (a few episodes) is scripts/shell-game.sh's rung" >&2; exit 2
+fi
+# shellcheck source=scripts/rungs.sh
+source "$root/scripts/rungs.sh"
+ENV_CONFIG="$(rung_env_config "$RUNG")"
 tag=""
 [ "$RUNG" = L5 ] || tag="-$RUNG"
 VARIANTS="${VARIANTS:-fibvla}"

@@ -60,16 +60,14 @@ RECIPE_ARGS="${RECIPE_ARGS:---relative-actions --oversample 4:15:3}"
 # schedule), `{v}` standing for the variant. Empty: from scratch.
 INIT="${INIT:-}"
 
-# The ladder (docs/environments.md): how long the cue stays visible.
-case "$RUNG" in
-  L0) ENV_CONFIG='{}'; EPISODES="${L0_EPISODES:-16}"; EVAL_SEED=0; EVAL="$EPISODES"; PROBE="$EPISODES" ;;
-  L1) ENV_CONFIG='{"cue_steps": 36}' ;;
-  L2) ENV_CONFIG='{"cue_steps": 13}' ;;
-  L3) ENV_CONFIG='{"cue_steps": 10}' ;;
-  L4) ENV_CONFIG='{"cue_steps": 6}' ;;
-  L5) ENV_CONFIG='{}' ;;
-  *) echo "RUNG must be one of L0..L5" >&2; exit 2 ;;
-esac
+# The ladder: how long the cue stays visible; L0 fits a few episodes and
+# is judged on them.
+# shellcheck source=scripts/rungs.sh
+source "$root/scripts/rungs.sh"
+ENV_CONFIG="$(rung_env_config "$RUNG")"
+if [ "$RUNG" = L0 ]; then
+  EPISODES="${L0_EPISODES:-16}"; EVAL_SEED=0; EVAL="$EPISODES"; PROBE="$EPISODES"
+fi
 DATA="${DATA:-$root/target/shell-game-data-$RUNG-n$NOISE-p$PUSH-h$HOLD-e$EPISODES}"
 if [ "$RUNG" = L5 ]; then
   OUT="${OUT:-$root/models/shell-game}"

@@ -219,16 +219,7 @@ impl PendingHindsight {
         width: usize,
         cfg: &CteConfig,
     ) -> Result<Self, CteError> {
-        let pixels = height * width;
-        for (i, m) in older.iter().enumerate() {
-            if m.0.len() != pixels {
-                return Err(CteError::FrameSize {
-                    index: i + 1,
-                    expected: pixels,
-                    got: m.0.len(),
-                });
-            }
-        }
+        check_pixels(older.iter().map(|m| m.0.len()), 1, height * width)?;
         let ranges = cfg.ranges(older.len() + 1)?;
         let mut image = PlanarImage::zeros(3, height, width);
         let mut newest_channel = None;
@@ -254,14 +245,7 @@ impl PendingHindsight {
 
     /// The hindsight image, with Ψ(0) folded in last.
     pub fn finish(mut self, newest: &MotionMask) -> Result<PlanarImage, CteError> {
-        let pixels = self.image.height * self.image.width;
-        if newest.0.len() != pixels {
-            return Err(CteError::FrameSize {
-                index: 0,
-                expected: pixels,
-                got: newest.0.len(),
-            });
-        }
+        check_pixels([newest.0.len()], 0, self.image.height * self.image.width)?;
         if let Some(c) = self.newest_channel {
             fold(self.image.plane_mut(c), &newest.0, self.tau, self.delta);
         }
@@ -271,6 +255,27 @@ impl PendingHindsight {
     /// Bytes the folded planes hold.
     pub fn bytes(&self) -> usize {
         self.image.data.len() * std::mem::size_of::<f32>()
+    }
+}
+
+/// Every input (a frame or a mask; the first is input `first`) has
+/// `expected` pixels, else the first that does not is named.
+fn check_pixels(
+    lens: impl IntoIterator<Item = usize>,
+    first: usize,
+    expected: usize,
+) -> Result<(), CteError> {
+    match lens
+        .into_iter()
+        .enumerate()
+        .find(|&(_, got)| got != expected)
+    {
+        Some((i, got)) => Err(CteError::FrameSize {
+            index: first + i,
+            expected,
+            got,
+        }),
+        None => Ok(()),
     }
 }
 
@@ -295,16 +300,7 @@ pub fn hindsight(
     width: usize,
     cfg: &CteConfig,
 ) -> Result<PlanarImage, CteError> {
-    let pixels = height * width;
-    for (index, f) in frames.iter().enumerate() {
-        if f.len() != pixels {
-            return Err(CteError::FrameSize {
-                index,
-                expected: pixels,
-                got: f.len(),
-            });
-        }
-    }
+    check_pixels(frames.iter().map(|f| f.len()), 0, height * width)?;
     let masks: Vec<MotionMask> = frames
         .windows(2)
         .map(|w| MotionMask::between(w[0], w[1], cfg.xi))

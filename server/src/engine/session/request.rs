@@ -360,9 +360,7 @@ impl Session {
             let older: Option<Vec<(u64, PreparedFrame)>> = offsets[1..]
                 .iter()
                 .map(|&k| {
-                    let frames = &self.cams[slot].frames;
-                    let (step, entry) =
-                        frames.get(frames.resolve_index(t.saturating_sub(k as u64))?)?;
+                    let (step, entry) = self.cams[slot].frames.resolve_offset(t, k)?;
                     Some((step, entry.prepared.clone()?))
                 })
                 .collect();
