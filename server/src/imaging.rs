@@ -50,11 +50,9 @@ impl PlanarImage {
     pub fn from_rgb8(width: usize, height: usize, hwc: &[u8]) -> Self {
         let n = width * height;
         let mut data = vec![0.0f32; 3 * n];
-        for (i, px) in hwc.chunks_exact(3).take(n).enumerate() {
-            data[i] = px[0] as f32 / 255.0;
-            data[n + i] = px[1] as f32 / 255.0;
-            data[2 * n + i] = px[2] as f32 / 255.0;
-        }
+        let (r, rest) = data.split_at_mut(n);
+        let (g, b) = rest.split_at_mut(n);
+        fibvla_kernels::rgb8_planes(hwc, r, g, b);
         Self {
             channels: 3,
             height,
@@ -305,6 +303,15 @@ pub enum Padding {
     TopLeft,
 }
 
+/// [`resize_with_padding`] of an image the caller gives up: one that is
+/// already `out_h × out_w` comes back as it is instead of as a copy.
+pub fn into_padded(img: PlanarImage, out_h: usize, out_w: usize, padding: Padding) -> PlanarImage {
+    if img.height == out_h && img.width == out_w {
+        return img;
+    }
+    resize_with_padding(&img, out_h, out_w, padding)
+}
+
 /// [`resize_with_pad`] or its SmolVLA variant.
 pub fn resize_with_padding(
     img: &PlanarImage,
@@ -376,12 +383,9 @@ pub fn resize_with_pad(img: &PlanarImage, out_h: usize, out_w: usize) -> PlanarI
 
 /// BT.601 luma of a planar RGB image in [0, 1].
 pub fn luma(img: &PlanarImage) -> Vec<f32> {
-    let (r, g, b) = (img.plane(0), img.plane(1), img.plane(2));
-    r.iter()
-        .zip(g)
-        .zip(b)
-        .map(|((r, g), b)| 0.299 * r + 0.587 * g + 0.114 * b)
-        .collect()
+    let mut y = vec![0.0f32; img.height * img.width];
+    fibvla_kernels::luma(img.plane(0), img.plane(1), img.plane(2), &mut y);
+    y
 }
 
 /// PNG bytes of the first three planes (values in [0, 1]).
@@ -519,5 +523,42 @@ mod tests {
         let img = decode(ImageFormat::RawRgb, &[255, 255, 255, 255, 0, 0], 2, 1).unwrap();
         let y = luma(&img);
         assert!((y[0] - 1.0).abs() < 1e-6 && (y[1] - 0.299).abs() < 1e-6);
+    }
+
+    /// The vectorised loops against the per-value formulas, bit for bit:
+    /// every byte value in every channel, on a width (37 × 7 pixels) that
+    /// leaves a tail after any vector width.
+    #[test]
+    fn pixel_loops_are_the_scalar_formulas() {
+        let (w, h) = (37, 7);
+        let hwc: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 256) as u8).collect();
+        let img = PlanarImage::from_rgb8(w, h, &hwc);
+        let y = luma(&img);
+        for i in 0..w * h {
+            let [r, g, b] = [0, 1, 2].map(|c| hwc[i * 3 + c] as f32 / 255.0);
+            for (c, v) in [r, g, b].into_iter().enumerate() {
+                assert_eq!(
+                    img.plane(c)[i].to_bits(),
+                    v.to_bits(),
+                    "pixel {i} channel {c}"
+                );
+            }
+            let want = 0.299 * r + 0.587 * g + 0.114 * b;
+            assert_eq!(y[i].to_bits(), want.to_bits(), "luma of pixel {i}");
+        }
+        let every: Vec<u8> = (0..=255u8).flat_map(|v| [v, v, v]).collect();
+        let img = PlanarImage::from_rgb8(256, 1, &every);
+        for v in 0..256 {
+            assert_eq!(img.plane(0)[v].to_bits(), (v as f32 / 255.0).to_bits());
+        }
+    }
+
+    #[test]
+    fn into_padded_keeps_a_fitting_image_and_resizes_another() {
+        let img = gradient(6, 4);
+        let same = into_padded(img.clone(), 4, 6, Padding::Centered);
+        assert_eq!(same, img);
+        let resized = into_padded(img.clone(), 8, 8, Padding::Centered);
+        assert_eq!(resized, resize_with_pad(&img, 8, 8));
     }
 }

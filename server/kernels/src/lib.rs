@@ -1,9 +1,10 @@
 //! The element-wise loops of the server's fused CPU kernels, on plain f32
 //! slices: a polynomial `exp`, tanh-GELU, SiLU and the scaled, masked
-//! softmax row. A crate of its own so that it is compiled optimised even in
-//! the dev and test profiles (the workspace's `Cargo.toml` says so): at our
-//! crates' opt-level 1 the loop vectoriser does not run, and these loops
-//! are a tenth of a model call.
+//! softmax row; and the per-pixel loops every request's frames go through
+//! (8-bit RGB to planar floats, luma). A crate of its own so that it is
+//! compiled optimised even in the dev and test profiles (the workspace's
+//! `Cargo.toml` says so): at our crates' opt-level 1 the loop vectoriser
+//! does not run, and these loops are a tenth of a model call.
 //!
 //! Each loop is written once as `#[inline(always)]` scalar code and compiled
 //! again inside functions that enable wider instruction sets (AVX-512, or
@@ -127,6 +128,27 @@ fn scaled_softmax_row_plain(src: &[f32], scale: f32, mask: &[f32], dst: &mut [f3
     softmax_in_place(dst);
 }
 
+/// Interleaved 8-bit RGB to three planes in [0, 1]: `x / 255` per value,
+/// the division (not a multiply by 1/255), so every value is the one
+/// LeRobot's `uint8 / 255` gives.
+#[inline(always)]
+fn rgb8_planes_plain(hwc: &[u8], r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
+    for (((px, r), g), b) in hwc.chunks_exact(3).zip(r).zip(g).zip(b) {
+        *r = px[0] as f32 / 255.0;
+        *g = px[1] as f32 / 255.0;
+        *b = px[2] as f32 / 255.0;
+    }
+}
+
+/// BT.601 luma, `0.299 r + 0.587 g + 0.114 b` in that order and without
+/// fused multiply-adds (Rust never contracts them), as the scalar code.
+#[inline(always)]
+fn luma_plain(r: &[f32], g: &[f32], b: &[f32], dst: &mut [f32]) {
+    for (((d, &r), &g), &b) in dst.iter_mut().zip(r).zip(g).zip(b) {
+        *d = 0.299 * r + 0.587 * g + 0.114 * b;
+    }
+}
+
 /// Defines `$name`, which runs `$plain` compiled for the widest
 /// instruction set this CPU has.
 macro_rules! dispatch {
@@ -174,6 +196,17 @@ dispatch!(
     scaled_softmax_row_plain,
     (src: &[f32], scale: f32, mask: &[f32], dst: &mut [f32])
 );
+
+dispatch!(
+    /// Pixel `i` of `hwc` (3 bytes) to `r[i]`, `g[i]`, `b[i]`, each `/ 255`,
+    /// for as many pixels as the shortest of them holds.
+    rgb8_planes,
+    rgb8_planes_plain,
+    (hwc: &[u8], r: &mut [f32], g: &mut [f32], b: &mut [f32])
+);
+dispatch!(
+    /// `dst[i] = 0.299 r[i] + 0.587 g[i] + 0.114 b[i]`.
+    luma, luma_plain, (r: &[f32], g: &[f32], b: &[f32], dst: &mut [f32]));
 
 /// The instruction set the loops above run with on this CPU.
 pub fn isa() -> &'static str {

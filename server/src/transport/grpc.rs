@@ -390,6 +390,18 @@ impl Policy for PolicyService {
     }
 }
 
+/// HTTP/2 flow control sized for observations. A raw 224 px frame pair is
+/// 301 KB; through h2's default 64 KiB window every such message waited on
+/// several WINDOW_UPDATE round trips, each needing the server's connection
+/// task to run, and on a busy 2-core server those waits were half the time
+/// outside the engine (docs/bench/README.md). It is also the most that a
+/// stream's unread input can hold while its session waits on the model.
+const STREAM_WINDOW_BYTES: u32 = 2 << 20;
+/// Four streams' windows, for a client that multiplexes sessions.
+const CONNECTION_WINDOW_BYTES: u32 = 4 * STREAM_WINDOW_BYTES;
+/// An observation crosses as one DATA frame instead of 16 KiB ones.
+const MAX_FRAME_BYTES: u32 = 1 << 20;
+
 /// Serves gRPC on `listener` until `shutdown` resolves, then finishes
 /// in-flight calls. Health reports SERVING once the engine is ready.
 pub async fn serve(
@@ -430,7 +442,10 @@ pub async fn serve(
     .into_server();
     let service =
         PolicyService::new(engine, keys, options.max_message_bytes, &options.replica).into_server();
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder()
+        .initial_stream_window_size(Some(STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(CONNECTION_WINDOW_BYTES))
+        .max_frame_size(Some(MAX_FRAME_BYTES));
     if let Some(tls) = options.tls {
         builder = builder.tls_config(tls)?;
     }

@@ -179,7 +179,7 @@ fn prepare_frame(
     padding: imaging::Padding,
 ) -> Result<PreparedFrame, imaging::ImageError> {
     let img = imaging::decode(raw.format, &raw.data, raw.width, raw.height)?;
-    let pixels = imaging::resize_with_padding(&img, size, size, padding);
+    let pixels = imaging::into_padded(img, size, size, padding);
     let luma = imaging::luma(&pixels);
     Ok(PreparedFrame {
         pixels: Some(Arc::new(pixels)),
