@@ -187,7 +187,7 @@ fn open_request(seed: u64) -> pb::OpenSessionRequest {
 }
 
 /// A Zenoh peer on loopback with scouting off (what the integration tests
-/// use), shared by every Zenoh session of the bench.
+/// use); the bench gives each client one of its own.
 pub async fn zenoh_peer(endpoint: &str) -> Result<zenoh::Session> {
     let mut c = zenoh::Config::default();
     for (k, v) in [

@@ -129,7 +129,7 @@ fn batch_sizes_since(server: &RunningServer, since: Instant) -> Vec<u32> {
 async fn slice(
     transport: Transport,
     at: &Endpoints,
-    peer: Option<&zenoh::Session>,
+    peers: &[zenoh::Session],
     sessions: usize,
     n: usize,
     tag: &str,
@@ -137,6 +137,7 @@ async fn slice(
 ) -> Result<(Vec<Reply>, usize, f64)> {
     let opens = (0..sessions).map(|i| {
         let name = format!("bench-{tag}-{i}");
+        let peer = peers.get(i % peers.len().max(1));
         async move { Client::open(transport, at, peer, &name, i as u64).await }
     });
     let clients: Vec<Client> = futures::future::try_join_all(opens).await?;
@@ -234,8 +235,16 @@ pub fn run(args: ServeArgs) -> Result<()> {
             zenoh: server.zenoh.first().cloned().unwrap_or_default(),
             zenoh_prefix: "fibvla".into(),
         };
-        let peer = client_rt.block_on(zenoh_peer(&at.zenoh))?;
-        servers.push((b, server, at, peer));
+        // One peer (one link) per client, as each robot is its own.
+        let zenoh_clients = if args.transports.contains(&Transport::Zenoh) {
+            args.sessions.iter().copied().max().unwrap_or(1)
+        } else {
+            0
+        };
+        let peers = client_rt.block_on(futures::future::try_join_all(
+            (0..zenoh_clients).map(|_| zenoh_peer(&at.zenoh)),
+        ))?;
+        servers.push((b, server, at, peers));
     }
     let info = servers
         .first()
@@ -249,10 +258,10 @@ pub fn run(args: ServeArgs) -> Result<()> {
     ));
 
     // Warm-up: every server and transport once, not recorded.
-    for (b, _, at, peer) in &servers {
+    for (b, _, at, peers) in &servers {
         for &t in &args.transports {
             let tag = format!("warm-{b:?}-{}", t.name()).to_lowercase();
-            client_rt.block_on(slice(t, at, Some(peer), 1, 3, &tag, &payloads))?;
+            client_rt.block_on(slice(t, at, peers, 1, 3, &tag, &payloads))?;
         }
     }
 
@@ -274,7 +283,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     }
     for round in 0..args.rounds {
         for (i, cell) in cells.iter_mut().enumerate() {
-            let (_, server, at, peer) = servers
+            let (_, server, at, peers) = servers
                 .iter()
                 .find(|(b, ..)| *b == cell.batching)
                 .ok_or_else(|| anyhow!("no server for {:?}", cell.batching))?;
@@ -284,7 +293,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
             let (replies, chunks, wall) = client_rt.block_on(slice(
                 cell.transport,
                 at,
-                Some(peer),
+                peers,
                 cell.sessions,
                 n,
                 &tag,
@@ -303,8 +312,10 @@ pub fn run(args: ServeArgs) -> Result<()> {
             );
         }
     }
-    for (_, server, _, peer) in servers {
-        let _ = client_rt.block_on(async { peer.close().await });
+    for (_, server, _, peers) in servers {
+        for peer in peers {
+            let _ = client_rt.block_on(async { peer.close().await });
+        }
         server_rt.block_on(server.shutdown());
     }
     let out = json!({
