@@ -9,6 +9,10 @@
 #   [POLICY=pi0|pi05|smolvla] [PRESET=small|full] scripts/bench-vs-lerobot.sh [ROUNDS] [ITERS] [THREADS]
 #   DIMS=FILE scripts/bench-vs-lerobot.sh …   # sizes from a dims.json (pi0, pi0.5),
 #       e.g. docs/bench/dims-full-width-1.json: pi0's real widths and vision tower, 1 layer per stream
+#   ISA=avx2 FIBVLA_BIN=… scripts/bench-vs-lerobot.sh …   # both sides on their AVX2 code on
+#       an AVX-512 machine: FIBVLA_BIN built with `cargo build -p fibvla --no-default-features`
+#       (gemm without its AVX-512 kernels), our loops capped by FIBVLA_MAX_ISA, and torch's
+#       ATen, MKL and oneDNN capped by their own variables
 #
 # Needs the reference virtualenv (tests/reference/setup.sh) and a built
 # `fibvla` (FIBVLA_BIN, default target/release/fibvla if present, else
@@ -29,6 +33,20 @@ py=.venv-ref/bin/python
 policy="${POLICY:-pi0}" preset="${PRESET:-small}" dims="${DIMS:-}"
 ckpt=target/bench-checkpoints/vs-lerobot-$preset-$policy
 extra=() stages=()
+isa="${ISA:-native}" candle_env=() torch_env=()
+case "$isa" in
+  native) ;;
+  avx2)
+    candle_env=(FIBVLA_MAX_ISA=avx2)
+    torch_env=(ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 ONEDNN_MAX_CPU_ISA=AVX2)
+    gemm="$("$bin" bench kernels --iters 1 --json 2>/dev/null \
+      | "${PYTHON:-python3}" -c 'import json,sys; print(json.load(sys.stdin)["environment"]["gemm_kernels"])')"
+    if [ "$gemm" = avx512 ]; then
+      echo "bench-vs-lerobot: ISA=avx2 needs a fibvla built with --no-default-features ($bin runs gemm's AVX-512 kernels)" >&2
+      exit 1
+    fi ;;
+  *) echo "bench-vs-lerobot: ISA=$isa: use native or avx2" >&2; exit 1 ;;
+esac
 if [ -n "$dims" ]; then
   ckpt=target/bench-checkpoints/vs-lerobot-$(basename "$dims" .json)-$policy
   extra=(--dims "$dims")
@@ -38,12 +56,12 @@ fi
   --cameras image,wrist_image "${extra[@]}" --out "$ckpt" >/dev/null
 out="$(mktemp)"
 for r in $(seq "$rounds"); do
-  RAYON_NUM_THREADS="$threads" "$bin" bench model --checkpoint "$ckpt" \
+  env "${candle_env[@]}" RAYON_NUM_THREADS="$threads" "$bin" bench model --checkpoint "$ckpt" \
     --iters "$iters" --warmup 1 --json | sed "s/^/candle $r /" >>"$out"
-  "$py" tests/reference/bench_lerobot.py "$ckpt" --threads "$threads" \
+  env "${torch_env[@]}" "$py" tests/reference/bench_lerobot.py "$ckpt" --threads "$threads" \
     --iters "$iters" --warmup 1 "${stages[@]}" 2>/dev/null | tail -1 | sed "s/^/lerobot $r /" >>"$out"
 done
-"$py" - "$out" "$bin" "$threads" <<'PY'
+"$py" - "$out" "$bin" "$threads" "$isa" <<'PY'
 import json, random, statistics, sys
 rows = [l.split(" ", 2) for l in open(sys.argv[1]) if l.strip()]
 candle = {int(r): json.loads(j) for k, r, j in rows if k == "candle"}
@@ -70,8 +88,11 @@ print(json.dumps({
     "cpu": cpu,
     "simd": [f for f in ("avx512f", "avx2", "fma") if f in flags],
     "threads": int(sys.argv[3]),
+    "isa": sys.argv[4],
+    "candle_kernels": {k: candle[1]["environment"].get(k) for k in ("kernels_isa", "gemm_kernels")},
     "fibvla_build": candle[1]["environment"]["build"],
     "torch": torch[1]["torch"], "lerobot": torch[1]["lerobot"],
+    "torch_cpu_capability": torch[1].get("cpu_capability"),
     "checkpoint": candle[1]["checkpoint"],
     "policy": torch[1].get("policy", "pi0"),
     "lerobot_tokens": torch[1].get("tokens"),

@@ -167,6 +167,7 @@ def main():
         "iters": args.iters,
         "threads": args.threads,
         "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "lerobot": md.version("lerobot"),
         "warmup": args.warmup,
         "min_ms": float(arr.min()),

@@ -149,8 +149,71 @@ fn luma_plain(r: &[f32], g: &[f32], b: &[f32], dst: &mut [f32]) {
     }
 }
 
-/// Defines `$name`, which runs `$plain` compiled for the widest
-/// instruction set this CPU has.
+/// The instruction sets the loops are compiled for, narrowest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    /// Plain x86-64 (SSE2), or another architecture.
+    Baseline,
+    /// AVX2 and FMA.
+    Avx2Fma,
+    /// AVX-512F.
+    Avx512,
+}
+
+impl Isa {
+    /// The name `FIBVLA_MAX_ISA` takes and the benchmarks report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Baseline => "baseline",
+            Self::Avx2Fma => "avx2+fma",
+            Self::Avx512 => "avx512f",
+        }
+    }
+
+    /// The set named `name` (`avx512f`, `avx2+fma`, `baseline`, or the
+    /// short `avx512`, `avx2`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "avx512f" | "avx512" => Some(Self::Avx512),
+            "avx2+fma" | "avx2" => Some(Self::Avx2Fma),
+            "baseline" => Some(Self::Baseline),
+            _ => None,
+        }
+    }
+
+    /// The widest set this CPU has.
+    pub fn detected() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Self::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Self::Avx2Fma;
+            }
+        }
+        Self::Baseline
+    }
+}
+
+/// The set the loops run with: the widest this CPU has, capped by the
+/// environment variable `FIBVLA_MAX_ISA` (a name [`Isa::from_name`] takes;
+/// any other value caps nothing), read once. The cap lets an AVX-512
+/// machine run and measure the AVX2 paths.
+pub fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        let cap = std::env::var("FIBVLA_MAX_ISA")
+            .ok()
+            .and_then(|v| Isa::from_name(&v));
+        let cpu = Isa::detected();
+        cap.map_or(cpu, |c| c.min(cpu))
+    })
+}
+
+/// Defines `$name`, which runs `$plain` compiled for [`isa`].
 macro_rules! dispatch {
     ($(#[$doc:meta])* $name:ident, $plain:ident, ($($arg:ident: $ty:ty),*)) => {
         $(#[$doc])*
@@ -165,15 +228,12 @@ macro_rules! dispatch {
                 fn wide256($($arg: $ty),*) {
                     $plain($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU was just found to support AVX-512F.
-                    return unsafe { wide512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the CPU was just found to support AVX2 and FMA.
-                    return unsafe { wide256($($arg),*) };
+                match isa() {
+                    // SAFETY: `isa` returns no set wider than the CPU has.
+                    Isa::Avx512 => return unsafe { wide512($($arg),*) },
+                    // SAFETY: as above.
+                    Isa::Avx2Fma => return unsafe { wide256($($arg),*) },
+                    Isa::Baseline => {}
                 }
             }
             $plain($($arg),*)
@@ -207,18 +267,3 @@ dispatch!(
 dispatch!(
     /// `dst[i] = 0.299 r[i] + 0.587 g[i] + 0.114 b[i]`.
     luma, luma_plain, (r: &[f32], g: &[f32], b: &[f32], dst: &mut [f32]));
-
-/// The instruction set the loops above run with on this CPU.
-pub fn isa() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "avx512f";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return "avx2+fma";
-        }
-    }
-    "baseline"
-}

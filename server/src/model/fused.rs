@@ -282,6 +282,19 @@ impl CustomOp2 for ScaledSoftmax {
 mod tests {
     use super::*;
     use candle_core::Device;
+    use fibvla_kernels::Isa;
+
+    /// `FIBVLA_MAX_ISA`'s names, and a cap never widens what the CPU has.
+    #[test]
+    fn isa_names_and_the_cap() {
+        for isa in [Isa::Baseline, Isa::Avx2Fma, Isa::Avx512] {
+            assert_eq!(Isa::from_name(isa.name()), Some(isa));
+        }
+        assert_eq!(Isa::from_name(" AVX2 "), Some(Isa::Avx2Fma));
+        assert_eq!(Isa::from_name("avx512"), Some(Isa::Avx512));
+        assert_eq!(Isa::from_name("sse4"), None);
+        assert!(fibvla_kernels::isa() <= Isa::detected());
+    }
 
     /// Values from -12 to 12 plus the extremes GELU and softmax meet.
     fn inputs(n: usize) -> Vec<f32> {

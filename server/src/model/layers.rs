@@ -41,12 +41,23 @@ impl WeightLayout {
     /// faster. Its AVX2 kernels pack fast and read a transposed weight
     /// slowly: there the transposed layout is 1.7× slower at 51 rows.
     pub fn for_inference() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Self::Transposed;
+        if gemm_runs_avx512() {
+            Self::Transposed
+        } else {
+            Self::Stored
         }
-        Self::Stored
     }
+}
+
+/// Whether candle's matmuls run gemm's AVX-512 kernels: built with the
+/// `avx512` feature, on a CPU that has AVX-512F. (`FIBVLA_MAX_ISA` caps only
+/// our own loops; gemm picks its kernels itself.)
+pub fn gemm_runs_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if cfg!(feature = "avx512") {
+        return std::arch::is_x86_feature_detected!("avx512f");
+    }
+    false
 }
 
 /// A linear layer, `x · Wᵀ + b` over the last dimension, from a weight

@@ -121,7 +121,7 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     let gflops = 2.0 * 2048f64.powi(3) / (best * 1e-3) / 1e9;
     let out = json!({
         "environment": environment(),
-        "isa": fibvla_kernels::isa(),
+        "isa": fibvla_kernels::isa().name(),
         "threads": candle_core::utils::get_num_threads(),
         "kernels": results,
         "inference_layout": format!("{:?}", WeightLayout::for_inference()),

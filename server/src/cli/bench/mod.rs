@@ -120,6 +120,8 @@ pub fn environment() -> serde_json::Value {
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
         "build": if cfg!(debug_assertions) { "debug" } else { "release" },
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "kernels_isa": fibvla_kernels::isa().name(),
+        "gemm_kernels": if fibvla::model::layers::gemm_runs_avx512() { "avx512" } else { "avx2 or narrower" },
     })
 }
 
