@@ -215,6 +215,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     rt.block_on(async move {
         let server = RunningServer::start(config.clone()).await?;
         let info = server.engine.info().clone();
+        let gemm = fibvla::model::layers::gemm_kernels_name();
         tracing::info!(
             checkpoint = %server.checkpoint.display(),
             model = %info.model,
@@ -224,8 +225,18 @@ pub fn run(args: ServeArgs) -> Result<()> {
             fusion = %info.fusion,
             execute_steps = info.execute_steps,
             noise_scale = server.engine.noise_scale(),
+            kernels = fibvla_kernels::isa().name(),
+            gemm,
             "model loaded"
         );
+        if let Ok(v) = std::env::var("FIBVLA_MAX_ISA") {
+            if fibvla_kernels::Isa::from_name(&v).is_none() {
+                tracing::warn!(
+                    value = %v,
+                    "FIBVLA_MAX_ISA is none of avx512f, avx2+fma, baseline (or avx512, avx2): ignored"
+                );
+            }
+        }
         let show = |a: Option<std::net::SocketAddr>| a.map_or("off".to_string(), |a| a.to_string());
         tracing::info!(
             grpc = %show(server.grpc),

@@ -49,6 +49,15 @@ impl WeightLayout {
     }
 }
 
+/// What [`gemm_runs_avx512`] says, as logs and benchmarks report it.
+pub fn gemm_kernels_name() -> &'static str {
+    if gemm_runs_avx512() {
+        "avx512"
+    } else {
+        "avx2 or narrower"
+    }
+}
+
 /// Whether candle's matmuls run gemm's AVX-512 kernels: built with the
 /// `avx512` feature, on a CPU that has AVX-512F. (`FIBVLA_MAX_ISA` caps only
 /// our own loops; gemm picks its kernels itself.)

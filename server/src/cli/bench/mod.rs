@@ -121,7 +121,7 @@ pub fn environment() -> serde_json::Value {
         "build": if cfg!(debug_assertions) { "debug" } else { "release" },
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
         "kernels_isa": fibvla_kernels::isa().name(),
-        "gemm_kernels": if fibvla::model::layers::gemm_runs_avx512() { "avx512" } else { "avx2 or narrower" },
+        "gemm_kernels": fibvla::model::layers::gemm_kernels_name(),
     })
 }
 
