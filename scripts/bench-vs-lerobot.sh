@@ -40,7 +40,7 @@ case "$isa" in
     candle_env=(FIBVLA_MAX_ISA=avx2)
     torch_env=(ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 ONEDNN_MAX_CPU_ISA=AVX2)
     gemm="$("$bin" bench kernels --iters 1 --json 2>/dev/null \
-      | "${PYTHON:-python3}" -c 'import json,sys; print(json.load(sys.stdin)["environment"]["gemm_kernels"])')"
+      | "$py" -c 'import json,sys; print(json.load(sys.stdin)["environment"]["gemm_kernels"])')"
     if [ "$gemm" = avx512 ]; then
       echo "bench-vs-lerobot: ISA=avx2 needs a fibvla built with --no-default-features ($bin runs gemm's AVX-512 kernels)" >&2
       exit 1

@@ -205,12 +205,23 @@ impl Isa {
 pub fn isa() -> Isa {
     static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
     *ISA.get_or_init(|| {
-        let cap = std::env::var("FIBVLA_MAX_ISA")
+        let cap = std::env::var(MAX_ISA_VAR)
             .ok()
             .and_then(|v| Isa::from_name(&v));
         let cpu = Isa::detected();
         cap.map_or(cpu, |c| c.min(cpu))
     })
+}
+
+/// The environment variable that caps [`isa`].
+pub const MAX_ISA_VAR: &str = "FIBVLA_MAX_ISA";
+
+/// `FIBVLA_MAX_ISA`'s value when it is set but names no set, so that
+/// [`isa`] ignores it (for the server to warn about).
+pub fn ignored_max_isa() -> Option<String> {
+    std::env::var(MAX_ISA_VAR)
+        .ok()
+        .filter(|v| Isa::from_name(v).is_none())
 }
 
 /// Defines `$name`, which runs `$plain` compiled for [`isa`].

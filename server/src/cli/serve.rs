@@ -229,13 +229,11 @@ pub fn run(args: ServeArgs) -> Result<()> {
             gemm,
             "model loaded"
         );
-        if let Ok(v) = std::env::var("FIBVLA_MAX_ISA") {
-            if fibvla_kernels::Isa::from_name(&v).is_none() {
-                tracing::warn!(
-                    value = %v,
-                    "FIBVLA_MAX_ISA is none of avx512f, avx2+fma, baseline (or avx512, avx2): ignored"
-                );
-            }
+        if let Some(v) = fibvla_kernels::ignored_max_isa() {
+            tracing::warn!(
+                value = %v,
+                "FIBVLA_MAX_ISA is none of avx512f, avx2+fma, baseline (or avx512, avx2): ignored"
+            );
         }
         let show = |a: Option<std::net::SocketAddr>| a.map_or("off".to_string(), |a| a.to_string());
         tracing::info!(
