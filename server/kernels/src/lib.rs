@@ -10,7 +10,10 @@
 //! again inside functions that enable wider instruction sets (AVX-512, or
 //! AVX2 + FMA), chosen at run time, so the compiler vectorises each copy for
 //! its target. The tensor plumbing (candle custom ops, threading) lives in
-//! the server's `model::fused`.
+//! the server's `model::fused`. [`packed`] is the exception: a matrix product
+//! for few rows whose register blocking is written in intrinsics.
+
+pub mod packed;
 
 /// `√(2/π)`.
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;

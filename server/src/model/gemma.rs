@@ -9,7 +9,7 @@
 //! plus their own. [`Stream::forward`] is one such pass.
 
 use super::config::GemmaDims;
-use super::layers::{apply, attention, gated, rms_norm, rope, Dense, Gate, Kernels};
+use super::layers::{apply, attention, gated, rms_norm, rope, Dense, Gate, Kernels, Rows};
 use super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
 
@@ -47,7 +47,7 @@ impl Norm {
             })?;
             return Ok(Self::Scale(scale));
         }
-        let dense = Dense::load(w, &format!("{name}.dense"), true, kernels)?;
+        let dense = Dense::load(w, &format!("{name}.dense"), true, kernels, Rows::Few)?;
         let ones = dense
             .dims()
             .and_then(|(_, width)| Tensor::ones(width, dense.dtype(), dense.device()))
@@ -189,25 +189,28 @@ pub struct PassOutput {
 
 impl Stream {
     /// The stream under `prefix` in `w` (e.g. [`LANGUAGE`](super::weights::LANGUAGE)),
-    /// with plain RMSNorms; fails when one of its tensors is missing.
+    /// with plain RMSNorms, for products of many rows (the VLM's prefix);
+    /// fails when one of its tensors is missing.
     pub fn new(
         w: &Weights,
         prefix: &str,
         dims: GemmaDims,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
-        Self::with_norms(w, prefix, dims, kernels, false)
+        Self::with_norms(w, prefix, dims, kernels, false, Rows::Many)
     }
 
-    /// A stream whose norms are adaRMS when `adaptive` (the pi0.5 expert).
+    /// A stream whose norms are adaRMS when `adaptive` (the pi0.5 expert),
+    /// its weights laid out for products of `rows`.
     pub fn with_norms(
         w: &Weights,
         prefix: &str,
         dims: GemmaDims,
         kernels: Kernels,
         adaptive: bool,
+        rows: Rows,
     ) -> std::result::Result<Self, WeightsError> {
-        let lin = |name: String| Dense::load(w, &name, false, kernels);
+        let lin = |name: String| Dense::load(w, &name, false, kernels, rows);
         let norm = |name: String| Norm::load(w, &name, adaptive, kernels);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {

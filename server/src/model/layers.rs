@@ -3,6 +3,7 @@
 //! compositions of differentiable primitives for training (candle's fused
 //! kernels have no backward pass).
 
+use super::packed::PackedWeight;
 use super::weights::{Weights, WeightsError};
 use candle_core::{DType, Result, Tensor, D};
 
@@ -22,9 +23,10 @@ pub enum Kernels {
 /// purpose: a fully masked row must not produce NaN.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
 
-/// How a [`Dense`] layer holds its weight. The sums are the same in both but
-/// for rounding in the last bit; which is faster depends on gemm's kernels
-/// (`fibvla bench kernels` measures both on the CPU at hand).
+/// How a [`Dense`] layer holds its weight. The sums are the same in all
+/// but for rounding in the last bits; which is fastest depends on the rows a
+/// layer multiplies and on gemm's kernels (`fibvla bench kernels --products`
+/// measures them on the CPU at hand).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WeightLayout {
     /// `[out, in]` as checkpoints store it, multiplied through a transposed
@@ -32,19 +34,34 @@ pub enum WeightLayout {
     Stored,
     /// `Wᵀ` laid out once, contiguous `[in, out]`: gemm reads it in place.
     Transposed,
+    /// Packed once in panels for [`super::packed`]'s few-row kernel (CPU, f32).
+    Packed,
+}
+
+/// How many rows a layer multiplies at a time, which decides its layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rows {
+    /// Hundreds: the vision tower's patches, the VLM's prefix.
+    Many,
+    /// Tens, again and again: the action expert's actions and state at each
+    /// Euler step.
+    Few,
 }
 
 impl WeightLayout {
-    /// The faster layout for inference on this CPU. gemm's AVX-512 kernels
-    /// repack a stored weight slowly: at the action expert's 51 rows the
-    /// packing took 3–4× the product, and the transposed layout runs 3.2×
-    /// faster. Its AVX2 kernels pack fast and read a transposed weight
-    /// slowly: there the transposed layout is 1.7× slower at 51 rows.
-    pub fn for_inference() -> Self {
-        if gemm_runs_avx512() {
-            Self::Transposed
-        } else {
-            Self::Stored
+    /// The faster layout for inference on this CPU at `rows`.
+    ///
+    /// * Few rows: packed wherever the packed kernel runs vector code. At the
+    ///   expert's 51 rows gemm repacks a stored weight on every call, which
+    ///   costs more than the product, or reads a transposed one slowly.
+    /// * Many rows: gemm's AVX-512 kernels repack a stored weight slowly, so
+    ///   there the transposed layout; its AVX2 kernels pack fast and read a
+    ///   transposed weight slowly, so there the stored one.
+    pub fn for_inference(rows: Rows) -> Self {
+        match rows {
+            Rows::Few if fibvla_kernels::isa() != fibvla_kernels::Isa::Baseline => Self::Packed,
+            _ if gemm_runs_avx512() => Self::Transposed,
+            _ => Self::Stored,
         }
     }
 }
@@ -74,29 +91,46 @@ pub fn gemm_runs_avx512() -> bool {
 /// [`WeightLayout::for_inference`]. Training keeps it as stored: its weights
 /// are new every step, and its gradients stay those of the stored layout.
 #[derive(Debug, Clone)]
-pub struct Dense {
-    /// `Wᵀ` `[in, out]`: contiguous, or a view of the stored `W`.
-    wt: Tensor,
-    bias: Option<Tensor>,
+pub struct Dense(DenseWeight);
+
+#[derive(Debug, Clone)]
+enum DenseWeight {
+    /// Through candle's matmul: `Wᵀ` `[in, out]`, contiguous or a view of the stored `W`.
+    Matmul {
+        wt: Tensor,
+        bias: Option<Tensor>,
+    },
+    Packed(PackedWeight),
 }
 
 impl Dense {
-    /// The layer of weight `w [out, in]` and optional bias `b [out]`.
-    pub fn new(w: &Tensor, b: Option<Tensor>, kernels: Kernels) -> Result<Self> {
+    /// The layer of weight `w [out, in]` and optional bias `b [out]`, for
+    /// products of `rows`.
+    pub fn new(w: &Tensor, b: Option<Tensor>, kernels: Kernels, rows: Rows) -> Result<Self> {
         let layout = match kernels {
-            Kernels::Fast => WeightLayout::for_inference(),
+            Kernels::Fast => WeightLayout::for_inference(rows),
             Kernels::Autograd => WeightLayout::Stored,
         };
         Self::with_layout(w, b, layout)
     }
 
-    /// The layer holding its weight in `layout`.
+    /// The layer holding its weight in `layout`. A weight the packed kernel
+    /// cannot take (not f32 on the CPU) goes through candle's matmul.
     pub fn with_layout(w: &Tensor, b: Option<Tensor>, layout: WeightLayout) -> Result<Self> {
-        let wt = match layout {
-            WeightLayout::Transposed => w.t()?.contiguous()?,
-            WeightLayout::Stored => w.t()?,
-        };
-        Ok(Self { wt, bias: b })
+        let packable = w.device().is_cpu() && w.dtype() == DType::F32;
+        Ok(Self(match layout {
+            WeightLayout::Packed if packable => {
+                DenseWeight::Packed(PackedWeight::new(w, b.as_ref())?)
+            }
+            WeightLayout::Transposed => DenseWeight::Matmul {
+                wt: w.t()?.contiguous()?,
+                bias: b,
+            },
+            _ => DenseWeight::Matmul {
+                wt: w.t()?,
+                bias: b,
+            },
+        }))
     }
 
     /// The layer `{name}.weight` (and `{name}.bias` when `bias`) of `w`.
@@ -105,6 +139,7 @@ impl Dense {
         name: &str,
         bias: bool,
         kernels: Kernels,
+        rows: Rows,
     ) -> std::result::Result<Self, WeightsError> {
         let weight = w.get(&format!("{name}.weight"))?;
         let b = if bias {
@@ -112,7 +147,7 @@ impl Dense {
         } else {
             None
         };
-        Self::new(&weight, b, kernels).map_err(|source| WeightsError::Candle {
+        Self::new(&weight, b, kernels, rows).map_err(|source| WeightsError::Candle {
             name: name.to_string(),
             source,
         })
@@ -120,27 +155,53 @@ impl Dense {
 
     /// `x [.., in]` → `[.., out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.broadcast_matmul(&self.wt)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
+        match &self.0 {
+            DenseWeight::Matmul { wt, bias } => {
+                let y = x.broadcast_matmul(wt)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b),
+                    None => Ok(y),
+                }
+            }
+            DenseWeight::Packed(p) => p.forward(x),
         }
     }
 
     /// The weight's element type.
     pub fn dtype(&self) -> DType {
-        self.wt.dtype()
+        match &self.0 {
+            DenseWeight::Matmul { wt, .. } => wt.dtype(),
+            DenseWeight::Packed(_) => DType::F32,
+        }
     }
 
     /// The device the weight lives on.
     pub fn device(&self) -> &candle_core::Device {
-        self.wt.device()
+        static CPU: candle_core::Device = candle_core::Device::Cpu;
+        match &self.0 {
+            DenseWeight::Matmul { wt, .. } => wt.device(),
+            DenseWeight::Packed(_) => &CPU,
+        }
     }
 
     /// The weight's shape as stored, `(out, in)`.
     pub fn dims(&self) -> Result<(usize, usize)> {
-        let (i, o) = self.wt.dims2()?;
-        Ok((o, i))
+        match &self.0 {
+            DenseWeight::Matmul { wt, .. } => {
+                let (i, o) = wt.dims2()?;
+                Ok((o, i))
+            }
+            DenseWeight::Packed(p) => Ok(p.dims()),
+        }
+    }
+
+    /// How the weight is held.
+    pub fn layout(&self) -> WeightLayout {
+        match &self.0 {
+            DenseWeight::Matmul { wt, .. } if wt.is_contiguous() => WeightLayout::Transposed,
+            DenseWeight::Matmul { .. } => WeightLayout::Stored,
+            DenseWeight::Packed(_) => WeightLayout::Packed,
+        }
     }
 }
 

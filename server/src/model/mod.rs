@@ -12,6 +12,7 @@ pub mod layers;
 pub mod lerobot;
 pub mod make;
 pub mod normalize;
+pub mod packed;
 pub mod pi0;
 pub mod pi05;
 pub mod relative;

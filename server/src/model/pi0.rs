@@ -18,7 +18,7 @@
 use super::config::{CheckpointConfig, Fusion, Policy};
 use super::flow::{euler_dt, euler_grid, time_embedding};
 use super::gemma::{KvBuffer, LayerKv, Past, Rope, Stream};
-use super::layers::{apply, key_padding_mask, silu, Dense, Kernels, MASK_VALUE};
+use super::layers::{apply, key_padding_mask, silu, Dense, Kernels, Rows, MASK_VALUE};
 use super::rtc::{Guidance, Leftover};
 use super::siglip::VisionTower;
 use super::smolvla;
@@ -254,7 +254,7 @@ pub struct Pi0Model {
 }
 
 fn head(w: &Weights, name: &str, kernels: Kernels) -> std::result::Result<Dense, WeightsError> {
-    Dense::load(w, name, true, kernels)
+    Dense::load(w, name, true, kernels, Rows::Few)
 }
 
 impl Pi0Model {
@@ -296,7 +296,7 @@ impl Pi0Model {
                 None,
                 Streams::Gemma {
                     vlm: Stream::new(w, LANGUAGE, dims.vlm, kernels)?,
-                    expert: Stream::with_norms(w, EXPERT, dims.expert, kernels, pi05)?,
+                    expert: Stream::with_norms(w, EXPERT, dims.expert, kernels, pi05, Rows::Few)?,
                 },
                 Rope::new(dims.vlm.head_dim, ROPE_BASE).for_kernels(kernels),
             ),

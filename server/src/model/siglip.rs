@@ -9,7 +9,7 @@
 //! bit-identical actions), and it runs as one matmul over all patches.
 
 use super::config::{ModelDims, VisionDims};
-use super::layers::{apply, attention, gelu, layer_norm, Dense, Kernels};
+use super::layers::{apply, attention, gelu, layer_norm, Dense, Kernels, Rows};
 use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
 use candle_core::{Result, Tensor};
 
@@ -57,7 +57,7 @@ pub struct VisionTower {
 }
 
 fn lin(w: &Weights, name: &str, kernels: Kernels) -> std::result::Result<Dense, WeightsError> {
-    Dense::load(w, name, true, kernels)
+    Dense::load(w, name, true, kernels, Rows::Many)
 }
 
 fn norm(w: &Weights, name: &str) -> std::result::Result<(Tensor, Tensor), WeightsError> {
@@ -133,7 +133,7 @@ impl VisionTower {
         eps: f32,
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
-        let proj = Dense::load(w, connector, false, kernels)?;
+        let proj = Dense::load(w, connector, false, kernels, Rows::Many)?;
         let p = vision.patch_size;
         let ids = bucketed_positions(image_size / p, grid_size / p);
         Self::build(
@@ -186,12 +186,15 @@ impl VisionTower {
                 let whole = conv
                     .reshape((v.hidden_size, 6 * p * p))
                     .map_err(candle_err(&name))?;
-                Some(Dense::new(&whole, Some(bias.clone()), kernels).map_err(candle_err(&name))?)
+                Some(
+                    Dense::new(&whole, Some(bias.clone()), kernels, Rows::Many)
+                        .map_err(candle_err(&name))?,
+                )
             }
         } else {
             None
         };
-        let rgb = Dense::new(&rgb, Some(bias), kernels).map_err(candle_err(&name))?;
+        let rgb = Dense::new(&rgb, Some(bias), kernels, Rows::Many).map_err(candle_err(&name))?;
         let mut layers = Vec::with_capacity(v.num_hidden_layers);
         for i in 0..v.num_hidden_layers {
             let l = format!("{prefix}.encoder.layers.{i}");

@@ -2,14 +2,15 @@
 //! shapes of a `small` model call, linear layers with the weight laid out
 //! for inference against a transposed view of it (full-size expert and
 //! prefix shapes), and a large matmul for the CPU's gemm ceiling (what the
-//! model's matmuls can at best reach here).
+//! model's matmuls can at best reach here); with `--products`, each matmul
+//! of a `small` call alone.
 
 use super::{environment, print, ratio_ci};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use fibvla::model::fused::{self, Gate};
-use fibvla::model::layers::{Dense, WeightLayout};
+use fibvla::model::layers::{Dense, Rows, WeightLayout};
 use serde_json::json;
 use std::time::Instant;
 
@@ -18,6 +19,9 @@ pub struct KernelsArgs {
     /// Timed calls per kernel and implementation (interleaved).
     #[arg(long, default_value_t = 200)]
     pub iters: usize,
+    /// Also time each matmul of a `small` call alone (`products` in the output).
+    #[arg(long)]
+    pub products: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -119,14 +123,21 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     }
     let best = ms.iter().copied().fold(f64::INFINITY, f64::min);
     let gflops = 2.0 * 2048f64.powi(3) / (best * 1e-3) / 1e9;
+    let products = if args.products {
+        super::products::run(args.iters)?
+    } else {
+        serde_json::Value::Null
+    };
     let out = json!({
         "environment": environment(),
         "isa": fibvla_kernels::isa().name(),
         "threads": candle_core::utils::get_num_threads(),
         "kernels": results,
-        "inference_layout": format!("{:?}", WeightLayout::for_inference()),
+        "inference_layout": format!("{:?}", WeightLayout::for_inference(Rows::Many)),
+        "few_rows_layout": format!("{:?}", WeightLayout::for_inference(Rows::Few)),
         "matmul_2048_best_ms": best,
         "matmul_2048_gflops": gflops,
+        "products": products,
     });
     print(&out, args.json)
 }

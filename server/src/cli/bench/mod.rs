@@ -11,6 +11,7 @@ mod history;
 mod kernels;
 mod memory;
 mod model;
+mod products;
 mod serve;
 mod train;
 

@@ -4,7 +4,7 @@
 //! first layers and the expert's layers through it, one half at a time.
 
 use super::super::config::GemmaDims;
-use super::super::layers::{apply, gated, rms_norm, Dense, Gate, Kernels};
+use super::super::layers::{apply, gated, rms_norm, Dense, Gate, Kernels, Rows};
 use super::super::weights::{Weights, WeightsError};
 use candle_core::{Result, Tensor};
 
@@ -36,8 +36,9 @@ impl Decoder {
         dims: GemmaDims,
         eps: f32,
         kernels: Kernels,
+        rows: Rows,
     ) -> std::result::Result<Self, WeightsError> {
-        let lin = |name: String| Dense::load(w, &name, false, kernels);
+        let lin = |name: String| Dense::load(w, &name, false, kernels, rows);
         let mut layers = Vec::with_capacity(dims.depth);
         for i in 0..dims.depth {
             let l = format!("{prefix}.layers.{i}");

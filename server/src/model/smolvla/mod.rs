@@ -18,7 +18,7 @@ pub use config::{SmolDims, VlmConfig, SMOLVLM2_500M, VLM_CONFIG_FILE};
 
 use super::config::{HistoryConfig, ModelDims};
 use super::gemma::{KvBuffer, LayerKv, Rope};
-use super::layers::{attention, key_padding_mask, rope, Kernels, MASK_VALUE};
+use super::layers::{attention, key_padding_mask, rope, Kernels, Rows, MASK_VALUE};
 use super::weights::{patch_channels, ParamSpec, Weights, WeightsError, STATE_OFFSET_EMBEDDING};
 use candle_core::{Device, Result, Tensor};
 use llama::Decoder;
@@ -181,8 +181,8 @@ impl Streams {
         kernels: Kernels,
     ) -> std::result::Result<Self, WeightsError> {
         Ok(Self {
-            vlm: Decoder::new(w, TEXT, dims.vlm, smol.rms_eps, kernels)?,
-            expert: Decoder::new(w, EXPERT, dims.expert, smol.rms_eps, kernels)?,
+            vlm: Decoder::new(w, TEXT, dims.vlm, smol.rms_eps, kernels, Rows::Many)?,
+            expert: Decoder::new(w, EXPERT, dims.expert, smol.rms_eps, kernels, Rows::Few)?,
             rope: Rope::smolvla(dims.vlm.head_dim, ROPE_WAVELENGTH).for_kernels(kernels),
             smol,
             kernels,

@@ -1,0 +1,467 @@
+//! A matrix product for few rows against a weight packed once: `y = x · Wᵀ + b`
+//! with `x [rows, inp]`, `W [out, inp]` as checkpoints store it. The action
+//! expert multiplies its ~51 rows by every weight ten times per request; a
+//! general gemm repacks the weight on each call (or reads a transposed one
+//! slowly), which at that row count costs more than the arithmetic.
+//!
+//! [`pack`] lays the weight out in panels of [`PANEL`] output columns, each
+//! panel `inp` steps of [`PANEL`] contiguous floats. The kernel walks the
+//! panels; for every six rows of `x` it keeps a 6 × 16 block of sums in
+//! registers over [`DEPTH`] steps of `k`, loading one panel step and
+//! broadcasting six inputs per step. That slice of a panel stays in L1
+//! while all row blocks pass over it, so the weight is read from memory
+//! once per call. Each sum runs over `k` in order, one fused multiply-add
+//! per step, starting from the bias.
+
+use std::marker::PhantomData;
+use std::ops::Range;
+
+/// Output columns per panel: two AVX2 vectors, or one AVX-512 vector.
+pub const PANEL: usize = 16;
+
+/// Rows of `x` whose sums one kernel call keeps in registers.
+const ROWS: usize = 6;
+
+/// Steps of `k` per pass over the panels: a panel's slice of the weight
+/// (`PANEL · DEPTH` floats, 16 KiB) and six rows' slice of `x` (6 KiB) stay
+/// in L1 while the row blocks pass over them. Sums carry over between
+/// passes in `y`, so each still runs over `k` in order.
+const DEPTH: usize = 256;
+
+/// Floats [`pack`] returns for a weight `[out, inp]`: whole panels, the
+/// last one padded with zeros.
+pub fn packed_len(out: usize, inp: usize) -> usize {
+    out.div_ceil(PANEL) * PANEL * inp
+}
+
+/// `w [out, inp]` (row-major) in panels: `packed[(p·inp + k)·PANEL + c] =
+/// w[(p·PANEL + c)·inp + k]`, zero where `p·PANEL + c ≥ out`.
+pub fn pack(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
+    assert_eq!(w.len(), out * inp, "pack: weight is not [{out}, {inp}]");
+    let mut packed = vec![0.0; packed_len(out, inp)];
+    for (p, panel) in packed.chunks_exact_mut(PANEL * inp).enumerate() {
+        for c in 0..PANEL.min(out - p * PANEL) {
+            let row = &w[(p * PANEL + c) * inp..][..inp];
+            for (k, &v) in row.iter().enumerate() {
+                panel[k * PANEL + c] = v;
+            }
+        }
+    }
+    packed
+}
+
+/// Whole panels of a row-major output `y [rows, out]`, borrowed mutably:
+/// the columns [`packed_matmul`] writes. [`Self::split`] cuts them into
+/// disjoint ranges that threads fill at once, each reading only its own
+/// panels of the weight.
+pub struct Columns<'a> {
+    y: *mut f32,
+    len: usize,
+    out: usize,
+    panels: Range<usize>,
+    _y: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: a `Columns` is the only handle on its panels' columns of `y`
+// (`all` borrows `y` mutably, `split` hands out disjoint ranges), so moving
+// it to another thread is moving a `&mut` to those elements.
+unsafe impl Send for Columns<'_> {}
+
+impl<'a> Columns<'a> {
+    /// Every column of `y`, `out` floats per row.
+    ///
+    /// # Panics
+    /// When `out` is 0 or does not divide `y.len()`.
+    pub fn all(y: &'a mut [f32], out: usize) -> Self {
+        assert!(
+            out > 0 && y.len().is_multiple_of(out),
+            "packed matmul: y is not [_, {out}]"
+        );
+        Self {
+            y: y.as_mut_ptr(),
+            len: y.len(),
+            out,
+            panels: 0..out.div_ceil(PANEL),
+            _y: PhantomData,
+        }
+    }
+
+    /// At most `n` parts, as even as pairs of panels allow (an AVX-512 step
+    /// fills two), none empty.
+    pub fn split(self, n: usize) -> Vec<Self> {
+        let pairs = self.panels.len().div_ceil(2);
+        let n = n.clamp(1, pairs.max(1));
+        let mut parts = Vec::with_capacity(n);
+        let mut start = self.panels.start;
+        for i in 0..n {
+            let end = (self.panels.start + 2 * (pairs * (i + 1) / n)).min(self.panels.end);
+            parts.push(Self {
+                panels: start..end,
+                _y: PhantomData,
+                ..self
+            });
+            start = end;
+        }
+        parts
+    }
+}
+
+/// `y[r, o] = bias[o] + Σₖ x[r, k] · w[o, k]` for every row `x` holds
+/// (`x.len() / inp`) and the columns `y` covers, from `packed` =
+/// [`pack`]`(w, out, inp)`. Runs the widest code [`crate::isa`] allows.
+///
+/// # Panics
+/// When the lengths do not fit `inp`, `out` and each other.
+pub fn packed_matmul(
+    x: &[f32],
+    inp: usize,
+    packed: &[f32],
+    out: usize,
+    bias: Option<&[f32]>,
+    y: Columns,
+) {
+    assert!(
+        inp > 0 && x.len().is_multiple_of(inp),
+        "packed matmul: x is not [_, {inp}]"
+    );
+    let rows = x.len() / inp;
+    assert_eq!(
+        packed.len(),
+        packed_len(out, inp),
+        "packed matmul: weight is not packed [{out}, {inp}]"
+    );
+    assert!(
+        y.out == out && y.len == rows * out,
+        "packed matmul: y is not [{rows}, {out}]"
+    );
+    if let Some(b) = bias {
+        assert_eq!(b.len(), out, "packed matmul: bias is not [{out}]");
+    }
+    let job = Job {
+        x,
+        inp,
+        rows,
+        packed,
+        out,
+        bias,
+        y: y.y,
+    };
+    #[cfg(target_arch = "x86_64")]
+    match crate::isa() {
+        // SAFETY: `isa` names no set wider than the CPU has; the lengths
+        // are checked above and `y` owns its panels' columns.
+        crate::Isa::Avx512 => return unsafe { x86::matmul_avx512(&job, y.panels) },
+        // SAFETY: as above.
+        crate::Isa::Avx2Fma => return unsafe { x86::matmul_avx2(&job, y.panels) },
+        crate::Isa::Baseline => {}
+    }
+    // SAFETY: as above.
+    unsafe { matmul_plain(&job, y.panels) }
+}
+
+/// One product's operands, checked by [`packed_matmul`].
+struct Job<'a> {
+    x: &'a [f32],
+    inp: usize,
+    rows: usize,
+    packed: &'a [f32],
+    out: usize,
+    bias: Option<&'a [f32]>,
+    y: *mut f32,
+}
+
+/// The same sums in plain Rust, one output at a time (no fused multiply-add:
+/// without FMA hardware `mul_add` is a library call).
+///
+/// # Safety
+/// `job.y` holds `rows · out` floats and the caller owns `panels`' columns.
+unsafe fn matmul_plain(job: &Job, panels: Range<usize>) {
+    let (inp, out) = (job.inp, job.out);
+    for (r, xr) in job.x.chunks_exact(inp).enumerate() {
+        for o in panels.start * PANEL..(panels.end * PANEL).min(out) {
+            let panel = &job.packed[(o / PANEL) * PANEL * inp..];
+            let c = o % PANEL;
+            let mut acc = job.bias.map_or(0.0, |b| b[o]);
+            for (k, &xv) in xr.iter().enumerate() {
+                acc += xv * panel[k * PANEL + c];
+            }
+            *job.y.add(r * out + o) = acc;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Job, DEPTH, PANEL, ROWS};
+    use std::arch::x86_64::*;
+    use std::ops::Range;
+
+    /// The first `n` floats of `src` (a partial panel's bias) in a full
+    /// panel, zeros after.
+    fn padded(src: &[f32], n: usize) -> [f32; PANEL] {
+        let mut v = [0.0; PANEL];
+        v[..n].copy_from_slice(&src[..n]);
+        v
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `job` is as [`super::packed_matmul`]
+    /// checks it, and the caller owns `panels`' columns of `job.y`.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn matmul_avx2(job: &Job, panels: Range<usize>) {
+        let Job {
+            x,
+            inp,
+            rows,
+            packed,
+            out,
+            bias,
+            y,
+        } = *job;
+        for p in panels {
+            let cols = PANEL.min(out - p * PANEL);
+            let b = bias.map_or([0.0; PANEL], |b| padded(&b[p * PANEL..], cols));
+            let init = [
+                _mm256_loadu_ps(b.as_ptr()),
+                _mm256_loadu_ps(b.as_ptr().add(8)),
+            ];
+            for k0 in (0..inp).step_by(DEPTH) {
+                let depth = DEPTH.min(inp - k0);
+                let w = packed.as_ptr().add((p * inp + k0) * PANEL);
+                let mut r = 0;
+                while r < rows {
+                    let n = ROWS.min(rows - r);
+                    let xs = x.as_ptr().add(r * inp + k0);
+                    let ys = y.add(r * out + p * PANEL);
+                    let t = Tile {
+                        inp,
+                        depth,
+                        out,
+                        cols,
+                        carry: k0 > 0,
+                    };
+                    match n {
+                        6 => block_avx2::<6>(xs, w, init, ys, t),
+                        5 => block_avx2::<5>(xs, w, init, ys, t),
+                        4 => block_avx2::<4>(xs, w, init, ys, t),
+                        3 => block_avx2::<3>(xs, w, init, ys, t),
+                        2 => block_avx2::<2>(xs, w, init, ys, t),
+                        _ => block_avx2::<1>(xs, w, init, ys, t),
+                    }
+                    r += n;
+                }
+            }
+        }
+    }
+
+    /// `R` rows of `x` (row stride `inp`) against `depth` steps of one
+    /// panel, sums from `init` (or, when `carry`, from what `y` holds),
+    /// written to the first `cols` columns of `R` rows of `y` (row stride `out`).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn block_avx2<const R: usize>(
+        x: *const f32,
+        w: *const f32,
+        init: [__m256; 2],
+        y: *mut f32,
+        t: Tile,
+    ) {
+        let mut acc = [init; R];
+        if t.carry {
+            for (i, a) in acc.iter_mut().enumerate() {
+                let row = y.add(i * t.out);
+                *a = if t.cols == PANEL {
+                    [_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8))]
+                } else {
+                    let v = t.load(row);
+                    [
+                        _mm256_loadu_ps(v.as_ptr()),
+                        _mm256_loadu_ps(v.as_ptr().add(8)),
+                    ]
+                };
+            }
+        }
+        for k in 0..t.depth {
+            let w0 = _mm256_loadu_ps(w.add(k * PANEL));
+            let w1 = _mm256_loadu_ps(w.add(k * PANEL + 8));
+            for (i, a) in acc.iter_mut().enumerate() {
+                let xv = _mm256_broadcast_ss(&*x.add(i * t.inp + k));
+                a[0] = _mm256_fmadd_ps(xv, w0, a[0]);
+                a[1] = _mm256_fmadd_ps(xv, w1, a[1]);
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let row = y.add(i * t.out);
+            if t.cols == PANEL {
+                _mm256_storeu_ps(row, a[0]);
+                _mm256_storeu_ps(row.add(8), a[1]);
+            } else {
+                let mut v = [0.0f32; 2 * PANEL];
+                _mm256_storeu_ps(v.as_mut_ptr(), a[0]);
+                _mm256_storeu_ps(v.as_mut_ptr().add(8), a[1]);
+                t.store(&v, row);
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; otherwise as [`matmul_avx2`].
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn matmul_avx512(job: &Job, panels: Range<usize>) {
+        let Job {
+            x,
+            inp,
+            rows,
+            packed,
+            out,
+            bias,
+            y,
+        } = *job;
+        let bias_of = |q: usize| match bias {
+            Some(b) if q * PANEL < out => padded(&b[q * PANEL..], PANEL.min(out - q * PANEL)),
+            _ => [0.0; PANEL],
+        };
+        let mut p = panels.start;
+        while p < panels.end {
+            // Two panels at a time (two vectors per row); a last odd one alone.
+            let two = p + 1 < panels.end;
+            let cols = (if two { 2 * PANEL } else { PANEL }).min(out - p * PANEL);
+            let (b0, b1) = (bias_of(p), bias_of(p + 1));
+            let init = [_mm512_loadu_ps(b0.as_ptr()), _mm512_loadu_ps(b1.as_ptr())];
+            let next = PANEL * inp;
+            for k0 in (0..inp).step_by(DEPTH) {
+                let depth = DEPTH.min(inp - k0);
+                let w = packed.as_ptr().add((p * inp + k0) * PANEL);
+                let mut r = 0;
+                while r < rows {
+                    let n = ROWS.min(rows - r);
+                    let xs = x.as_ptr().add(r * inp + k0);
+                    let ys = y.add(r * out + p * PANEL);
+                    let t = Tile {
+                        inp,
+                        depth,
+                        out,
+                        cols,
+                        carry: k0 > 0,
+                    };
+                    macro_rules! go {
+                        ($r:literal) => {
+                            if two {
+                                block_avx512::<$r, 2>(xs, w, next, init, ys, t)
+                            } else {
+                                block_avx512::<$r, 1>(xs, w, next, init, ys, t)
+                            }
+                        };
+                    }
+                    match n {
+                        6 => go!(6),
+                        5 => go!(5),
+                        4 => go!(4),
+                        3 => go!(3),
+                        2 => go!(2),
+                        _ => go!(1),
+                    }
+                    r += n;
+                }
+            }
+            p += if two { 2 } else { 1 };
+        }
+    }
+
+    /// `R` rows of `x` against `depth` steps of `P` adjacent panels (`P` ≤ 2,
+    /// one vector each, the second `next` floats after the first), as
+    /// [`block_avx2`] does with one.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn block_avx512<const R: usize, const P: usize>(
+        x: *const f32,
+        w: *const f32,
+        next: usize,
+        init: [__m512; 2],
+        y: *mut f32,
+        t: Tile,
+    ) {
+        let mut acc = [init; R];
+        if t.carry {
+            for (i, a) in acc.iter_mut().enumerate() {
+                let row = y.add(i * t.out);
+                *a = if t.cols == P * PANEL {
+                    [
+                        _mm512_loadu_ps(row),
+                        _mm512_loadu_ps(row.add((P - 1) * PANEL)),
+                    ]
+                } else {
+                    let v = t.load(row);
+                    [
+                        _mm512_loadu_ps(v.as_ptr()),
+                        _mm512_loadu_ps(v.as_ptr().add(PANEL)),
+                    ]
+                };
+            }
+        }
+        let w1 = w.add(next);
+        for k in 0..t.depth {
+            let v0 = _mm512_loadu_ps(w.add(k * PANEL));
+            let v1 = if P == 2 {
+                _mm512_loadu_ps(w1.add(k * PANEL))
+            } else {
+                v0
+            };
+            for (i, a) in acc.iter_mut().enumerate() {
+                let xv = _mm512_set1_ps(*x.add(i * t.inp + k));
+                a[0] = _mm512_fmadd_ps(xv, v0, a[0]);
+                if P == 2 {
+                    a[1] = _mm512_fmadd_ps(xv, v1, a[1]);
+                }
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let row = y.add(i * t.out);
+            if t.cols == P * PANEL {
+                _mm512_storeu_ps(row, a[0]);
+                if P == 2 {
+                    _mm512_storeu_ps(row.add(PANEL), a[1]);
+                }
+            } else {
+                let mut v = [0.0f32; 2 * PANEL];
+                _mm512_storeu_ps(v.as_mut_ptr(), a[0]);
+                _mm512_storeu_ps(v.as_mut_ptr().add(PANEL), a[1]);
+                t.store(&v, row);
+            }
+        }
+    }
+
+    /// Where a block's rows of sums live: `x`'s and `y`'s row strides, the
+    /// steps of `k` this pass runs, the columns of `y` it owns, and whether
+    /// earlier passes left partial sums there.
+    #[derive(Clone, Copy)]
+    struct Tile {
+        inp: usize,
+        depth: usize,
+        out: usize,
+        cols: usize,
+        carry: bool,
+    }
+
+    impl Tile {
+        /// The block's columns of one row of `y`, zeros after them.
+        ///
+        /// # Safety
+        /// `row` points at `cols` floats.
+        #[inline(always)]
+        unsafe fn load(self, row: *const f32) -> [f32; 2 * PANEL] {
+            let mut v = [0.0; 2 * PANEL];
+            std::ptr::copy_nonoverlapping(row, v.as_mut_ptr(), self.cols);
+            v
+        }
+
+        /// The first `cols` of `v` to one row of `y`.
+        ///
+        /// # Safety
+        /// `row` points at `cols` writable floats.
+        #[inline(always)]
+        unsafe fn store(self, v: &[f32; 2 * PANEL], row: *mut f32) {
+            std::ptr::copy_nonoverlapping(v.as_ptr(), row, self.cols);
+        }
+    }
+}
