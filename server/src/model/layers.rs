@@ -53,15 +53,28 @@ impl WeightLayout {
     ///
     /// * Few rows: packed wherever the packed kernel runs vector code. At the
     ///   expert's 51 rows gemm repacks a stored weight on every call, which
-    ///   costs more than the product, or reads a transposed one slowly.
-    /// * Many rows: gemm's AVX-512 kernels repack a stored weight slowly, so
-    ///   there the transposed layout; its AVX2 kernels pack fast and read a
-    ///   transposed weight slowly, so there the stored one.
+    ///   costs as much as the product, or reads a transposed one slowly.
+    /// * Many rows, where gemm runs its AVX2 kernels: packed too. gemm packs
+    ///   both operands on every call; the packed kernel only reads (the
+    ///   vision tower ran 9 % faster on `small`, the prefix the same).
+    /// * Many rows on gemm's AVX-512 kernels: the transposed layout, which
+    ///   they read in place (they repack a stored weight slowly); there the
+    ///   packed kernel is no faster.
     pub fn for_inference(rows: Rows) -> Self {
+        let vector = fibvla_kernels::isa() != fibvla_kernels::Isa::Baseline;
         match rows {
-            Rows::Few if fibvla_kernels::isa() != fibvla_kernels::Isa::Baseline => Self::Packed,
-            _ if gemm_runs_avx512() => Self::Transposed,
-            _ => Self::Stored,
+            Rows::Few if vector => Self::Packed,
+            Rows::Many if vector && !gemm_runs_avx512() => Self::Packed,
+            _ => Self::for_gemm(),
+        }
+    }
+
+    /// The layout candle's matmul (gemm) multiplies fastest on this CPU.
+    pub fn for_gemm() -> Self {
+        if gemm_runs_avx512() {
+            Self::Transposed
+        } else {
+            Self::Stored
         }
     }
 }

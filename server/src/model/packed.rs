@@ -126,6 +126,7 @@ mod tests {
             (7, 64, 33),
             (13, 300, 48),
             (51, 600, 80),
+            (300, 520, 200),
         ] {
             let x = random(&[1, rows, inp], 1);
             let w = random(&[out, inp], 2);

@@ -90,7 +90,7 @@ fn small() -> Result<Vec<Product>> {
     let mut layer = |stage: &str, dims, bias, per_call, rows| -> Result<()> {
         let picked = WeightLayout::for_inference(rows);
         let other = match picked {
-            WeightLayout::Packed => WeightLayout::for_inference(Rows::Many),
+            WeightLayout::Packed => WeightLayout::for_gemm(),
             _ => WeightLayout::Packed,
         };
         p.push(linear(stage, dims, bias, per_call, picked)?);
