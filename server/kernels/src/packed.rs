@@ -1,8 +1,9 @@
-//! A matrix product for few rows against a weight packed once: `y = x · Wᵀ + b`
-//! with `x [rows, inp]`, `W [out, inp]` as checkpoints store it. The action
+//! A matrix product against a weight packed once: `y = x · Wᵀ + b` with
+//! `x [rows, inp]`, `W [out, inp]` as checkpoints store it. The action
 //! expert multiplies its ~51 rows by every weight ten times per request; a
 //! general gemm repacks the weight on each call (or reads a transposed one
-//! slowly), which at that row count costs more than the arithmetic.
+//! slowly), which at that row count costs as much as the arithmetic. (Where
+//! gemm runs its AVX2 kernels the many-row layers use it too.)
 //!
 //! [`pack`] lays the weight out in panels of [`PANEL`] output columns, each
 //! panel `inp` steps of [`PANEL`] contiguous floats. The kernel walks the

@@ -1,5 +1,5 @@
-//! A linear layer's weight packed once for products with few rows (the
-//! action expert's), run by `fibvla_kernels::packed` as a candle custom op
+//! A linear layer's weight packed once (for the action expert's few rows,
+//! and for every layer where gemm runs AVX2 kernels), run by `fibvla_kernels::packed` as a candle custom op
 //! with the output's columns split over rayon's pool. Forward only: training keeps
 //! candle's matmul and its gradients.
 
