@@ -8,11 +8,12 @@
 //! [`pack`] lays the weight out in panels of [`PANEL`] output columns, each
 //! panel `inp` steps of [`PANEL`] contiguous floats. The kernel walks the
 //! panels; for every six rows of `x` it keeps a 6 × 16 block of sums in
-//! registers over [`DEPTH`] steps of `k`, loading one panel step and
-//! broadcasting six inputs per step. That slice of a panel stays in L1
-//! while all row blocks pass over it, so the weight is read from memory
-//! once per call. Each sum runs over `k` in order, one fused multiply-add
-//! per step, starting from the bias.
+//! registers (6 × 32 on AVX-512, two panels at a time) over [`DEPTH`] steps
+//! of `k`, loading one step of the panels and broadcasting six inputs per
+//! step. That slice of the panels (16 or 32 KiB) stays in L1 while all row
+//! blocks pass over it, so the weight is read from memory once per call.
+//! Each sum runs over `k` in order from the bias (one fused multiply-add per
+//! step on the vector paths).
 
 use std::marker::PhantomData;
 use std::ops::Range;
@@ -31,14 +32,24 @@ const DEPTH: usize = 256;
 
 /// Floats [`pack`] returns for a weight `[out, inp]`: whole panels, the
 /// last one padded with zeros.
+///
+/// # Panics
+/// When that count overflows `usize` (no weight could hold it).
 pub fn packed_len(out: usize, inp: usize) -> usize {
-    out.div_ceil(PANEL) * PANEL * inp
+    out.div_ceil(PANEL)
+        .checked_mul(PANEL * inp)
+        .expect("packed matmul: weight too large to pack")
 }
 
 /// `w [out, inp]` (row-major) in panels: `packed[(p·inp + k)·PANEL + c] =
 /// w[(p·PANEL + c)·inp + k]`, zero where `p·PANEL + c ≥ out`.
 pub fn pack(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
-    assert_eq!(w.len(), out * inp, "pack: weight is not [{out}, {inp}]");
+    assert!(inp > 0, "pack: weight [{out}, 0] has no inputs");
+    assert_eq!(
+        Some(w.len()),
+        out.checked_mul(inp),
+        "pack: weight is not [{out}, {inp}]"
+    );
     let mut packed = vec![0.0; packed_len(out, inp)];
     for (p, panel) in packed.chunks_exact_mut(PANEL * inp).enumerate() {
         for c in 0..PANEL.min(out - p * PANEL) {
@@ -87,8 +98,13 @@ impl<'a> Columns<'a> {
         }
     }
 
+    /// The panels these columns cover.
+    pub fn panels(&self) -> Range<usize> {
+        self.panels.clone()
+    }
+
     /// At most `n` parts, as even as pairs of panels allow (an AVX-512 step
-    /// fills two), none empty.
+    /// fills two), none empty unless there are no panels at all.
     pub fn split(self, n: usize) -> Vec<Self> {
         let pairs = self.panels.len().div_ceil(2);
         let n = n.clamp(1, pairs.max(1));
@@ -131,8 +147,9 @@ pub fn packed_matmul(
         packed_len(out, inp),
         "packed matmul: weight is not packed [{out}, {inp}]"
     );
+    // `Columns::all` checked that `out` divides `y`'s length, so this is exact.
     assert!(
-        y.out == out && y.len == rows * out,
+        y.out == out && y.len / out == rows,
         "packed matmul: y is not [{rows}, {out}]"
     );
     if let Some(b) = bias {
@@ -400,7 +417,8 @@ mod x86 {
                 };
             }
         }
-        let w1 = w.add(next);
+        // Only a tile of two panels has a second one to point at.
+        let w1 = if P == 2 { w.add(next) } else { w };
         for k in 0..t.depth {
             let v0 = _mm512_loadu_ps(w.add(k * PANEL));
             let v1 = if P == 2 {

@@ -139,7 +139,9 @@ impl Dense {
                 wt: w.t()?.contiguous()?,
                 bias: b,
             },
-            _ => DenseWeight::Matmul {
+            // The packed kernel is CPU-only: elsewhere, the layout gemm reads best.
+            WeightLayout::Packed => return Self::with_layout(w, b, WeightLayout::for_gemm()),
+            WeightLayout::Stored => DenseWeight::Matmul {
                 wt: w.t()?,
                 bias: b,
             },
@@ -205,15 +207,6 @@ impl Dense {
                 Ok((o, i))
             }
             DenseWeight::Packed(p) => Ok(p.dims()),
-        }
-    }
-
-    /// How the weight is held.
-    pub fn layout(&self) -> WeightLayout {
-        match &self.0 {
-            DenseWeight::Matmul { wt, .. } if wt.is_contiguous() => WeightLayout::Transposed,
-            DenseWeight::Matmul { .. } => WeightLayout::Stored,
-            DenseWeight::Packed(_) => WeightLayout::Packed,
         }
     }
 }

@@ -1,7 +1,8 @@
 //! A linear layer's weight packed once (for the action expert's few rows,
-//! and for every layer where gemm runs AVX2 kernels), run by `fibvla_kernels::packed` as a candle custom op
-//! with the output's columns split over rayon's pool. Forward only: training keeps
-//! candle's matmul and its gradients.
+//! and for every layer where gemm runs AVX2 kernels), run by
+//! `fibvla_kernels::packed` as a candle custom op with the output's columns
+//! split over rayon's pool. Forward only: training keeps candle's matmul and
+//! its gradients.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use fibvla_kernels::packed::{packed_matmul, Columns};
@@ -22,8 +23,8 @@ pub struct PackedWeight {
 }
 
 impl PackedWeight {
-    /// Packs `w [out, inp]` (f32, any device: it is copied to the host) and
-    /// the optional bias `b [out]`.
+    /// Packs `w [out, inp]` and the optional bias `b [out]` (copied to the
+    /// host as f32); [`Self::forward`] runs on the CPU only.
     pub fn new(w: &Tensor, b: Option<&Tensor>) -> Result<Self> {
         let (out, inp) = w.dims2()?;
         let flat = w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
@@ -154,6 +155,46 @@ mod tests {
                     "{rows}×{inp} → {out}, bias {}: off by {diff}",
                     bias.is_some()
                 );
+            }
+        }
+    }
+
+    /// Sizes whose products wrap around `usize` are refused before any
+    /// pointer is formed, not multiplied through dangling pointers.
+    #[test]
+    #[should_panic(expected = "too large to pack")]
+    fn a_size_that_wraps_is_refused() {
+        let mut y: Vec<f32> = Vec::new();
+        let out = 1 << 63;
+        let cols = Columns::all(&mut y, out);
+        packed_matmul(&[0.0; 4], 2, &[], out, None, cols);
+    }
+
+    /// Every split covers the panels once, in order, in non-empty parts that
+    /// start on a pair of panels (an AVX-512 tile fills two).
+    #[test]
+    fn splits_cover_every_panel_once() {
+        for out in [1, 16, 17, 48, 80, 256, 2048] {
+            for n in [0, 1, 2, 3, 7, 200] {
+                let mut y = vec![0.0; 3 * out];
+                let parts: Vec<_> = Columns::all(&mut y, out)
+                    .split(n)
+                    .into_iter()
+                    .map(|c| c.panels())
+                    .collect();
+                let panels = out.div_ceil(fibvla_kernels::packed::PANEL);
+                assert!(
+                    !parts.is_empty() && parts.len() <= n.max(1),
+                    "{out}, {n}: {parts:?}"
+                );
+                assert_eq!(parts[0].start, 0);
+                assert_eq!(parts.last().map(|p| p.end), Some(panels));
+                for pair in parts.windows(2) {
+                    assert_eq!(pair[0].end, pair[1].start, "{out}, {n}: {parts:?}");
+                }
+                for p in &parts {
+                    assert!(!p.is_empty() && p.start % 2 == 0, "{out}, {n}: {parts:?}");
+                }
             }
         }
     }

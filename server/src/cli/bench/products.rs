@@ -1,9 +1,8 @@
 //! The matmuls of one `small` pi0 call (two cameras), each timed alone as
 //! the model runs it: linear layers through [`Dense`] in the layout inference
 //! picks for their rows, attention's per-head products through the same
-//! views. Per product:
-//! its time, its GFLOP/s and its share of the call's matmul time, so a
-//! profile that says "gemm" can say which gemm.
+//! views. Per product: its time, its GFLOP/s and its share of the call's
+//! matmul time, so a profile that says "gemm" can say which gemm.
 
 use super::{mean, median};
 use anyhow::Result;
