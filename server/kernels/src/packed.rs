@@ -222,11 +222,24 @@ mod x86 {
         v
     }
 
-    /// # Safety
-    /// The CPU has AVX2 and FMA; `job` is as [`super::packed_matmul`]
-    /// checks it, and the caller owns `panels`' columns of `job.y`.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn matmul_avx2(job: &Job, panels: Range<usize>) {
+    /// Up to [`ROWS`] rows of `x` against `DEPTH` steps of `panels` (1 or 2)
+    /// adjacent panels: where they start, the bias their sums start from
+    /// (both panels' columns, zeros past `out`), and their [`Tile`].
+    #[derive(Clone, Copy)]
+    struct Block {
+        x: *const f32,
+        w: *const f32,
+        y: *mut f32,
+        rows: usize,
+        panels: usize,
+        bias: [f32; 2 * PANEL],
+        t: Tile,
+    }
+
+    /// Calls `f` for every block of `panels`, `step` panels at a time (a last
+    /// odd one alone), panel by panel: each panel's sums are finished over
+    /// all of `k` while its slice of the weight is still in L1.
+    fn blocks(job: &Job, panels: Range<usize>, step: usize, mut f: impl FnMut(Block)) {
         let Job {
             x,
             inp,
@@ -236,54 +249,99 @@ mod x86 {
             bias,
             y,
         } = *job;
-        for p in panels {
-            let cols = PANEL.min(out - p * PANEL);
-            let b = bias.map_or([0.0; PANEL], |b| padded(&b[p * PANEL..], cols));
-            let init = [
-                _mm256_loadu_ps(b.as_ptr()),
-                _mm256_loadu_ps(b.as_ptr().add(8)),
-            ];
+        let bias_of = |q: usize| match bias {
+            Some(b) if q * PANEL < out => padded(&b[q * PANEL..], PANEL.min(out - q * PANEL)),
+            _ => [0.0; PANEL],
+        };
+        let mut p = panels.start;
+        while p < panels.end {
+            let n = step.min(panels.end - p);
+            let cols = (n * PANEL).min(out - p * PANEL);
+            let mut b = [0.0; 2 * PANEL];
+            b[..PANEL].copy_from_slice(&bias_of(p));
+            if n == 2 {
+                b[PANEL..].copy_from_slice(&bias_of(p + 1));
+            }
             for k0 in (0..inp).step_by(DEPTH) {
-                let depth = DEPTH.min(inp - k0);
-                let w = packed.as_ptr().add((p * inp + k0) * PANEL);
-                let mut r = 0;
-                while r < rows {
-                    let n = ROWS.min(rows - r);
-                    let xs = x.as_ptr().add(r * inp + k0);
-                    let ys = y.add(r * out + p * PANEL);
-                    let t = Tile {
-                        inp,
-                        depth,
-                        out,
-                        cols,
-                        carry: k0 > 0,
-                    };
-                    match n {
-                        6 => block_avx2::<6>(xs, w, init, ys, t),
-                        5 => block_avx2::<5>(xs, w, init, ys, t),
-                        4 => block_avx2::<4>(xs, w, init, ys, t),
-                        3 => block_avx2::<3>(xs, w, init, ys, t),
-                        2 => block_avx2::<2>(xs, w, init, ys, t),
-                        _ => block_avx2::<1>(xs, w, init, ys, t),
-                    }
-                    r += n;
+                let t = Tile {
+                    inp,
+                    depth: DEPTH.min(inp - k0),
+                    out,
+                    cols,
+                    carry: k0 > 0,
+                };
+                for r in (0..rows).step_by(ROWS) {
+                    // In bounds: `packed_matmul` checked every length.
+                    f(Block {
+                        x: x[r * inp + k0..].as_ptr(),
+                        w: packed[(p * inp + k0) * PANEL..].as_ptr(),
+                        y: y.wrapping_add(r * out + p * PANEL),
+                        rows: ROWS.min(rows - r),
+                        panels: n,
+                        bias: b,
+                        t,
+                    });
                 }
             }
+            p += n;
         }
     }
 
+    /// Runs `$call` with the const `$R` equal to `$n` (1 to [`ROWS`]).
+    macro_rules! with_rows {
+        ($n:expr, $R:ident => $call:expr) => {
+            match $n {
+                6 => {
+                    const $R: usize = 6;
+                    $call
+                }
+                5 => {
+                    const $R: usize = 5;
+                    $call
+                }
+                4 => {
+                    const $R: usize = 4;
+                    $call
+                }
+                3 => {
+                    const $R: usize = 3;
+                    $call
+                }
+                2 => {
+                    const $R: usize = 2;
+                    $call
+                }
+                _ => {
+                    const $R: usize = 1;
+                    $call
+                }
+            }
+        };
+    }
+
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `job` is as [`super::packed_matmul`]
+    /// checks it, and the caller owns `panels`' columns of `job.y`.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn matmul_avx2(job: &Job, panels: Range<usize>) {
+        // SAFETY: the block lies within `job`'s checked operands and the
+        // caller's columns; the CPU has what `block_avx2` enables.
+        blocks(job, panels, 1, |b| unsafe {
+            with_rows!(b.rows, R => block_avx2::<R>(b))
+        });
+    }
+
     /// `R` rows of `x` (row stride `inp`) against `depth` steps of one
-    /// panel, sums from `init` (or, when `carry`, from what `y` holds),
+    /// panel, sums from the bias (or, when `carry`, from what `y` holds),
     /// written to the first `cols` columns of `R` rows of `y` (row stride `out`).
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn block_avx2<const R: usize>(
-        x: *const f32,
-        w: *const f32,
-        init: [__m256; 2],
-        y: *mut f32,
-        t: Tile,
-    ) {
+    unsafe fn block_avx2<const R: usize>(b: Block) {
+        let Block { x, w, y, t, .. } = b;
+        let init = [
+            _mm256_loadu_ps(b.bias.as_ptr()),
+            _mm256_loadu_ps(b.bias.as_ptr().add(8)),
+        ];
         let mut acc = [init; R];
         if t.carry {
             for (i, a) in acc.iter_mut().enumerate() {
@@ -326,79 +384,27 @@ mod x86 {
     /// The CPU has AVX-512F; otherwise as [`matmul_avx2`].
     #[target_feature(enable = "avx512f")]
     pub unsafe fn matmul_avx512(job: &Job, panels: Range<usize>) {
-        let Job {
-            x,
-            inp,
-            rows,
-            packed,
-            out,
-            bias,
-            y,
-        } = *job;
-        let bias_of = |q: usize| match bias {
-            Some(b) if q * PANEL < out => padded(&b[q * PANEL..], PANEL.min(out - q * PANEL)),
-            _ => [0.0; PANEL],
-        };
-        let mut p = panels.start;
-        while p < panels.end {
-            // Two panels at a time (two vectors per row); a last odd one alone.
-            let two = p + 1 < panels.end;
-            let cols = (if two { 2 * PANEL } else { PANEL }).min(out - p * PANEL);
-            let (b0, b1) = (bias_of(p), bias_of(p + 1));
-            let init = [_mm512_loadu_ps(b0.as_ptr()), _mm512_loadu_ps(b1.as_ptr())];
-            let next = PANEL * inp;
-            for k0 in (0..inp).step_by(DEPTH) {
-                let depth = DEPTH.min(inp - k0);
-                let w = packed.as_ptr().add((p * inp + k0) * PANEL);
-                let mut r = 0;
-                while r < rows {
-                    let n = ROWS.min(rows - r);
-                    let xs = x.as_ptr().add(r * inp + k0);
-                    let ys = y.add(r * out + p * PANEL);
-                    let t = Tile {
-                        inp,
-                        depth,
-                        out,
-                        cols,
-                        carry: k0 > 0,
-                    };
-                    macro_rules! go {
-                        ($r:literal) => {
-                            if two {
-                                block_avx512::<$r, 2>(xs, w, next, init, ys, t)
-                            } else {
-                                block_avx512::<$r, 1>(xs, w, next, init, ys, t)
-                            }
-                        };
-                    }
-                    match n {
-                        6 => go!(6),
-                        5 => go!(5),
-                        4 => go!(4),
-                        3 => go!(3),
-                        2 => go!(2),
-                        _ => go!(1),
-                    }
-                    r += n;
-                }
+        // Two panels at a time (two vectors per row).
+        // SAFETY: as in `matmul_avx2`.
+        blocks(job, panels, 2, |b| unsafe {
+            if b.panels == 2 {
+                with_rows!(b.rows, R => block_avx512::<R, 2>(b))
+            } else {
+                with_rows!(b.rows, R => block_avx512::<R, 1>(b))
             }
-            p += if two { 2 } else { 1 };
-        }
+        });
     }
 
     /// `R` rows of `x` against `depth` steps of `P` adjacent panels (`P` ≤ 2,
-    /// one vector each, the second `next` floats after the first), as
-    /// [`block_avx2`] does with one.
+    /// one vector each), as [`block_avx2`] does with one.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn block_avx512<const R: usize, const P: usize>(
-        x: *const f32,
-        w: *const f32,
-        next: usize,
-        init: [__m512; 2],
-        y: *mut f32,
-        t: Tile,
-    ) {
+    unsafe fn block_avx512<const R: usize, const P: usize>(b: Block) {
+        let Block { x, w, y, t, .. } = b;
+        let init = [
+            _mm512_loadu_ps(b.bias.as_ptr()),
+            _mm512_loadu_ps(b.bias.as_ptr().add(PANEL)),
+        ];
         let mut acc = [init; R];
         if t.carry {
             for (i, a) in acc.iter_mut().enumerate() {
@@ -417,8 +423,8 @@ mod x86 {
                 };
             }
         }
-        // Only a tile of two panels has a second one to point at.
-        let w1 = if P == 2 { w.add(next) } else { w };
+        // Only a block of two panels has a second one to point at.
+        let w1 = if P == 2 { w.add(PANEL * t.inp) } else { w };
         for k in 0..t.depth {
             let v0 = _mm512_loadu_ps(w.add(k * PANEL));
             let v1 = if P == 2 {

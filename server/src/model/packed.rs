@@ -99,6 +99,7 @@ impl CustomOp1 for PackedWeight {
 
 #[cfg(test)]
 mod tests {
+    use super::super::parity_tests::max_abs_diff;
     use super::*;
     use candle_core::Device;
 
@@ -140,16 +141,7 @@ mod tests {
                 };
                 let got = PackedWeight::new(&w, bias).unwrap().forward(&x).unwrap();
                 assert_eq!(got.dims(), &[1, rows, out]);
-                let diff = (got - &want)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let diff = max_abs_diff(&got, &want);
                 assert!(
                     diff < 1e-5,
                     "{rows}×{inp} → {out}, bias {}: off by {diff}",
