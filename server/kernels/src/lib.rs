@@ -11,8 +11,10 @@
 //! AVX2 + FMA), chosen at run time, so the compiler vectorises each copy for
 //! its target. The tensor plumbing (candle custom ops, threading) lives in
 //! the server's `model::fused`. [`packed`] is the exception: a matrix product
-//! for few rows whose register blocking is written in intrinsics.
+//! for few rows whose register blocking is written in intrinsics, which
+//! [`attention`] runs for one head at a time.
 
+pub mod attention;
 pub mod packed;
 
 /// `√(2/π)`.

@@ -44,22 +44,64 @@ pub fn packed_len(out: usize, inp: usize) -> usize {
 /// `w [out, inp]` (row-major) in panels: `packed[(p·inp + k)·PANEL + c] =
 /// w[(p·PANEL + c)·inp + k]`, zero where `p·PANEL + c ≥ out`.
 pub fn pack(w: &[f32], out: usize, inp: usize) -> Vec<f32> {
-    assert!(inp > 0, "pack: weight [{out}, 0] has no inputs");
     assert_eq!(
         Some(w.len()),
         out.checked_mul(inp),
         "pack: weight is not [{out}, {inp}]"
     );
-    let mut packed = vec![0.0; packed_len(out, inp)];
-    for (p, panel) in packed.chunks_exact_mut(PANEL * inp).enumerate() {
+    let mut packed = Vec::new();
+    pack_rows(w, inp, out, inp, &mut packed);
+    packed
+}
+
+/// [`pack`] of the `[out, inp]` matrix whose row `o` is
+/// `src[o·stride..][..inp]` (one head's columns of wider rows), into `dst`.
+pub fn pack_rows(src: &[f32], stride: usize, out: usize, inp: usize, dst: &mut Vec<f32>) {
+    assert!(inp > 0, "pack: weight [{out}, 0] has no inputs");
+    assert!(
+        out == 0 || fits(src.len(), out, stride, inp),
+        "pack: {} floats hold no {out} rows of {inp} at stride {stride}",
+        src.len()
+    );
+    dst.clear();
+    dst.resize(packed_len(out, inp), 0.0);
+    for (p, panel) in dst.chunks_exact_mut(PANEL * inp).enumerate() {
         for c in 0..PANEL.min(out - p * PANEL) {
-            let row = &w[(p * PANEL + c) * inp..][..inp];
+            let row = &src[(p * PANEL + c) * stride..][..inp];
             for (k, &v) in row.iter().enumerate() {
                 panel[k * PANEL + c] = v;
             }
         }
     }
-    packed
+}
+
+/// [`pack`] of a transpose: the `[out, inp]` weight whose column `k` is
+/// `src[k·stride..][..out]`, row `k` of an `[inp, out]` matrix (attention's
+/// values, multiplied by the probabilities), into `dst`.
+pub fn pack_transposed(src: &[f32], stride: usize, out: usize, inp: usize, dst: &mut Vec<f32>) {
+    assert!(inp > 0, "pack: weight [{out}, 0] has no inputs");
+    assert!(
+        out == 0 || fits(src.len(), inp, stride, out),
+        "pack: {} floats hold no {inp} rows of {out} at stride {stride}",
+        src.len()
+    );
+    dst.clear();
+    dst.resize(packed_len(out, inp), 0.0);
+    for (p, panel) in dst.chunks_exact_mut(PANEL * inp).enumerate() {
+        let cols = PANEL.min(out - p * PANEL);
+        for (k, step) in panel.chunks_exact_mut(PANEL).enumerate() {
+            step[..cols].copy_from_slice(&src[k * stride + p * PANEL..][..cols]);
+        }
+    }
+}
+
+/// Whether `len` floats hold `rows` rows of `width`, `stride` apart.
+fn fits(len: usize, rows: usize, stride: usize, width: usize) -> bool {
+    width <= stride
+        && (rows - 1)
+            .checked_mul(stride)
+            .and_then(|n| n.checked_add(width))
+            .is_some_and(|n| n <= len)
 }
 
 /// Whole panels of a row-major output `y [rows, out]`, borrowed mutably:

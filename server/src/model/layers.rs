@@ -289,6 +289,28 @@ pub fn attention(
         .reshape((b, tq, h * d))
 }
 
+/// Unmasked attention of `heads` heads from and to the projections' own
+/// layout: `q [B, Tq, H·D]`, `k`/`v [B, Tk, H·D]` → `[B, Tq, H·D]`. The
+/// fast kernels run each head whole on one thread
+/// ([`packed_attention`](super::packed_attention)).
+pub fn attention_heads(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    scale: f64,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    if kernels == Kernels::Fast && super::packed_attention::applies(q) {
+        return super::packed_attention::packed_attention(q, k, v, heads, scale as f32);
+    }
+    let split = |t: &Tensor| -> Result<Tensor> {
+        let (b, n, width) = t.dims3()?;
+        t.reshape((b, n, heads, width / heads))?.transpose(1, 2)
+    };
+    attention(&split(q)?, &split(k)?, &split(v)?, None, scale, kernels)
+}
+
 /// Additive key-padding mask `[B, 1, 1, S]` from per-row valid flags.
 pub fn key_padding_mask(valid: &[Vec<bool>], device: &candle_core::Device) -> Result<Tensor> {
     let b = valid.len();

@@ -13,6 +13,7 @@ pub mod lerobot;
 pub mod make;
 pub mod normalize;
 pub mod packed;
+pub mod packed_attention;
 pub mod pi0;
 pub mod pi05;
 pub mod relative;

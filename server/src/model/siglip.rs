@@ -9,7 +9,7 @@
 //! bit-identical actions), and it runs as one matmul over all patches.
 
 use super::config::{ModelDims, VisionDims};
-use super::layers::{apply, attention, gelu, layer_norm, Dense, Kernels, Rows};
+use super::layers::{apply, attention_heads, gelu, layer_norm, Dense, Kernels, Rows};
 use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
 use candle_core::{Result, Tensor};
 
@@ -261,7 +261,7 @@ impl VisionTower {
     /// Image tokens `[N, P, vlm_width]` for images `[N, 3, S, S]` in [−1, 1],
     /// with optional hindsight images of the same shape.
     pub fn forward(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
-        let (n, _, s, _) = images.dims4()?;
+        let (_, _, s, _) = images.dims4()?;
         if s != self.image_size {
             candle_core::bail!(
                 "vision input is {s}px, the model expects {}px",
@@ -272,20 +272,16 @@ impl VisionTower {
             .patch_embedding(images, hindsight)?
             .broadcast_add(&self.position)?;
         let k = self.kernels;
-        let (_, tokens, hidden) = x.dims3()?;
+        let hidden = x.dim(2)?;
         let head_dim = hidden / self.heads;
         let scale = (head_dim as f64).powf(-0.5);
-        let split = |t: Tensor| -> Result<Tensor> {
-            t.reshape((n, tokens, self.heads, head_dim))?
-                .transpose(1, 2)
-        };
         let eps = self.eps;
         for layer in &self.layers {
             let h = layer_norm(&x, &layer.ln1.0, &layer.ln1.1, eps, k)?;
-            let q = split(apply(&layer.q, &h)?)?;
-            let kk = split(apply(&layer.k, &h)?)?;
-            let v = split(apply(&layer.v, &h)?)?;
-            let att = attention(&q, &kk, &v, None, scale, k)?;
+            let q = apply(&layer.q, &h)?;
+            let kk = apply(&layer.k, &h)?;
+            let v = apply(&layer.v, &h)?;
+            let att = attention_heads(&q, &kk, &v, self.heads, scale, k)?;
             x = (x + apply(&layer.out, &att)?)?;
             let h = layer_norm(&x, &layer.ln2.0, &layer.ln2.1, eps, k)?;
             let h = apply(&layer.fc2, &gelu(&apply(&layer.fc1, &h)?, k)?)?;

@@ -2,15 +2,17 @@
 //! shapes of a `small` model call, linear layers with the weight laid out
 //! for inference against a transposed view of it (full-size expert and
 //! prefix shapes), and a large matmul for the CPU's gemm ceiling (what the
-//! model's matmuls can at best reach here); with `--products`, each matmul
-//! of a `small` call alone.
+//! model's matmuls can at best reach here), the vision tower's attention
+//! (full size: 2 images, 16 heads of 256 × 72) one head per thread against
+//! candle's batched matmuls; with `--products`, each matmul of a `small`
+//! call alone.
 
 use super::{environment, print, ratio_ci};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use fibvla::model::fused::{self, Gate};
-use fibvla::model::layers::{Dense, Rows, WeightLayout};
+use fibvla::model::layers::{attention, attention_heads, Dense, Kernels, Rows, WeightLayout};
 use serde_json::json;
 use std::time::Instant;
 
@@ -42,6 +44,17 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     let up = random(&[1, 560, 2048], 1.0)?;
     let scores = random(&[1, 1, 8 * 560, 560], 8.0)?;
     let scale = 1.0 / 16.0;
+    // The full vision tower's attention: 2 images of 256 patches, 16 heads
+    // of 72 dimensions, as its projections lay them out.
+    let (images, patches, heads, head_dim) = (2, 256, 16, 72);
+    let qkv: Vec<Tensor> = (0..3)
+        .map(|_| random(&[images, patches, heads * head_dim], 1.0))
+        .collect::<Result<_>>()?;
+    let split = |t: &Tensor| -> candle_core::Result<Tensor> {
+        t.reshape((images, patches, heads, head_dim))?
+            .transpose(1, 2)
+    };
+    let vision_scale = (head_dim as f64).powf(-0.5);
     type Kernel<'a> = Box<dyn FnMut() -> candle_core::Result<Tensor> + 'a>;
     let cases: Vec<(&str, Kernel, Kernel)> = vec![
         (
@@ -95,6 +108,23 @@ pub fn run(args: KernelsArgs) -> Result<()> {
             Box::new(move || view.forward(x)),
         ));
     }
+    cases.push((
+        "vision attention [2, 256, 16 x 72] (a head per thread vs batched matmuls)",
+        Box::new(|| {
+            attention_heads(
+                &qkv[0],
+                &qkv[1],
+                &qkv[2],
+                heads,
+                vision_scale,
+                Kernels::Fast,
+            )
+        }),
+        Box::new(|| {
+            let (q, k, v) = (split(&qkv[0])?, split(&qkv[1])?, split(&qkv[2])?);
+            attention(&q, &k, &v, None, vision_scale, Kernels::Fast)
+        }),
+    ));
     let mut results = Vec::new();
     for (name, mut ours, mut theirs) in cases {
         ours()?;
