@@ -37,7 +37,8 @@ const HI: f32 = 88.0;
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     let c = x.clamp(LO, HI);
-    let n = (c * LOG2E + ROUND) - ROUND;
+    let rounded = c * LOG2E + ROUND;
+    let n = rounded - ROUND;
     let r = c - n * LN2_HI - n * LN2_LO;
     let p = 1.987_569_1e-4;
     let p = p * r + 1.398_199_9e-3;
@@ -46,7 +47,15 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5; // Cephes: 5.0000001201e-1, which is 0.5 in f32
     let e = p * (r * r) + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    // `rounded` holds `n` in its low mantissa bits (`ROUND`'s are
+    // 0x4B40_0000), so `2ⁿ` comes from integer arithmetic on the bits: a
+    // float-to-int `as` saturates and maps NaN to 0, which the compiler
+    // cannot vectorise and runs lane by lane.
+    let biased = rounded
+        .to_bits()
+        .wrapping_sub(ROUND.to_bits())
+        .wrapping_add(127);
+    let scale = f32::from_bits(biased << 23);
     if x < LO {
         0.0
     } else if x > HI {
