@@ -98,12 +98,13 @@ impl CustomOp1 for PackedWeight {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::super::parity_tests::max_abs_diff;
     use super::*;
     use candle_core::Device;
 
-    fn random(shape: &[usize], seed: u64) -> Tensor {
+    /// A seeded tensor of values in [−0.5, 0.5) on the CPU.
+    pub(in super::super) fn random(shape: &[usize], seed: u64) -> Tensor {
         let n: usize = shape.iter().product();
         let mut s = seed;
         let v: Vec<f32> = (0..n)

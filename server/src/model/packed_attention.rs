@@ -145,20 +145,10 @@ mod tests {
     use super::super::layers::{attention, Kernels};
     use super::super::parity_tests::max_abs_diff;
     use super::*;
-    use candle_core::Device;
 
+    /// Values in [−2, 2), so that the softmax has peaks to find.
     fn random(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut s = seed;
-        let v: Vec<f32> = (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+        (super::super::packed::tests::random(shape, seed) * 4.0).unwrap()
     }
 
     /// Against candle's own matmuls and softmax (the training path): row
