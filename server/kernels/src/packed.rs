@@ -332,27 +332,14 @@ mod x86 {
     /// Runs `$call` with the const `$R` equal to `$n` (1 to [`ROWS`]).
     macro_rules! with_rows {
         ($n:expr, $R:ident => $call:expr) => {
+            with_rows!(@arms $n, $R => $call; 6, 5, 4, 3, 2)
+        };
+        (@arms $n:expr, $R:ident => $call:expr; $($rows:literal),*) => {
             match $n {
-                6 => {
-                    const $R: usize = 6;
+                $($rows => {
+                    const $R: usize = $rows;
                     $call
-                }
-                5 => {
-                    const $R: usize = 5;
-                    $call
-                }
-                4 => {
-                    const $R: usize = 4;
-                    $call
-                }
-                3 => {
-                    const $R: usize = 3;
-                    $call
-                }
-                2 => {
-                    const $R: usize = 2;
-                    $call
-                }
+                })*
                 _ => {
                     const $R: usize = 1;
                     $call
