@@ -304,11 +304,14 @@ pub fn attention_heads(
     if kernels == Kernels::Fast && super::packed_attention::applies(q) {
         return super::packed_attention::packed_attention(q, k, v, heads, scale as f32);
     }
-    let split = |t: &Tensor| -> Result<Tensor> {
-        let (b, n, width) = t.dims3()?;
-        t.reshape((b, n, heads, width / heads))?.transpose(1, 2)
-    };
+    let split = |t| split_heads(t, heads);
     attention(&split(q)?, &split(k)?, &split(v)?, None, scale, kernels)
+}
+
+/// `[B, T, H·D]` → `[B, H, T, D]`, the view [`attention`] takes.
+pub fn split_heads(t: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, width) = t.dims3()?;
+    t.reshape((b, n, heads, width / heads))?.transpose(1, 2)
 }
 
 /// Additive key-padding mask `[B, 1, 1, S]` from per-row valid flags.

@@ -142,7 +142,7 @@ fn head(data: &[f32], start: usize, t: usize, width: usize) -> HeadRows<'_> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::layers::{attention, Kernels};
+    use super::super::layers::{attention, split_heads, Kernels};
     use super::super::parity_tests::max_abs_diff;
     use super::*;
 
@@ -165,12 +165,12 @@ mod tests {
             let q = random(&[b, tq, h * d], 1);
             let k = random(&[b, tk, h * d], 2);
             let v = random(&[b, tk, h * d], 3);
-            let split = |t: &Tensor, n| t.reshape((b, n, h, d)).unwrap().transpose(1, 2).unwrap();
+            let split = |t| split_heads(t, h).unwrap();
             let scale = (d as f64).powf(-0.5);
             let want = attention(
-                &split(&q, tq),
-                &split(&k, tk),
-                &split(&v, tk),
+                &split(&q),
+                &split(&k),
+                &split(&v),
                 None,
                 scale,
                 Kernels::Autograd,

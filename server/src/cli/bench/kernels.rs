@@ -12,7 +12,9 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
 use fibvla::model::fused::{self, Gate};
-use fibvla::model::layers::{attention, attention_heads, Dense, Kernels, Rows, WeightLayout};
+use fibvla::model::layers::{
+    attention, attention_heads, split_heads, Dense, Kernels, Rows, WeightLayout,
+};
 use serde_json::json;
 use std::time::Instant;
 
@@ -50,10 +52,7 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     let qkv: Vec<Tensor> = (0..3)
         .map(|_| random(&[images, patches, heads * head_dim], 1.0))
         .collect::<Result<_>>()?;
-    let split = |t: &Tensor| -> candle_core::Result<Tensor> {
-        t.reshape((images, patches, heads, head_dim))?
-            .transpose(1, 2)
-    };
+    let split = |t| split_heads(t, heads);
     let vision_scale = (head_dim as f64).powf(-0.5);
     type Kernel<'a> = Box<dyn FnMut() -> candle_core::Result<Tensor> + 'a>;
     let cases: Vec<(&str, Kernel, Kernel)> = vec![
