@@ -59,12 +59,15 @@ impl WeightLayout {
     ///   vision tower ran 9 % faster on `small`, the prefix the same).
     /// * Many rows on gemm's AVX-512 kernels: the transposed layout, which
     ///   they read in place (they repack a stored weight slowly); there the
-    ///   packed kernel is no faster.
+    ///   packed kernel is no faster. Unless `FIBVLA_MAX_ISA` caps our loops
+    ///   at AVX2: then packed, as on an AVX2 machine, so that an AVX-512
+    ///   machine runs (and its tests check) that path too.
     pub fn for_inference(rows: Rows) -> Self {
-        let vector = fibvla_kernels::isa() != fibvla_kernels::Isa::Baseline;
+        use fibvla_kernels::{isa, Isa};
+        let vector = isa() != Isa::Baseline;
         match rows {
             Rows::Few if vector => Self::Packed,
-            Rows::Many if vector && !gemm_runs_avx512() => Self::Packed,
+            Rows::Many if vector && !(gemm_runs_avx512() && isa() == Isa::Avx512) => Self::Packed,
             _ => Self::for_gemm(),
         }
     }
