@@ -63,11 +63,13 @@ impl WeightLayout {
     ///   at AVX2: then packed, as on an AVX2 machine, so that an AVX-512
     ///   machine runs (and its tests check) that path too.
     pub fn for_inference(rows: Rows) -> Self {
-        use fibvla_kernels::{isa, Isa};
-        let vector = isa() != Isa::Baseline;
+        use fibvla_kernels::Isa;
+        let isa = fibvla_kernels::isa();
+        let vector = isa != Isa::Baseline;
+        let all_avx512 = gemm_runs_avx512() && isa == Isa::Avx512;
         match rows {
             Rows::Few if vector => Self::Packed,
-            Rows::Many if vector && !(gemm_runs_avx512() && isa() == Isa::Avx512) => Self::Packed,
+            Rows::Many if vector && !all_avx512 => Self::Packed,
             _ => Self::for_gemm(),
         }
     }
