@@ -38,10 +38,22 @@ pub struct HistoryArgs {
     /// pi0's at that step (the ratios' intervals are paired).
     #[arg(long, default_value_t = 3)]
     pub execute_steps: u32,
+    /// Caches to run each configuration with (comma-separated): `on`
+    /// only halves the run when the cache-off figures are not wanted.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "on,off")]
+    pub caches: Vec<Cache>,
     #[arg(long, default_value = "target/bench-checkpoints")]
     pub dir: PathBuf,
     #[arg(long)]
     pub json: bool,
+}
+
+/// Whether a configuration's engine keeps its caches (frames, masks,
+/// vision tokens) between requests.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Cache {
+    On,
+    Off,
 }
 
 /// The history preset behind a benchmark configuration name. `fibonacci`
@@ -175,18 +187,22 @@ pub fn run(args: HistoryArgs) -> Result<()> {
     for name in &args.configs {
         let history = config_history(name)?;
         let dir = bench_checkpoint(&args.dir, args.preset, &history, name, &CAMERAS)?;
-        for cache in [true, false] {
-            subjects.push(rt.block_on(subject(&dir, name, cache, args.execute_steps))?);
+        for &cache in &args.caches {
+            let on = cache == Cache::On;
+            subjects.push(rt.block_on(subject(&dir, name, on, args.execute_steps))?);
         }
     }
     // Interleaved: every subject takes step t before any takes t + 1, so
-    // machine drift hits all configurations alike.
+    // machine drift hits all configurations alike; the order turns round
+    // every step, so no configuration always follows the same one.
     for step in 0..args.steps {
         let frames: Vec<bytes::Bytes> = (0..2)
             .map(|c| moving_frame(step, args.frame_size, c).into())
             .collect();
-        for s in &mut subjects {
-            rt.block_on(feed(s, step, &frames))?;
+        let n = subjects.len();
+        for i in 0..n {
+            let k = if step % 2 == 0 { i } else { n - 1 - i };
+            rt.block_on(feed(&mut subjects[k], step, &frames))?;
         }
     }
     let pi0 = |cache: bool| {
