@@ -154,6 +154,28 @@ fn rgb8_planes_plain(hwc: &[u8], r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
     }
 }
 
+/// One plane's share of the patch matrix of a stride-`patch` patch
+/// embedding: patch `n` (row-major over the `side / patch` grid) gets its
+/// `patch × patch` pixels, row by row, at `dst[n · stride ..]`, each
+/// mapped from [0, 1] to [−1, 1] as `v · 2 − 1` (two roundings, as the
+/// tensor arithmetic gives).
+#[inline(always)]
+fn patch_rows_plain(plane: &[f32], side: usize, patch: usize, stride: usize, dst: &mut [f32]) {
+    let grid = side / patch;
+    for py in 0..grid {
+        for px in 0..grid {
+            let at = (py * grid + px) * stride;
+            for r in 0..patch {
+                let src = (py * patch + r) * side + px * patch;
+                let out = &mut dst[at + r * patch..at + (r + 1) * patch];
+                for (d, &v) in out.iter_mut().zip(&plane[src..src + patch]) {
+                    *d = v * 2.0 - 1.0;
+                }
+            }
+        }
+    }
+}
+
 /// BT.601 luma, `0.299 r + 0.587 g + 0.114 b` in that order and without
 /// fused multiply-adds (Rust never contracts them), as the scalar code.
 #[inline(always)]
@@ -288,6 +310,15 @@ dispatch!(
     rgb8_planes,
     rgb8_planes_plain,
     (hwc: &[u8], r: &mut [f32], g: &mut [f32], b: &mut [f32])
+);
+dispatch!(
+    /// Writes plane `plane` (`side × side`) into a patch matrix whose rows
+    /// are `stride` long, from `dst[0]` on: patch `n`'s pixels, row by row,
+    /// at `dst[n · stride ..]`, each `v · 2 − 1`. Panics when `dst` is
+    /// shorter than the patches need.
+    patch_rows,
+    patch_rows_plain,
+    (plane: &[f32], side: usize, patch: usize, stride: usize, dst: &mut [f32])
 );
 dispatch!(
     /// `dst[i] = 0.299 r[i] + 0.587 g[i] + 0.114 b[i]`.

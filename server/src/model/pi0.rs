@@ -348,36 +348,15 @@ impl Pi0Model {
         }
     }
 
-    /// `[N, 3, S, S]` in [−1, 1] from planar [0, 1] images.
-    fn pixel_batch(&self, images: &[&PlanarImage]) -> Result<Tensor> {
-        let s = self.spec.image_size;
-        let mut data = Vec::with_capacity(images.len() * 3 * s * s);
-        for img in images {
-            if img.channels != 3 || img.height != s || img.width != s {
-                candle_core::bail!(
-                    "image slot is {}x{}x{}, the model expects 3x{s}x{s}",
-                    img.channels,
-                    img.height,
-                    img.width
-                );
-            }
-            data.extend(img.data.iter().map(|&v| v * 2.0 - 1.0));
-        }
-        Tensor::from_vec(data, (images.len(), 3, s, s), &self.device)
-    }
-
     /// Image tokens `[N, P, vlm_width]` (vision tower + projector).
     pub fn encode_images(
         &self,
         images: &[&PlanarImage],
         hindsight: Option<&[&PlanarImage]>,
     ) -> Result<Tensor> {
-        let px = self.pixel_batch(images)?;
-        let hs = match hindsight {
-            Some(h) if self.vision.uses_hindsight() => Some(self.pixel_batch(h)?),
-            _ => None,
-        };
-        self.vision.forward(&px, hs.as_ref())
+        let hindsight = hindsight.filter(|_| self.vision.uses_hindsight());
+        let patches = self.vision.patch_matrix(images, hindsight, &self.device)?;
+        self.vision.forward_patches(&patches)
     }
 
     /// Per row, the image tokens of each slot (None for missing slots).

@@ -11,7 +11,8 @@
 use super::config::{ModelDims, VisionDims};
 use super::layers::{apply, attention_heads, gelu, layer_norm, Dense, Kernels, Rows};
 use super::weights::{Weights, WeightsError, PROJECTOR, VISION};
-use candle_core::{Result, Tensor};
+use crate::imaging::PlanarImage;
+use candle_core::{Device, Result, Tensor};
 
 const LN_EPS: f32 = 1e-6;
 
@@ -237,8 +238,21 @@ impl VisionTower {
         self.patch_fused.is_some()
     }
 
+    /// The patch matrix of `images` (and their hindsight images) for this
+    /// tower: see [`patch_matrix`].
+    pub fn patch_matrix(
+        &self,
+        images: &[&PlanarImage],
+        hindsight: Option<&[&PlanarImage]>,
+        device: &Device,
+    ) -> Result<Tensor> {
+        patch_matrix(images, hindsight, self.image_size, self.patch, device)
+    }
+
     /// `[N, C, S, S]` → `[N, P, C·p·p]`, each patch vector ordered
-    /// (channel, row, column) like the conv weight.
+    /// (channel, row, column) like the conv weight: the tensor route that
+    /// `fibvla_kernels::patch_rows` replaces, kept as its reference.
+    #[cfg(test)]
     fn patches(&self, images: &Tensor) -> Result<Tensor> {
         let (n, c, s, _) = images.dims4()?;
         let (p, side) = (self.patch, s / self.patch);
@@ -249,27 +263,39 @@ impl VisionTower {
             .reshape((n, side * side, c * p * p))
     }
 
-    /// The patch embedding (SigLIP's conv, stride p) of images `[N, 3, S, S]`
-    /// and their hindsight images: `[N, P, hidden]`, before positions.
-    fn patch_embedding(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
-        match (&self.patch_fused, hindsight) {
-            (Some(fused), Some(h)) => fused.forward(&self.patches(&Tensor::cat(&[images, h], 1)?)?),
-            _ => self.patch_rgb.forward(&self.patches(images)?),
+    /// The patch embedding (SigLIP's conv, stride p) of a patch matrix
+    /// `[N, P, C·p·p]`, by its row length: RGB, or RGB and hindsight.
+    fn patch_embedding(&self, patches: &Tensor) -> Result<Tensor> {
+        let (len, p) = (patches.dim(2)?, self.patch);
+        match &self.patch_fused {
+            _ if len == 3 * p * p => self.patch_rgb.forward(patches),
+            Some(fused) if len == 6 * p * p => fused.forward(patches),
+            fused => candle_core::bail!(
+                "a patch row of {len} values, the tower takes 3·{p}² (RGB){}",
+                if fused.is_some() {
+                    format!(" or 6·{p}² (RGB and hindsight)")
+                } else {
+                    String::new()
+                }
+            ),
         }
     }
 
-    /// Image tokens `[N, P, vlm_width]` for images `[N, 3, S, S]` in [−1, 1],
-    /// with optional hindsight images of the same shape.
-    pub fn forward(&self, images: &Tensor, hindsight: Option<&Tensor>) -> Result<Tensor> {
-        let (_, _, s, _) = images.dims4()?;
-        if s != self.image_size {
+    /// Image tokens `[N, P, vlm_width]` from the patch matrix `[N, P, C·p·p]`
+    /// (values in [−1, 1], each row (channel, row, column) like the conv
+    /// weight): C = 3 for RGB, 6 for RGB and the hindsight channels.
+    pub fn forward_patches(&self, patches: &Tensor) -> Result<Tensor> {
+        let (_, n, _) = patches.dims3()?;
+        let grid = self.image_size / self.patch;
+        if n != grid * grid {
             candle_core::bail!(
-                "vision input is {s}px, the model expects {}px",
+                "{n} patches per image, the tower takes {} ({}px images)",
+                grid * grid,
                 self.image_size
             );
         }
         let mut x = self
-            .patch_embedding(images, hindsight)?
+            .patch_embedding(patches)?
             .broadcast_add(&self.position)?;
         let k = self.kernels;
         let hidden = x.dim(2)?;
@@ -293,6 +319,47 @@ impl VisionTower {
             Head::Connector { scale, proj } => apply(proj, &pixel_shuffle(&x, *scale)?),
         }
     }
+}
+
+/// The patch matrix `[N, P, C·p·p]` of a stride-`p` patch embedding, in
+/// [−1, 1], straight from planar [0, 1] images of side `s`: their RGB
+/// planes, then (C = 6) their hindsight images' planes, each row (channel,
+/// row, column) like the conv weight. In one pass, the values and places
+/// that mapping, stacking and permuting them as tensors would give.
+pub fn patch_matrix(
+    images: &[&PlanarImage],
+    hindsight: Option<&[&PlanarImage]>,
+    s: usize,
+    p: usize,
+    device: &Device,
+) -> Result<Tensor> {
+    if let Some(h) = hindsight {
+        if h.len() != images.len() {
+            candle_core::bail!("{} hindsight images for {} images", h.len(), images.len());
+        }
+    }
+    let channels = if hindsight.is_some() { 6 } else { 3 };
+    let (patches, row) = ((s / p) * (s / p), channels * p * p);
+    let mut data = vec![0f32; images.len() * patches * row];
+    for (i, image) in images.iter().enumerate() {
+        let out = &mut data[i * patches * row..(i + 1) * patches * row];
+        let inputs = std::iter::once(*image).chain(hindsight.map(|h| h[i]));
+        for (k, img) in inputs.enumerate() {
+            if img.channels != 3 || img.height != s || img.width != s {
+                candle_core::bail!(
+                    "image slot is {}x{}x{}, the model expects 3x{s}x{s}",
+                    img.channels,
+                    img.height,
+                    img.width
+                );
+            }
+            for c in 0..3 {
+                let at = (3 * k + c) * p * p;
+                fibvla_kernels::patch_rows(img.plane(c), s, p, row, &mut out[at..]);
+            }
+        }
+    }
+    Tensor::from_vec(data, (images.len(), patches, row), device)
 }
 
 /// `[N, side², d]` → `[N, (side/s)², d·s²]`: each output token holds an
@@ -335,7 +402,10 @@ mod tests {
         let (s, p) = (opts.dims.image_size, opts.dims.vision.patch_size);
         let images = Tensor::randn(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
         let hindsight = Tensor::rand(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
-        let got = tower.patch_embedding(&images, Some(&hindsight)).unwrap();
+        let both = Tensor::cat(&[&images, &hindsight], 1).unwrap();
+        let got = tower
+            .patch_embedding(&tower.patches(&both).unwrap())
+            .unwrap();
 
         let conv = w.get(PATCH_EMBEDDING).unwrap();
         let bias = w
@@ -360,5 +430,73 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(err < 1e-5, "max |Δ| = {err}");
+    }
+
+    /// The patch matrix built from planar images in one pass holds, bit
+    /// for bit, what mapping them to [−1, 1], stacking them with their
+    /// hindsight images and permuting as tensors gives.
+    #[test]
+    fn patch_matrix_is_the_tensor_route_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut opts = MakeOptions::new(Preset::Tiny, 3);
+        opts.history = HistoryConfig::preset("fibvla").unwrap();
+        let manifest = options_manifest(&opts).unwrap();
+        let w = Weights::from_map(random_weights(&manifest, &opts.dims, 3, &dev).unwrap());
+        let tower = VisionTower::new(&w, &opts.dims, Kernels::Fast).unwrap();
+        let s = opts.dims.image_size;
+        let planar = |seed: u64| {
+            let mut x = seed;
+            let data = (0..3 * s * s)
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (x >> 40) as f32 / (1u64 << 24) as f32
+                })
+                .collect();
+            PlanarImage {
+                channels: 3,
+                height: s,
+                width: s,
+                data,
+            }
+        };
+        let images = [planar(1), planar(2)];
+        let hindsight = [planar(3), planar(4)];
+        let as_tensor = |imgs: &[PlanarImage]| {
+            let data: Vec<f32> = imgs
+                .iter()
+                .flat_map(|i| i.data.iter().map(|&v| v * 2.0 - 1.0))
+                .collect();
+            Tensor::from_vec(data, (imgs.len(), 3, s, s), &dev).unwrap()
+        };
+        fn refs(imgs: &[PlanarImage]) -> Vec<&PlanarImage> {
+            imgs.iter().collect()
+        }
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        let rgb = tower.patch_matrix(&refs(&images), None, &dev).unwrap();
+        let want = tower.patches(&as_tensor(&images)).unwrap();
+        assert_eq!(rgb.dims(), want.dims());
+        assert_eq!(bits(&rgb), bits(&want));
+        let hs = refs(&hindsight);
+        let six = tower.patch_matrix(&refs(&images), Some(&hs), &dev).unwrap();
+        let both = Tensor::cat(&[as_tensor(&images), as_tensor(&hindsight)], 1).unwrap();
+        let want = tower.patches(&both).unwrap();
+        assert_eq!(six.dims(), want.dims());
+        assert_eq!(bits(&six), bits(&want));
+        // A hindsight image per image, and images of the tower's size.
+        let e = tower
+            .patch_matrix(&refs(&images), Some(&hs[..1]), &dev)
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("1 hindsight images for 2 images"),
+            "{e}"
+        );
+        let small = PlanarImage::zeros(3, s / 2, s / 2);
+        let e = tower.patch_matrix(&[&small], None, &dev).unwrap_err();
+        assert!(e.to_string().contains("the model expects"), "{e}");
     }
 }

@@ -4,17 +4,21 @@
 //! prefix shapes), and a large matmul for the CPU's gemm ceiling (what the
 //! model's matmuls can at best reach here), the vision tower's attention
 //! (full size: 2 images, 16 heads of 256 × 72) one head per thread against
-//! candle's batched matmuls; with `--products`, each matmul of a `small`
-//! call alone.
+//! candle's batched matmuls, and the vision tower's patch matrix (two
+//! 224 px cameras, with and without hindsight) built in one pass against
+//! candle's map, concatenation and permute; with `--products`, each matmul
+//! of a `small` call alone.
 
 use super::{environment, print, ratio_ci};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
+use fibvla::imaging::PlanarImage;
 use fibvla::model::fused::{self, Gate};
 use fibvla::model::layers::{
     attention, attention_heads, split_heads, Dense, Kernels, Rows, WeightLayout,
 };
+use fibvla::model::siglip::patch_matrix;
 use serde_json::json;
 use std::time::Instant;
 
@@ -54,6 +58,41 @@ pub fn run(args: KernelsArgs) -> Result<()> {
         .collect::<Result<_>>()?;
     let split = |t| split_heads(t, heads);
     let vision_scale = (head_dim as f64).powf(-0.5);
+    // The patch matrix of two 224 px cameras (patch 14), as pi0 and as
+    // channel fusion (with each camera's hindsight image) take it; candle's
+    // route is the tensor arithmetic it replaced.
+    let (side, patch) = (224, 14);
+    let planar = |scale: f64| -> Result<PlanarImage> {
+        let t = (Tensor::rand(0f32, 1.0, (3, side, side), &Device::Cpu)? * scale)?;
+        Ok(PlanarImage {
+            channels: 3,
+            height: side,
+            width: side,
+            data: t.flatten_all()?.to_vec1()?,
+        })
+    };
+    let cams = [planar(1.0)?, planar(1.0)?];
+    let hind = [planar(1.0)?, planar(1.0)?];
+    let cam_refs: Vec<&PlanarImage> = cams.iter().collect();
+    let hind_refs: Vec<&PlanarImage> = hind.iter().collect();
+    let tensor_route = |hindsight: bool| -> candle_core::Result<Tensor> {
+        let pixels = |imgs: &[PlanarImage]| {
+            let data: Vec<f32> = imgs
+                .iter()
+                .flat_map(|i| i.data.iter().map(|&v| v * 2.0 - 1.0))
+                .collect();
+            Tensor::from_vec(data, (imgs.len(), 3, side, side), &Device::Cpu)
+        };
+        let mut x = pixels(&cams)?;
+        if hindsight {
+            x = Tensor::cat(&[&x, &pixels(&hind)?], 1)?;
+        }
+        let (n, c, g) = (x.dim(0)?, x.dim(1)?, side / patch);
+        x.reshape((n, c, g, patch, g, patch))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((n, g * g, c * patch * patch))
+    };
     type Kernel<'a> = Box<dyn FnMut() -> candle_core::Result<Tensor> + 'a>;
     let cases: Vec<(&str, Kernel, Kernel)> = vec![
         (
@@ -123,6 +162,16 @@ pub fn run(args: KernelsArgs) -> Result<()> {
             let (q, k, v) = (split(&qkv[0])?, split(&qkv[1])?, split(&qkv[2])?);
             attention(&q, &k, &v, None, vision_scale, Kernels::Fast)
         }),
+    ));
+    cases.push((
+        "patch matrix [2, 3 x 224², patch 14] (one pass vs map and permute)",
+        Box::new(|| patch_matrix(&cam_refs, None, side, patch, &Device::Cpu)),
+        Box::new(|| tensor_route(false)),
+    ));
+    cases.push((
+        "patch matrix [2, 6 x 224², patch 14] with hindsight (one pass vs map, cat and permute)",
+        Box::new(|| patch_matrix(&cam_refs, Some(&hind_refs), side, patch, &Device::Cpu)),
+        Box::new(|| tensor_route(true)),
     ));
     let mut results = Vec::new();
     for (name, mut ours, mut theirs) in cases {
