@@ -387,17 +387,24 @@ mod tests {
     use crate::model::HistoryConfig;
     use candle_core::Device;
 
+    /// A tiny channel-fusion tower with random weights, its weights and
+    /// the options that sized it.
+    fn fusion_tower() -> (VisionTower, Weights, MakeOptions) {
+        let mut opts = MakeOptions::new(Preset::Tiny, 3);
+        opts.history = HistoryConfig::preset("fibvla").unwrap();
+        let manifest = options_manifest(&opts).unwrap();
+        let w = Weights::from_map(random_weights(&manifest, &opts.dims, 3, &Device::Cpu).unwrap());
+        let tower = VisionTower::new(&w, &opts.dims, Kernels::Fast).unwrap();
+        (tower, w, opts)
+    }
+
     /// With channel fusion, an image and its hindsight image embed as
     /// PyTorch's 6-channel conv over both (RGB first) would: the one
     /// product over the whole weight is that conv, not a reordering of it.
     #[test]
     fn hindsight_channels_embed_as_the_six_channel_conv() {
         let dev = Device::Cpu;
-        let mut opts = MakeOptions::new(Preset::Tiny, 3);
-        opts.history = HistoryConfig::preset("fibvla").unwrap();
-        let manifest = options_manifest(&opts).unwrap();
-        let w = Weights::from_map(random_weights(&manifest, &opts.dims, 3, &dev).unwrap());
-        let tower = VisionTower::new(&w, &opts.dims, Kernels::Fast).unwrap();
+        let (tower, w, opts) = fusion_tower();
         assert!(tower.uses_hindsight());
         let (s, p) = (opts.dims.image_size, opts.dims.vision.patch_size);
         let images = Tensor::randn(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
@@ -438,11 +445,7 @@ mod tests {
     #[test]
     fn patch_matrix_is_the_tensor_route_bit_for_bit() {
         let dev = Device::Cpu;
-        let mut opts = MakeOptions::new(Preset::Tiny, 3);
-        opts.history = HistoryConfig::preset("fibvla").unwrap();
-        let manifest = options_manifest(&opts).unwrap();
-        let w = Weights::from_map(random_weights(&manifest, &opts.dims, 3, &dev).unwrap());
-        let tower = VisionTower::new(&w, &opts.dims, Kernels::Fast).unwrap();
+        let (tower, _, opts) = fusion_tower();
         let s = opts.dims.image_size;
         let planar = |seed: u64| {
             let mut x = seed;
