@@ -249,20 +249,6 @@ impl VisionTower {
         patch_matrix(images, hindsight, self.image_size, self.patch, device)
     }
 
-    /// `[N, C, S, S]` → `[N, P, C·p·p]`, each patch vector ordered
-    /// (channel, row, column) like the conv weight: the tensor route that
-    /// `fibvla_kernels::patch_rows` replaces, kept as its reference.
-    #[cfg(test)]
-    fn patches(&self, images: &Tensor) -> Result<Tensor> {
-        let (n, c, s, _) = images.dims4()?;
-        let (p, side) = (self.patch, s / self.patch);
-        images
-            .reshape((n, c, side, p, side, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((n, side * side, c * p * p))
-    }
-
     /// The patch embedding (SigLIP's conv, stride p) of a patch matrix
     /// `[N, P, C·p·p]`, by its row length: RGB, or RGB and hindsight.
     fn patch_embedding(&self, patches: &Tensor) -> Result<Tensor> {
@@ -362,6 +348,43 @@ pub fn patch_matrix(
     Tensor::from_vec(data, (images.len(), patches, row), device)
 }
 
+/// [`patch_matrix`] by candle's tensor arithmetic: the images mapped to
+/// [−1, 1], the hindsight planes stacked after them, then permuted. The
+/// route the one pass replaced, kept as its reference for the tests and
+/// `fibvla bench kernels`.
+pub fn patch_matrix_by_tensors(
+    images: &[&PlanarImage],
+    hindsight: Option<&[&PlanarImage]>,
+    s: usize,
+    p: usize,
+    device: &Device,
+) -> Result<Tensor> {
+    let pixels = |imgs: &[&PlanarImage]| {
+        let data: Vec<f32> = imgs
+            .iter()
+            .flat_map(|i| i.data.iter().map(|&v| v * 2.0 - 1.0))
+            .collect();
+        Tensor::from_vec(data, (imgs.len(), 3, s, s), device)
+    };
+    let mut x = pixels(images)?;
+    if let Some(h) = hindsight {
+        x = Tensor::cat(&[&x, &pixels(h)?], 1)?;
+    }
+    patches(&x, p)
+}
+
+/// `[N, C, S, S]` → `[N, P, C·p·p]` for patches of side `p`, each patch
+/// vector ordered (channel, row, column) like the conv weight.
+fn patches(images: &Tensor, p: usize) -> Result<Tensor> {
+    let (n, c, s, _) = images.dims4()?;
+    let side = s / p;
+    images
+        .reshape((n, c, side, p, side, p))?
+        .permute((0, 2, 4, 1, 3, 5))?
+        .contiguous()?
+        .reshape((n, side * side, c * p * p))
+}
+
 /// `[N, side², d]` → `[N, (side/s)², d·s²]`: each output token holds an
 /// `s × s` block of patches, ordered (block row, block column), its vector
 /// (row in block, column in block, channel) as transformers' SmolVLM
@@ -410,9 +433,7 @@ mod tests {
         let images = Tensor::randn(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
         let hindsight = Tensor::rand(0f32, 1.0, (2, 3, s, s), &dev).unwrap();
         let both = Tensor::cat(&[&images, &hindsight], 1).unwrap();
-        let got = tower
-            .patch_embedding(&tower.patches(&both).unwrap())
-            .unwrap();
+        let got = tower.patch_embedding(&patches(&both, p).unwrap()).unwrap();
 
         let conv = w.get(PATCH_EMBEDDING).unwrap();
         let bias = w
@@ -466,13 +487,6 @@ mod tests {
         };
         let images = [planar(1), planar(2)];
         let hindsight = [planar(3), planar(4)];
-        let as_tensor = |imgs: &[PlanarImage]| {
-            let data: Vec<f32> = imgs
-                .iter()
-                .flat_map(|i| i.data.iter().map(|&v| v * 2.0 - 1.0))
-                .collect();
-            Tensor::from_vec(data, (imgs.len(), 3, s, s), &dev).unwrap()
-        };
         fn refs(imgs: &[PlanarImage]) -> Vec<&PlanarImage> {
             imgs.iter().collect()
         }
@@ -480,14 +494,14 @@ mod tests {
             let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
             v.into_iter().map(f32::to_bits).collect()
         };
+        let p = opts.dims.vision.patch_size;
         let rgb = tower.patch_matrix(&refs(&images), None, &dev).unwrap();
-        let want = tower.patches(&as_tensor(&images)).unwrap();
+        let want = patch_matrix_by_tensors(&refs(&images), None, s, p, &dev).unwrap();
         assert_eq!(rgb.dims(), want.dims());
         assert_eq!(bits(&rgb), bits(&want));
         let hs = refs(&hindsight);
         let six = tower.patch_matrix(&refs(&images), Some(&hs), &dev).unwrap();
-        let both = Tensor::cat(&[as_tensor(&images), as_tensor(&hindsight)], 1).unwrap();
-        let want = tower.patches(&both).unwrap();
+        let want = patch_matrix_by_tensors(&refs(&images), Some(&hs), s, p, &dev).unwrap();
         assert_eq!(six.dims(), want.dims());
         assert_eq!(bits(&six), bits(&want));
         // A hindsight image per image, and images of the tower's size.

@@ -18,7 +18,7 @@ use fibvla::model::fused::{self, Gate};
 use fibvla::model::layers::{
     attention, attention_heads, split_heads, Dense, Kernels, Rows, WeightLayout,
 };
-use fibvla::model::siglip::patch_matrix;
+use fibvla::model::siglip::{patch_matrix, patch_matrix_by_tensors};
 use serde_json::json;
 use std::time::Instant;
 
@@ -62,8 +62,8 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     // channel fusion (with each camera's hindsight image) take it; candle's
     // route is the tensor arithmetic it replaced.
     let (side, patch) = (224, 14);
-    let planar = |scale: f64| -> Result<PlanarImage> {
-        let t = (Tensor::rand(0f32, 1.0, (3, side, side), &Device::Cpu)? * scale)?;
+    let planar = || -> Result<PlanarImage> {
+        let t = Tensor::rand(0f32, 1.0, (3, side, side), &Device::Cpu)?;
         Ok(PlanarImage {
             channels: 3,
             height: side,
@@ -71,28 +71,10 @@ pub fn run(args: KernelsArgs) -> Result<()> {
             data: t.flatten_all()?.to_vec1()?,
         })
     };
-    let cams = [planar(1.0)?, planar(1.0)?];
-    let hind = [planar(1.0)?, planar(1.0)?];
+    let cams = [planar()?, planar()?];
+    let hind = [planar()?, planar()?];
     let cam_refs: Vec<&PlanarImage> = cams.iter().collect();
     let hind_refs: Vec<&PlanarImage> = hind.iter().collect();
-    let tensor_route = |hindsight: bool| -> candle_core::Result<Tensor> {
-        let pixels = |imgs: &[PlanarImage]| {
-            let data: Vec<f32> = imgs
-                .iter()
-                .flat_map(|i| i.data.iter().map(|&v| v * 2.0 - 1.0))
-                .collect();
-            Tensor::from_vec(data, (imgs.len(), 3, side, side), &Device::Cpu)
-        };
-        let mut x = pixels(&cams)?;
-        if hindsight {
-            x = Tensor::cat(&[&x, &pixels(&hind)?], 1)?;
-        }
-        let (n, c, g) = (x.dim(0)?, x.dim(1)?, side / patch);
-        x.reshape((n, c, g, patch, g, patch))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((n, g * g, c * patch * patch))
-    };
     type Kernel<'a> = Box<dyn FnMut() -> candle_core::Result<Tensor> + 'a>;
     let cases: Vec<(&str, Kernel, Kernel)> = vec![
         (
@@ -166,12 +148,14 @@ pub fn run(args: KernelsArgs) -> Result<()> {
     cases.push((
         "patch matrix [2, 3 x 224², patch 14] (one pass vs map and permute)",
         Box::new(|| patch_matrix(&cam_refs, None, side, patch, &Device::Cpu)),
-        Box::new(|| tensor_route(false)),
+        Box::new(|| patch_matrix_by_tensors(&cam_refs, None, side, patch, &Device::Cpu)),
     ));
     cases.push((
         "patch matrix [2, 6 x 224², patch 14] with hindsight (one pass vs map, cat and permute)",
         Box::new(|| patch_matrix(&cam_refs, Some(&hind_refs), side, patch, &Device::Cpu)),
-        Box::new(|| tensor_route(true)),
+        Box::new(|| {
+            patch_matrix_by_tensors(&cam_refs, Some(&hind_refs), side, patch, &Device::Cpu)
+        }),
     ));
     let mut results = Vec::new();
     for (name, mut ours, mut theirs) in cases {
